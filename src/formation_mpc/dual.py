@@ -1,0 +1,167 @@
+"""Forward-mode dual numbers for numba kernels: a value and its derivatives carried together.
+
+A dual is a tuple ``(value, d_0, d_1, d_2, d_3)`` of five float64: the value of a quantity and its
+partial derivatives with respect to the four negotiated parameters θ = (Ψ, γ, v_l, ω_l). Tuples are
+passed by value and live in registers once numba inlines these helpers, so a rollout written in
+dual arithmetic costs a small constant factor over the plain one, with exact derivatives of the
+*discretized* computation (no truncation error, unlike finite differences).
+
+Every per-robot formula of the package (leader arc, desired point, ε-point control, obstacle field,
+unicycle step, costs) is written once in these operations. The plant simulation calls the same code
+with constant duals (zero derivatives) and reads the value.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+#: Number of derivative slots: one per component of θ = (Ψ, γ, v_l, ω_l).
+N_PARAMS = 4
+
+_jit = njit(cache=True, inline="always")
+
+
+@_jit
+def const(x):
+    """A constant: value x, all derivatives zero."""
+    return (x, 0.0, 0.0, 0.0, 0.0)
+
+
+@_jit
+def seed(x, k):
+    """The independent variable number k (0..3) with value x: derivative 1 in slot k."""
+    return (x, 1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0, 1.0 if k == 3 else 0.0)
+
+
+@_jit
+def add(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4])
+
+
+@_jit
+def sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2], a[3] - b[3], a[4] - b[4])
+
+
+@_jit
+def neg(a):
+    return (-a[0], -a[1], -a[2], -a[3], -a[4])
+
+
+@_jit
+def addc(a, c):
+    """a + c for a plain float c."""
+    return (a[0] + c, a[1], a[2], a[3], a[4])
+
+
+@_jit
+def scale(a, c):
+    """c · a for a plain float c."""
+    return (c * a[0], c * a[1], c * a[2], c * a[3], c * a[4])
+
+
+@_jit
+def mul(a, b):
+    return (
+        a[0] * b[0],
+        a[1] * b[0] + a[0] * b[1],
+        a[2] * b[0] + a[0] * b[2],
+        a[3] * b[0] + a[0] * b[3],
+        a[4] * b[0] + a[0] * b[4],
+    )
+
+
+@_jit
+def chain(a, f, df):
+    """f(a) given the value f = f(a[0]) and the slope df = f'(a[0])."""
+    return (f, df * a[1], df * a[2], df * a[3], df * a[4])
+
+
+@_jit
+def div(a, b):
+    inv = 1.0 / b[0]
+    q = a[0] * inv
+    return (
+        q,
+        (a[1] - q * b[1]) * inv,
+        (a[2] - q * b[2]) * inv,
+        (a[3] - q * b[3]) * inv,
+        (a[4] - q * b[4]) * inv,
+    )
+
+
+@_jit
+def sin(a):
+    return chain(a, math.sin(a[0]), math.cos(a[0]))
+
+
+@_jit
+def cos(a):
+    return chain(a, math.cos(a[0]), -math.sin(a[0]))
+
+
+@_jit
+def sqrt(a):
+    r = math.sqrt(a[0])
+    return chain(a, r, 0.5 / r)
+
+
+@_jit
+def tanh(a):
+    t = math.tanh(a[0])
+    return chain(a, t, 1.0 - t * t)
+
+
+@_jit
+def clip(a, lo, hi):
+    """Saturation: the derivative is zero where the bound is active (exact almost everywhere)."""
+    if a[0] > hi:
+        return const(hi)
+    if a[0] < lo:
+        return const(lo)
+    return a
+
+
+@_jit
+def smoothstep(a):
+    """S(s) = 3s² − 2s³ on [0, 1], 0 below, 1 above: C¹, the blend of the obstacle field."""
+    s = a[0]
+    if s <= 0.0:
+        return const(0.0)
+    if s >= 1.0:
+        return const(1.0)
+    return chain(a, s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s))
+
+
+@_jit
+def hinge_sq(a):
+    """½ max(0, a)²: C¹, its slope max(0, a) is bounded wherever a is."""
+    if a[0] <= 0.0:
+        return const(0.0)
+    return chain(a, 0.5 * a[0] * a[0], a[0])
+
+
+@_jit
+def arc_terms(a):
+    """(sin a / a, (1 − cos a) / a), the two coefficients of motion along an arc of turn angle a.
+
+    Both are smooth through a = 0; a series is used for |a| < 1e-2, where the closed forms lose
+    digits to cancellation (truncation error there is below 1e-16 in value, 1e-11 relative in slope).
+    """
+    x = a[0]
+    if abs(x) < 1e-2:
+        x2 = x * x
+        s = 1.0 - x2 / 6.0 + x2 * x2 / 120.0
+        ds = x * (-1.0 / 3.0 + x2 / 30.0 - x2 * x2 / 840.0)
+        c = x * (0.5 - x2 / 24.0 + x2 * x2 / 720.0)
+        dc = 0.5 - x2 / 8.0 + x2 * x2 / 144.0
+    else:
+        sx = math.sin(x)
+        cx = math.cos(x)
+        s = sx / x
+        ds = (x * cx - sx) / (x * x)
+        c = (1.0 - cx) / x
+        dc = (x * sx - (1.0 - cx)) / (x * x)
+    return chain(a, s, ds), chain(a, c, dc)

@@ -1,0 +1,140 @@
+"""The ε-point follower controller (eqs. 6–10) with obstacle avoidance and saturation, and one closed-loop step.
+
+One agent's control, in dual arithmetic (see `dual`):
+
+    q_fdε = q_fd + ε h(ψ_fd),  q̇_fdε = v_fd h(ψ_fd) + ε ω_fd J h(ψ_fd)          (eqs. 6–7)
+    q_fε = q_f + ε h(ψ_f),     u = q̇_fdε + k_track (q_fdε − q_fε), then the obstacle field (eq. 10)
+    [v, ω] = diag(1, 1/ε) R(−ψ_f) u, then |v| ≤ v_max, |ω| ≤ ω_max                     (eq. 9)
+
+Without saturation and obstacles the ε-point obeys q̇_fε = u, so its error decays as exp(−k_track t)
+(Lemma II.2). `closed_loop_step` chains leader arc → desired motion → control → exact unicycle step; the
+plant simulation and the MPC rollout both call it, so the prediction is the plant's own model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+from numpy.typing import ArrayLike, NDArray
+
+from formation_mpc import dual as d
+from formation_mpc.leader import desired_motion
+from formation_mpc.obstacles import FieldParams, as_obstacles, avoid
+from formation_mpc.unicycle import arc
+
+#: Columns of the per-agent limits array (N, 4).
+EPS, K_TRACK, V_MAX, OMEGA_MAX = 0, 1, 2, 3
+
+
+@njit(cache=True, inline="always")
+def control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obstacles, active, n_active, field):
+    """Saturated inputs (v [m/s], ω [rad/s]) of one agent, duals.
+
+    (qx, qy, ψ): the agent's pose; q_fd, h_fd, v_fd, ω_fd: its desired motion (from `desired_motion`);
+    limits: the agent's row [ε, k_track, v_max, ω_max]; obstacles, active, n_active, field: see `avoid`.
+    """
+    eps = limits[EPS]
+    k = limits[K_TRACK]
+    c = d.cos(psi)
+    s = d.sin(psi)
+    # desired ε-point and its velocity (eqs. 6–7)
+    q_dex = d.add(q_fdx, d.scale(h_fdx, eps))
+    q_dey = d.add(q_fdy, d.scale(h_fdy, eps))
+    w_eps = d.scale(omega_fd, eps)
+    dq_dex = d.sub(d.mul(v_fd, h_fdx), d.mul(w_eps, h_fdy))
+    dq_dey = d.add(d.mul(v_fd, h_fdy), d.mul(w_eps, h_fdx))
+    # the agent's ε-point and the commanded ε-point velocity (eq. 10)
+    pex = d.add(qx, d.scale(c, eps))
+    pey = d.add(qy, d.scale(s, eps))
+    ux = d.add(dq_dex, d.scale(d.sub(q_dex, pex), k))
+    uy = d.add(dq_dey, d.scale(d.sub(q_dey, pey), k))
+    ux, uy = avoid(pex, pey, ux, uy, obstacles, active, n_active, field)
+    # eq. (9): body-frame components, the lateral one scaled by 1/ε
+    v = d.add(d.mul(c, ux), d.mul(s, uy))
+    w = d.scale(d.sub(d.mul(c, uy), d.mul(s, ux)), 1.0 / eps)
+    return d.clip(v, -limits[V_MAX], limits[V_MAX]), d.clip(w, -limits[OMEGA_MAX], limits[OMEGA_MAX])
+
+
+@njit(cache=True, inline="always")
+def closed_loop_step(
+    qx, qy, psi, leader0, Psi, gamma, v_l, omega_l, s, dt, tau, limits, obstacles, active, n_active, field
+):
+    """One step dt [s] of one agent's closed loop at time s [s] after t_0: (qx, qy, ψ, v, ω), duals.
+
+    leader0: the leader pose at t_0 (3,) [m, m, rad]; Ψ, γ, v_l, ω_l: duals (θ); tau: the offset (2,).
+    The leader pose at s is the exact arc from leader0 (no accumulated error); the input is held for dt.
+    """
+    q_lx, q_ly, psi_l = arc(d.const(leader0[0]), d.const(leader0[1]), d.const(leader0[2]), v_l, omega_l, s)
+    q_fdx, q_fdy, h_fdx, h_fdy, v_fd = desired_motion(tau[0], tau[1], q_lx, q_ly, psi_l, Psi, gamma, v_l, omega_l)
+    v, w = control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_l, limits, obstacles, active, n_active, field)
+    qx1, qy1, psi1 = arc(qx, qy, psi, v, w, dt)
+    return qx1, qy1, psi1, v, w
+
+
+@njit(cache=True, parallel=True)
+def _control_batch(poses, q_fd, h_fd, v_fd, omega_fd, limits, obstacles, active, count, field, out):
+    for i in prange(poses.shape[0]):
+        v, w = control(
+            d.const(poses[i, 0]),
+            d.const(poses[i, 1]),
+            d.const(poses[i, 2]),
+            d.const(q_fd[i, 0]),
+            d.const(q_fd[i, 1]),
+            d.const(h_fd[i, 0]),
+            d.const(h_fd[i, 1]),
+            d.const(v_fd[i]),
+            d.const(omega_fd[i]),
+            limits[i],
+            obstacles,
+            active[i],
+            count[i],
+            field,
+        )
+        out[i, 0] = v[0]
+        out[i, 1] = w[0]
+
+
+def follower_control(
+    poses: ArrayLike,
+    q_fd: ArrayLike,
+    h_fd: ArrayLike,
+    v_fd: ArrayLike,
+    omega_fd: ArrayLike,
+    limits: ArrayLike,
+    obstacles: ArrayLike | None = None,
+    field: FieldParams | None = None,
+) -> NDArray[np.float64]:
+    """Saturated inputs (N, 2) [v m/s, ω rad/s] of N agents (eqs. 9–10 plus the obstacle field).
+
+    poses (N, 3) [m, m, rad]; q_fd (N, 2) [m]; h_fd (N, 2) unit heading of the desired motion; v_fd (N,)
+    [m/s]; omega_fd (N,) [rad/s]; limits (N, 4) rows [ε, k_track, v_max, ω_max]; obstacles (M, 3).
+    """
+    poses = np.ascontiguousarray(np.atleast_2d(np.asarray(poses, dtype=float)))
+    n = poses.shape[0]
+    obs = as_obstacles(obstacles)
+    m = obs.shape[0]
+    active = np.tile(np.arange(max(m, 1), dtype=np.int64), (n, 1))
+    count = np.full(n, m, dtype=np.int64)
+    out = np.empty((n, 2))
+    _control_batch(
+        poses,
+        np.ascontiguousarray(np.broadcast_to(np.asarray(q_fd, dtype=float), (n, 2))),
+        np.ascontiguousarray(np.broadcast_to(np.asarray(h_fd, dtype=float), (n, 2))),
+        np.ascontiguousarray(np.broadcast_to(np.asarray(v_fd, dtype=float), (n,))),
+        np.ascontiguousarray(np.broadcast_to(np.asarray(omega_fd, dtype=float), (n,))),
+        np.ascontiguousarray(np.broadcast_to(np.asarray(limits, dtype=float), (n, 4))),
+        obs,
+        active,
+        count,
+        field or FieldParams(),
+        out,
+    )
+    return out
+
+
+def limits_array(
+    eps: ArrayLike, k_track: ArrayLike, v_max: ArrayLike, omega_max: ArrayLike, n: int
+) -> NDArray[np.float64]:
+    """Per-agent limits (n, 4) [ε m, k_track 1/s, v_max m/s, ω_max rad/s], each broadcast from a scalar or (n,)."""
+    cols = [np.broadcast_to(np.asarray(x, dtype=float), (n,)) for x in (eps, k_track, v_max, omega_max)]
+    return np.ascontiguousarray(np.stack(cols, axis=1))
