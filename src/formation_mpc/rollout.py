@@ -1,0 +1,265 @@
+"""Behavior-based MPC: one agent's horizon rollout, its cost J_i(θ) and the exact gradient ∇_θ J_i.
+
+Agent i scores a parameter vector θ = (Ψ, γ, v_l, ω_l) by simulating *its own* closed loop (paper
+Sec. III-A, ALGORITHM.md §3) over H steps of dt from its predicted state x_0^i and the agreed leader
+pose at t_0: leader arc → desired point → ε-point control with obstacle field and saturation →
+exact unicycle step — the very `follower.closed_loop_step` the plant runs. The cost is
+
+    J_i = ρ_1 Σ_k dt Σ_o c(clearance_o(q_k))          obstacle proximity over the horizon
+        + ρ_2 ½ (γ − γ_desired)²                       scaling
+        + ρ_3 ½ ‖q(T) − q_fd(T)‖²                      formation tracking at the horizon's end
+        + ρ_4 (1 − h(ψ_l(T)) · ĝ(T))                   leader heading toward the goal, ĝ the unit vector q_l → goal
+        + ρ_5 ½ ‖q_l(T) − q_goal‖²                     goal distance (paper footnote 3; free v_l, no obstacles)
+
+(forms reconstructed, ALGORITHM.md §3). The rollout runs in forward-mode dual arithmetic, so the
+gradient is the exact derivative of the *discretized* rollout (saturation contributes zero slope
+where active, which is exact almost everywhere).
+
+**Bounded gradients.** The exact gradient can be huge for outer agents of a large formation (their
+desired speed grows with the offset) and the PI optimizer needs it bounded (paper Sec. III-A). The
+optimizer therefore uses `bound_gradient`, which rescales each agent's free-gradient vector to a norm
+of at most `gradient_clip` — it keeps the direction and is the identity below the bound.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit, prange
+from numpy.typing import ArrayLike, NDArray
+
+from formation_mpc import dual as d
+from formation_mpc.follower import EPS, V_MAX, closed_loop_step
+from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
+from formation_mpc.unicycle import arc
+
+#: Names of the components of θ, in order.
+THETA_NAMES = ("Psi", "gamma", "v_l", "omega_l")
+#: Names of the cost weights ρ, in order.
+WEIGHT_NAMES = ("obstacle", "scale", "formation", "heading", "goal")
+
+_GOAL_DELTA2 = 1e-12
+
+
+class CostParams(NamedTuple):
+    """Weights and horizon of the MPC cost (shared by all agents)."""
+
+    rho_obstacle: float = 1.0
+    rho_scale: float = 1.0
+    rho_formation: float = 1.0
+    rho_heading: float = 1.0
+    rho_goal: float = 0.0
+    gamma_desired: float = 1.0
+    steps: int = 80  #: horizon length H in steps
+    dt: float = 0.05  #: rollout step [s]
+
+
+@njit(cache=True)
+def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_active, field, cost, traj):
+    """J_i(θ) of one agent as a dual: value and ∂J/∂(Ψ, γ, v_l, ω_l).
+
+    x0: (3,) the agent's pose at t_0 [m, m, rad]; leader0: (3,) leader pose at t_0; theta: (4,);
+    tau: (2,) offset [m]; limits: (4,) [ε, k_track, v_max, ω_max]; goal: (2,) [m]; obstacles (M, 3);
+    active/n_active: obstacle indices this agent can reach; field: FieldParams; cost: CostParams;
+    traj: (H+1, 5) filled with [x, y, ψ, v, ω] per step if it has H+1 rows, else ignored (pass (0, 5)).
+    """
+    Psi = d.seed(theta[0], 0)
+    gamma = d.seed(theta[1], 1)
+    v_l = d.seed(theta[2], 2)
+    omega_l = d.seed(theta[3], 3)
+    qx = d.const(x0[0])
+    qy = d.const(x0[1])
+    psi = d.const(x0[2])
+    dt = cost.dt
+    record = traj.shape[0] == cost.steps + 1
+    if record:
+        traj[0, 0] = x0[0]
+        traj[0, 1] = x0[1]
+        traj[0, 2] = x0[2]
+    j_obs = d.const(0.0)
+    for k in range(cost.steps):
+        qx, qy, psi, v, w = closed_loop_step(
+            qx,
+            qy,
+            psi,
+            leader0,
+            Psi,
+            gamma,
+            v_l,
+            omega_l,
+            k * dt,
+            dt,
+            tau,
+            limits,
+            obstacles,
+            active,
+            n_active,
+            field,
+        )
+        if cost.rho_obstacle != 0.0 and n_active > 0:
+            j_obs = d.add(j_obs, proximity_cost(qx, qy, obstacles, active, n_active, field))
+        if record:
+            traj[k, 3] = v[0]
+            traj[k, 4] = w[0]
+            traj[k + 1, 0] = qx[0]
+            traj[k + 1, 1] = qy[0]
+            traj[k + 1, 2] = psi[0]
+    # terminal terms at T = H dt
+    T = cost.steps * dt
+    q_lx, q_ly, psi_l = arc(d.const(leader0[0]), d.const(leader0[1]), d.const(leader0[2]), v_l, omega_l, T)
+    a = d.add(psi_l, Psi)
+    ca = d.cos(a)
+    sa = d.sin(a)
+    gx = d.scale(gamma, tau[0])
+    gy = d.scale(gamma, tau[1])
+    ex = d.sub(qx, d.add(q_lx, d.sub(d.mul(ca, gx), d.mul(sa, gy))))  # q(T) − q_fd(T), eq. (1)
+    ey = d.sub(qy, d.add(q_ly, d.add(d.mul(sa, gx), d.mul(ca, gy))))
+    j_form = d.scale(d.add(d.mul(ex, ex), d.mul(ey, ey)), 0.5)
+    dg = d.addc(gamma, -cost.gamma_desired)
+    j_scale = d.scale(d.mul(dg, dg), 0.5)
+    to_gx = d.sub(d.const(goal[0]), q_lx)
+    to_gy = d.sub(d.const(goal[1]), q_ly)
+    dist2 = d.add(d.mul(to_gx, to_gx), d.mul(to_gy, to_gy))
+    along = d.add(d.mul(d.cos(psi_l), to_gx), d.mul(d.sin(psi_l), to_gy))
+    j_head = d.addc(d.neg(d.div(along, d.sqrt(d.addc(dist2, _GOAL_DELTA2)))), 1.0)
+    j_goal = d.scale(dist2, 0.5)
+    total = d.scale(j_obs, cost.rho_obstacle * dt)
+    total = d.add(total, d.scale(j_scale, cost.rho_scale))
+    total = d.add(total, d.scale(j_form, cost.rho_formation))
+    total = d.add(total, d.scale(j_head, cost.rho_heading))
+    total = d.add(total, d.scale(j_goal, cost.rho_goal))
+    return total
+
+
+@njit(cache=True, parallel=True)
+def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad):
+    """Value and gradient for N agents, each at its own θ_i (rows of every (N, ·) input); fills out_j, out_grad."""
+    empty = np.zeros((0, 5))
+    for i in prange(x0.shape[0]):
+        r = rollout_agent(
+            x0[i],
+            leader0[i],
+            theta[i],
+            tau[i],
+            limits[i],
+            goal[i],
+            obstacles,
+            active[i],
+            count[i],
+            field,
+            cost,
+            empty,
+        )
+        out_j[i] = r[0]
+        out_grad[i, 0] = r[1]
+        out_grad[i, 1] = r[2]
+        out_grad[i, 2] = r[3]
+        out_grad[i, 3] = r[4]
+
+
+def bound_gradient(grad: NDArray[np.float64], g_max: float) -> NDArray[np.float64]:
+    """Gradients (N, 4) rescaled row-wise to a norm of at most g_max (identity below it; direction kept)."""
+    norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+    return grad * np.minimum(1.0, g_max / np.maximum(norm, 1e-300))
+
+
+def _rows(x: ArrayLike, n: int, width: int) -> NDArray[np.float64]:
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 1:
+        a = np.broadcast_to(a, (n, width))
+    if a.shape != (n, width):
+        raise ValueError(f"expected shape ({n}, {width}) or ({width},), got {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+@dataclass(frozen=True)
+class RolloutProblem:
+    """Everything one MPC cycle's rollouts need, for N agents, except θ.
+
+    x0: (N, 3) predicted agent poses at t_0 [m, m, rad]; leader0: (N, 3) each agent's leader pose at t_0;
+    tau: (N, 2) offsets [m]; limits: (N, 4) [ε, k_track, v_max, ω_max]; goal: (N, 2) or (2,) [m];
+    obstacles: (M, 3) [x, y, r]; free: (4,) bool, the components of θ being optimized.
+    Obstacles beyond an agent's reach within the horizon (v_max T + ε) are culled once, here.
+    """
+
+    x0: NDArray[np.float64]
+    leader0: NDArray[np.float64]
+    tau: NDArray[np.float64]
+    limits: NDArray[np.float64]
+    goal: NDArray[np.float64]
+    obstacles: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    field: FieldParams = dataclasses.field(default_factory=FieldParams)
+    cost: CostParams = dataclasses.field(default_factory=CostParams)
+    free: NDArray[np.bool_] = dataclasses.field(default_factory=lambda: np.ones(4, dtype=bool))
+    active: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
+    count: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        x0 = np.ascontiguousarray(np.atleast_2d(np.asarray(self.x0, dtype=float)))
+        n = x0.shape[0]
+        set_ = object.__setattr__
+        set_(self, "x0", _rows(x0, n, 3))
+        set_(self, "leader0", _rows(self.leader0, n, 3))
+        set_(self, "tau", _rows(self.tau, n, 2))
+        set_(self, "limits", _rows(self.limits, n, 4))
+        set_(self, "goal", _rows(self.goal, n, 2))
+        set_(self, "obstacles", as_obstacles(self.obstacles))
+        set_(self, "free", np.asarray(self.free, dtype=bool).reshape(4))
+        set_(self, "cost", CostParams(*self.cost[:6], int(self.cost.steps), float(self.cost.dt)))
+        reach = self.limits[:, V_MAX] * self.cost.steps * self.cost.dt + self.limits[:, EPS]
+        active, count = reachable(self.x0[:, :2], reach, self.obstacles, self.field)
+        set_(self, "active", active)
+        set_(self, "count", count)
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.x0.shape[0])
+
+    def evaluate(self, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(J (N,), ∇_θ J (N, 4)) at per-agent parameters theta (N, 4) or one shared θ (4,).
+
+        The gradient is exact and zero in the components that are not free; it is not bounded here
+        (see `bound_gradient`).
+        """
+        th = _rows(theta, self.n_agents, 4)
+        out_j = np.empty(self.n_agents)
+        out_g = np.empty((self.n_agents, 4))
+        rollout_batch(
+            self.x0,
+            self.leader0,
+            th,
+            self.tau,
+            self.limits,
+            self.goal,
+            self.obstacles,
+            self.active,
+            self.count,
+            self.field,
+            self.cost,
+            out_j,
+            out_g,
+        )
+        out_g[:, ~self.free] = 0.0
+        return out_j, out_g
+
+    def trajectory(self, i: int, theta: ArrayLike) -> NDArray[np.float64]:
+        """Agent i's predicted closed loop (H+1, 5): rows [x, y, ψ, v, ω], the input of row k applied over step k."""
+        traj = np.zeros((self.cost.steps + 1, 5))
+        rollout_agent(
+            self.x0[i],
+            self.leader0[i],
+            np.asarray(theta, dtype=float).reshape(4),
+            self.tau[i],
+            self.limits[i],
+            self.goal[i],
+            self.obstacles,
+            self.active[i],
+            self.count[i],
+            self.field,
+            self.cost,
+            traj,
+        )
+        return traj
