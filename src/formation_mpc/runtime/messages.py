@@ -1,0 +1,404 @@
+"""Wire format of the per-robot runtime: compact, versioned, authenticated binary messages.
+
+Two kinds of message travel between robot processes:
+
+* ROUND, once per communication round (Algorithm 1, step 2): the sender's negotiated parameters
+  θ = (Ψ, γ, v_l, ω_l), its leader-pose estimate (x, y, ψ_l), its predicted state x_0 at the next switch
+  time t_0, the cycle index and the round index inside the cycle.
+* POSE, at a low rate: the sender's measured pose (x, y, ψ) and its applied input (v, ω), used for the
+  communication-range graph and for recording.
+
+Layout (little-endian, ``struct``, no padding)::
+
+    header  <4s B B I I Q d>   magic b"FMPC", version, kind, team id, sender id, sequence, time [s]   30 B
+    ROUND   <4d 3d 3d I H>     theta, leader pose, x_0, cycle index, round index                      86 B
+    POSE    <3d 2d>            pose, inputs                                                           40 B
+    trailer 16 B               HMAC-SHA256(team key, header + body), truncated to 16 bytes
+
+A ROUND message is 132 bytes, a POSE message 86 bytes.
+
+Why a 16-byte tag: HMAC-SHA256 truncated to 128 bits is the standard HMAC-SHA-256-128 (RFC 4868; RFC 2104
+sec. 5 and NIST SP 800-107 allow truncation down to half the hash length). An online forger gets one guess
+per message it sends, so the forgery probability 2⁻¹²⁸ per message is far beyond reach, while the truncation
+saves 16 of 148 bytes on the message every robot sends every round.
+
+`Decoder.decode` never raises: every input yields either a message or a `Drop` reason, and the decoder's
+state (the per-sender replay window) changes only for a message that is authentic and valid.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import hmac
+import math
+import re
+import struct
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+MAGIC = b"FMPC"
+VERSION = 1
+#: Length of the HMAC-SHA256 tag carried in the trailer (truncated, see the module docstring).
+MAC_BYTES = 16
+#: Shortest accepted team key: 128 bits, the tag's security level.
+MIN_KEY_BYTES = 16
+
+_HEADER = struct.Struct("<4sBBIIQd")
+_ROUND_BODY = struct.Struct("<4d3d3dIH")
+_POSE_BODY = struct.Struct("<3d2d")
+
+HEADER_BYTES = _HEADER.size
+ROUND_BYTES = _HEADER.size + _ROUND_BODY.size + MAC_BYTES
+POSE_BYTES = _HEADER.size + _POSE_BODY.size + MAC_BYTES
+
+_U16 = 0xFFFF
+_U32 = 0xFFFF_FFFF
+_U64 = 0xFFFF_FFFF_FFFF_FFFF
+
+_TEAM_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+class Kind(enum.IntEnum):
+    """Message kind carried in the header byte after the version."""
+
+    ROUND = 1
+    POSE = 2
+
+
+class Drop(enum.StrEnum):
+    """Why `Decoder.decode` rejected a byte string (values are the names used in logs and counters)."""
+
+    BAD_LENGTH = "bad_length"  # not a byte string, or its length does not fit the header's kind
+    BAD_MAGIC = "bad_magic"
+    BAD_VERSION = "bad_version"
+    BAD_KIND = "bad_kind"  # a kind byte this version does not know
+    WRONG_TEAM = "wrong_team"
+    BAD_MAC = "bad_mac"
+    NON_FINITE = "non_finite"
+    OUT_OF_RANGE = "out_of_range"
+    STALE = "stale"  # older than max_age_s, or further than max_future_s ahead of the receiver's clock
+    REPLAY = "replay"  # sequence not above the last accepted one from that sender (per kind)
+
+
+def check_team_name(team: str) -> str:
+    """Returns `team` unchanged if it is usable in Zenoh key expressions and the team hash; else ValueError."""
+    if not isinstance(team, str) or _TEAM_NAME.fullmatch(team) is None:
+        raise ValueError(f"team name {team!r} is invalid: use 1-64 characters from A-Z a-z 0-9 _ -")
+    return team
+
+
+def team_id(team: str | int) -> int:
+    """Returns the u32 team id of the header: `team` itself if an int, else the first 4 bytes of SHA-256 of the name.
+
+    Different teams that share a key are kept apart by this id; it is not a secret (the key is).
+    """
+    if isinstance(team, bool) or not isinstance(team, int | str):
+        raise ValueError(f"team must be a name (str) or a u32 id (int), got {type(team).__name__}")
+    if isinstance(team, int):
+        if not 0 <= team <= _U32:
+            raise ValueError(f"team id {team} is out of range: use 0 <= team <= {_U32}")
+        return team
+    digest = hashlib.sha256(b"fmpc-team:" + check_team_name(team).encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def check_key(key: bytes) -> bytes:
+    """Returns `key` as bytes if it is a usable team key (at least MIN_KEY_BYTES bytes); else ValueError."""
+    if not isinstance(key, bytes | bytearray):
+        raise ValueError(f"team key must be bytes, got {type(key).__name__}; load it with formation_mpc.runtime.keys")
+    if len(key) < MIN_KEY_BYTES:
+        raise ValueError(
+            f"team key is {len(key)} bytes, need at least {MIN_KEY_BYTES}; generate one with keys.generate_key(path)"
+        )
+    return bytes(key)
+
+
+def _floats(name: str, values: object, n: int) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in values)  # type: ignore[attr-defined]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be {n} numbers: {exc}") from None
+    if len(out) != n:
+        raise ValueError(f"{name} must have {n} entries, got {len(out)}")
+    return out
+
+
+def _uint(name: str, value: object, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= hi:
+        raise ValueError(f"{name} must be an integer in [0, {hi}], got {value!r}")
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class RoundMessage:
+    """One communication round of one agent (Algorithm 1, step 2).
+
+    team_id: u32 (see `team_id`); sender: agent id, u32; seq: u64, strictly increasing per sender;
+    time: send time [s] on the team's shared clock;
+    theta: (Ψ [rad], γ [-], v_l [m/s], ω_l [rad/s]); leader_pose: (x [m], y [m], ψ_l [rad]), world frame;
+    x0: the sender's predicted pose (x [m], y [m], ψ [rad]) at the next switch time t_0;
+    cycle: execution-cycle index, u32; round_index: round inside the cycle, u16.
+
+    Sequences of numbers are stored as tuples of Python floats (so messages compare and hash by value).
+    Non-finite floats are representable on purpose: a sender never crashes on encoding them, receivers drop them.
+    """
+
+    team_id: int
+    sender: int
+    seq: int
+    time: float
+    theta: tuple[float, float, float, float]
+    leader_pose: tuple[float, float, float]
+    x0: tuple[float, float, float]
+    cycle: int
+    round_index: int
+    kind: ClassVar[Kind] = Kind.ROUND
+
+    def __post_init__(self) -> None:
+        _set = object.__setattr__
+        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
+        _set(self, "sender", _uint("sender", self.sender, _U32))
+        _set(self, "seq", _uint("seq", self.seq, _U64))
+        _set(self, "time", _floats("time", (self.time,), 1)[0])
+        _set(self, "theta", _floats("theta", self.theta, 4))
+        _set(self, "leader_pose", _floats("leader_pose", self.leader_pose, 3))
+        _set(self, "x0", _floats("x0", self.x0, 3))
+        _set(self, "cycle", _uint("cycle", self.cycle, _U32))
+        _set(self, "round_index", _uint("round_index", self.round_index, _U16))
+
+
+@dataclass(frozen=True, slots=True)
+class PoseMessage:
+    """Low-rate pose broadcast of one agent.
+
+    team_id, sender, seq, time: as in `RoundMessage`;
+    pose: (x [m], y [m], ψ [rad]), world frame; inputs: applied (v [m/s], ω [rad/s]).
+    """
+
+    team_id: int
+    sender: int
+    seq: int
+    time: float
+    pose: tuple[float, float, float]
+    inputs: tuple[float, float]
+    kind: ClassVar[Kind] = Kind.POSE
+
+    def __post_init__(self) -> None:
+        _set = object.__setattr__
+        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
+        _set(self, "sender", _uint("sender", self.sender, _U32))
+        _set(self, "seq", _uint("seq", self.seq, _U64))
+        _set(self, "time", _floats("time", (self.time,), 1)[0])
+        _set(self, "pose", _floats("pose", self.pose, 3))
+        _set(self, "inputs", _floats("inputs", self.inputs, 2))
+
+
+Message = RoundMessage | PoseMessage
+
+
+def _mac(key: bytes, signed: bytes) -> bytes:
+    return hmac.new(key, signed, hashlib.sha256).digest()[:MAC_BYTES]
+
+
+def _header(kind: Kind, msg: Message) -> bytes:
+    return _HEADER.pack(MAGIC, VERSION, int(kind), msg.team_id, msg.sender, msg.seq, msg.time)
+
+
+def encode_round(msg: RoundMessage, key: bytes) -> bytes:
+    """Returns the ROUND_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+    if not isinstance(msg, RoundMessage):
+        raise ValueError(f"encode_round needs a RoundMessage, got {type(msg).__name__}")
+    signed = _header(Kind.ROUND, msg) + _ROUND_BODY.pack(
+        *msg.theta, *msg.leader_pose, *msg.x0, msg.cycle, msg.round_index
+    )
+    return signed + _mac(check_key(key), signed)
+
+
+def encode_pose(msg: PoseMessage, key: bytes) -> bytes:
+    """Returns the POSE_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+    if not isinstance(msg, PoseMessage):
+        raise ValueError(f"encode_pose needs a PoseMessage, got {type(msg).__name__}")
+    signed = _header(Kind.POSE, msg) + _POSE_BODY.pack(*msg.pose, *msg.inputs)
+    return signed + _mac(check_key(key), signed)
+
+
+def encode(msg: Message, key: bytes) -> bytes:
+    """Returns the wire form of a ROUND or POSE message (dispatching to `encode_round` / `encode_pose`)."""
+    if isinstance(msg, RoundMessage):
+        return encode_round(msg, key)
+    return encode_pose(msg, key)
+
+
+class SequenceCounter:
+    """Returns strictly increasing u64 sequence numbers for one sender.
+
+    The default start is the wall clock in ns, so a restarted node continues above every sequence number it
+    used before (it sends far fewer than 10⁹ messages per second) and its peers' replay windows accept it.
+    """
+
+    def __init__(self, start: int | None = None) -> None:
+        self._next = _uint("start", time.time_ns() if start is None else start, _U64)
+
+    def next(self) -> int:
+        """Returns the next sequence number."""
+        seq = self._next
+        if seq > _U64:
+            raise OverflowError("sequence numbers exhausted (u64)")
+        self._next = seq + 1
+        return seq
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Plausibility bounds a decoded message must satisfy (else `Drop.OUT_OF_RANGE`).
+
+    world_bound: |x|, |y| of every position [m]; gamma_min, gamma_max: the scale γ, gamma_min > 0;
+    v_max: |v_l| and a pose's |v| [m/s]; omega_max: |ω_l| and a pose's |ω| [rad/s];
+    angle_bound: |Ψ| and every |ψ| [rad] (angles need not be wrapped, but not huge).
+    Defaults are loose sanity bounds; a node tightens them from its scenario.
+    """
+
+    world_bound: float = 1.0e4
+    gamma_min: float = 1.0e-3
+    gamma_max: float = 1.0e3
+    v_max: float = 1.0e2
+    omega_max: float = 1.0e2
+    angle_bound: float = 1.0e4
+
+    def __post_init__(self) -> None:
+        for name in ("world_bound", "gamma_min", "gamma_max", "v_max", "omega_max", "angle_bound"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"Limits.{name} must be a finite number > 0, got {value!r}")
+        if self.gamma_min >= self.gamma_max:
+            raise ValueError(f"Limits.gamma_min ({self.gamma_min}) must be below gamma_max ({self.gamma_max})")
+
+
+def _all_finite(values: tuple[float, ...]) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _pose_in_range(pose: tuple[float, ...], lim: Limits) -> bool:
+    return abs(pose[0]) <= lim.world_bound and abs(pose[1]) <= lim.world_bound and abs(pose[2]) <= lim.angle_bound
+
+
+class Decoder:
+    """Authenticates, validates and de-duplicates the messages of one team; never raises in `decode`.
+
+    team: the team name or u32 id; key: the team key (>= MIN_KEY_BYTES bytes);
+    max_age_s: largest accepted age `now − msg.time` [s]; limits: plausibility bounds (default `Limits()`);
+    max_future_s: largest accepted lead `msg.time − now` [s] (clock skew), default max_age_s.
+
+    `drops` counts rejections per `Drop` reason, `accepted` the messages returned.
+    """
+
+    def __init__(
+        self,
+        team: str | int,
+        key: bytes,
+        max_age_s: float,
+        limits: Limits | None = None,
+        *,
+        max_future_s: float | None = None,
+    ) -> None:
+        self.team_id = team_id(team)
+        self._key = check_key(key)
+        if not (isinstance(max_age_s, int | float) and math.isfinite(max_age_s) and max_age_s > 0):
+            raise ValueError(f"max_age_s must be a finite number of seconds > 0, got {max_age_s!r}")
+        self.max_age_s = float(max_age_s)
+        future = self.max_age_s if max_future_s is None else max_future_s
+        if not (isinstance(future, int | float) and math.isfinite(future) and future >= 0):
+            raise ValueError(f"max_future_s must be a finite number of seconds >= 0, got {max_future_s!r}")
+        self.max_future_s = float(future)
+        self.limits = Limits() if limits is None else limits
+        self.drops: dict[Drop, int] = dict.fromkeys(Drop, 0)
+        self.accepted = 0
+        self._last_seq: dict[tuple[int, Kind], int] = {}
+
+    def last_sequence(self, sender: int, kind: Kind) -> int | None:
+        """Returns the last accepted sequence number from `sender` for `kind`, or None if none yet."""
+        return self._last_seq.get((sender, kind))
+
+    def forget(self, sender: int) -> None:
+        """Clears the replay window of `sender` (e.g. when liveliness reports it left).
+
+        Safe against replays of its old messages as long as they are older than max_age_s: those are stale.
+        """
+        for kind in Kind:
+            self._last_seq.pop((sender, kind), None)
+
+    def _drop(self, reason: Drop) -> Drop:
+        self.drops[reason] += 1
+        return reason
+
+    def decode(self, data: object, now: float) -> Message | Drop:
+        """Returns the decoded message, or the `Drop` reason (also counted in `drops`); never raises.
+
+        data: the received bytes (bytes, bytearray or memoryview; anything else is BAD_LENGTH);
+        now: the receiver's time [s] on the team's shared clock. The replay window of the sender is advanced
+        only after the MAC and every value check passed.
+        """
+        if not isinstance(data, bytes | bytearray | memoryview):
+            return self._drop(Drop.BAD_LENGTH)
+        buf = bytes(data)
+        if len(buf) < HEADER_BYTES + MAC_BYTES:
+            return self._drop(Drop.BAD_LENGTH)
+        magic, version, kind_byte, team, sender, seq, t = _HEADER.unpack_from(buf)
+        if magic != MAGIC:
+            return self._drop(Drop.BAD_MAGIC)
+        if version != VERSION:
+            return self._drop(Drop.BAD_VERSION)
+        if kind_byte == Kind.ROUND:
+            kind, expected = Kind.ROUND, ROUND_BYTES
+        elif kind_byte == Kind.POSE:
+            kind, expected = Kind.POSE, POSE_BYTES
+        else:
+            return self._drop(Drop.BAD_KIND)
+        if len(buf) != expected:
+            return self._drop(Drop.BAD_LENGTH)
+        if team != self.team_id:
+            return self._drop(Drop.WRONG_TEAM)
+        signed, tag = buf[:-MAC_BYTES], buf[-MAC_BYTES:]
+        if not hmac.compare_digest(_mac(self._key, signed), tag):
+            return self._drop(Drop.BAD_MAC)
+
+        lim = self.limits
+        msg: Message
+        if kind is Kind.ROUND:
+            v = _ROUND_BODY.unpack_from(buf, HEADER_BYTES)
+            theta, leader, x0 = v[0:4], v[4:7], v[7:10]
+            if not (math.isfinite(t) and _all_finite(v[0:10])):
+                return self._drop(Drop.NON_FINITE)
+            Psi, gamma, v_l, omega_l = theta
+            if not (
+                abs(Psi) <= lim.angle_bound
+                and lim.gamma_min <= gamma <= lim.gamma_max
+                and abs(v_l) <= lim.v_max
+                and abs(omega_l) <= lim.omega_max
+                and _pose_in_range(leader, lim)
+                and _pose_in_range(x0, lim)
+            ):
+                return self._drop(Drop.OUT_OF_RANGE)
+            msg = RoundMessage(team, sender, seq, t, theta, leader, x0, v[10], v[11])
+        else:
+            v = _POSE_BODY.unpack_from(buf, HEADER_BYTES)
+            if not (math.isfinite(t) and _all_finite(v)):
+                return self._drop(Drop.NON_FINITE)
+            if not (_pose_in_range(v[0:3], lim) and abs(v[3]) <= lim.v_max and abs(v[4]) <= lim.omega_max):
+                return self._drop(Drop.OUT_OF_RANGE)
+            msg = PoseMessage(team, sender, seq, t, v[0:3], v[3:5])
+
+        if isinstance(now, bool) or not isinstance(now, int | float):
+            return self._drop(Drop.STALE)
+        age = now - t
+        # Written as a negated range test so that a non-finite `now` also counts as stale.
+        if not (-self.max_future_s <= age <= self.max_age_s):
+            return self._drop(Drop.STALE)
+        last = self._last_seq.get((sender, kind))
+        if last is not None and seq <= last:
+            return self._drop(Drop.REPLAY)
+        self._last_seq[(sender, kind)] = seq
+        self.accepted += 1
+        return msg
