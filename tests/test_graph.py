@@ -326,6 +326,12 @@ def test_reverse_slot_points_back() -> None:
     j = g.nbr[i, k]
     np.testing.assert_array_equal(g.nbr[j, g.reverse_slot[i, k]], i)
     assert np.all(g.reverse_slot[g.nbr < 0] == -1)
+    upper, mirror = g.edge_slots
+    flat = g.nbr.reshape(-1)
+    e = edges(g)
+    np.testing.assert_array_equal(flat[upper], e[:, 1])  # slot in row i holds j
+    np.testing.assert_array_equal(flat[mirror], e[:, 0])  # reverse slot in row j holds i
+    np.testing.assert_array_equal(upper // g.k_max, e[:, 0])
 
 
 # ------------------------------------------------------------------------------------------- Laplacian

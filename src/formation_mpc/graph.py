@@ -123,6 +123,17 @@ class Graph:
         """(N, K_max) int64: for slot (i, k) with j = nbr[i, k], the column of i in row j; −1 on padding."""
         return _reverse_slots(self.nbr, self.deg)
 
+    @functools.cached_property
+    def edge_slots(self) -> tuple[IntArray, IntArray]:
+        """Flat slot indices into (N, K_max) of each undirected edge (i < j): (slot of j in row i, of i in row j).
+
+        Both (E,) int64, edges in the order of `edges`.
+        """
+        i, k = np.nonzero((self.nbr >= 0) & (self.nbr > np.arange(self.n_agents)[:, None]))
+        j = self.nbr[i, k]
+        width = self.k_max
+        return _readonly(i * width + k), _readonly(j * width + self.reverse_slot[i, k])
+
 
 # --------------------------------------------------------------------------------------------- building
 
@@ -173,7 +184,8 @@ def graph_from_edges(
     # Both directions, then one sorted key per directed edge: row-major order (i, then j) and dedup at once.
     src = np.concatenate([e[:, 0], e[:, 1]])
     dst = np.concatenate([e[:, 1], e[:, 0]])
-    key = np.unique(src * n + dst) if n else np.zeros(0, dtype=np.int64)
+    key = np.sort(src * n + dst)
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])] if key.size else key  # np.unique is slower here
     src, dst = key // max(n, 1), key % max(n, 1)
     deg = np.bincount(src, minlength=n).astype(np.int64)
     width = max(int(deg.max()) if n else 0, pad_to or 0, 1)
@@ -386,13 +398,13 @@ def round_mask(graph: Graph, rng: np.random.Generator, *, symmetric: bool = Fals
         return valid
     if not symmetric:
         return valid & (rng.random(graph.nbr.shape) >= p)
-    # One draw per undirected edge, stored at the slot with i < j and mirrored to the reverse slot.
-    rows = np.arange(graph.n_agents)[:, None]
-    lower = valid & (graph.nbr > rows)
+    # One draw per undirected edge, written to its slot (i, k) with i < j and to the reverse slot.
+    upper, mirror = graph.edge_slots
+    heard = rng.random(upper.size) >= p
     keep = np.zeros(graph.nbr.shape, dtype=bool)
-    keep[lower] = rng.random(int(lower.sum())) >= p
-    i, k = np.nonzero(lower)
-    keep[graph.nbr[i, k], graph.reverse_slot[i, k]] = keep[i, k]
+    flat = keep.reshape(-1)
+    flat[upper] = heard
+    flat[mirror] = heard
     return keep
 
 
