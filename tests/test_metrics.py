@@ -96,6 +96,25 @@ def test_noisy_inliers_with_outliers_within_tolerance(name):
 
 
 @pytest.mark.parametrize("name", SHAPES)
+def test_refined_fit_is_least_squares_on_the_inliers(name):
+    """The final (a, b) is the real least-squares similarity on the reported inliers, solved independently."""
+    tau = SHAPES[name]()
+    rng = np.random.default_rng(13)
+    p = _similar(tau, 0.9, -1.1, np.array([-2.0, 6.0]))
+    q, _ = _displace(tau, p + rng.normal(scale=0.01, size=p.shape), rng, 0.3)
+    fit = metrics.fit_similarity(q, tau)
+    m = fit.inliers
+    # Unknowns c = γ cos Ψ, s = γ sin Ψ, bx, by: x = c τx − s τy + bx, y = s τx + c τy + by.
+    tx, ty = tau[m, 0], tau[m, 1]
+    one, zero = np.ones(m.sum()), np.zeros(m.sum())
+    A = np.concatenate([np.stack([tx, -ty, one, zero], 1), np.stack([ty, tx, zero, one], 1)])
+    c, s, bx, by = np.linalg.lstsq(A, np.concatenate([q[m, 0], q[m, 1]]), rcond=None)[0]
+    assert fit.gamma == pytest.approx(math.hypot(c, s), abs=1e-12)
+    assert wrap_angle(fit.Psi - math.atan2(s, c)) == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(fit.centre, [bx, by], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", SHAPES)
 def test_invariant_to_moving_rotating_scaling_the_team(name):
     tau = SHAPES[name]()
     rng = np.random.default_rng(11)
@@ -185,7 +204,8 @@ def test_batched_equals_per_time_fit():
 
 
 def test_sampled_pairs_for_large_teams_are_deterministic_and_robust():
-    tau = np.random.default_rng(1).uniform(-10, 10, size=(300, 2))  # 44 850 pairs > MAX_PAIRS: sampled
+    tau = np.random.default_rng(1).uniform(-10, 10, size=(300, 2))
+    assert metrics.MAX_PAIRS < 300 * 299 // 2  # so pairs are sampled
     rng = np.random.default_rng(2)
     q, true_inliers = _displace(tau, _similar(tau, 0.8, -2.0, np.array([4.0, 4.0])), rng, 0.4)
     fit = metrics.fit_similarity(q, tau)
@@ -193,6 +213,9 @@ def test_sampled_pairs_for_large_teams_are_deterministic_and_robust():
     assert fit.gamma == pytest.approx(0.8, abs=1e-9)
     again = metrics.fit_similarity(q, tau)
     np.testing.assert_array_equal(again.distance, fit.distance)
+    few = metrics.fit_similarity(q, tau, max_pairs=200, seed=3)  # a different small sample finds the same fit
+    np.testing.assert_array_equal(few.inliers, true_inliers)
+    assert few.gamma == pytest.approx(0.8, abs=1e-9)
 
 
 def test_naive_measure_misleads_when_shape_is_held():
@@ -243,14 +266,22 @@ def test_closest_pair_equals_brute_force(seed, n):
     assert np.linalg.norm(p[i] - p[j]) == pytest.approx(d, rel=1e-12)
 
 
-def test_closest_pair_with_coincident_agents():
-    p = np.random.default_rng(6).uniform(size=(30, 2))
+@pytest.mark.parametrize("seed", range(6))
+def test_closest_pair_with_two_coincident_agents(seed):
+    """For some of these seeds the k-d tree lists agent 17 before agent 4 itself when querying agent 4."""
+    p = np.random.default_rng(seed).uniform(size=(30, 2))
     p[17] = p[4]
-    p[25] = p[4]
+    assert metrics.closest_pair(p) == (0.0, 4, 17)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_closest_pair_on_a_lattice_with_many_duplicates(seed):
+    """The k-d tree may list a duplicate before the point itself; the pair must still be two agents."""
+    p = np.random.default_rng(seed).integers(0, 3, size=(50, 2)).astype(float)
     d, i, j = metrics.closest_pair(p)
     assert d == 0.0
-    assert i != j
-    assert {i, j} <= {4, 17, 25}
+    assert i < j
+    np.testing.assert_array_equal(p[i], p[j])
 
 
 def test_min_separation_per_time():

@@ -30,8 +30,11 @@ from scipy.spatial import cKDTree
 from formation_mpc.geometry import wrap_angle
 from formation_mpc.obstacles import clearance
 
-#: Pairs tried by LMedS: all pairs while N(N−1)/2 ≤ this (N ≤ 200), else this many sampled with a fixed seed.
-MAX_PAIRS = 20_000
+#: Pairs tried by LMedS: all pairs while N(N−1)/2 ≤ MAX_PAIRS (N ≤ 100), else MAX_PAIRS pairs drawn with a fixed
+#: seed. Cost per time ∝ pairs × N. With an outlier fraction ε a drawn pair is clean with probability (1 − ε)²,
+#: so at ε = 0.4 the chance that 5000 draws hold no clean pair is 0.64⁵⁰⁰⁰ ≈ 0; the LS step then removes the
+#: dependence on which clean pair won.
+MAX_PAIRS = 5_000
 #: Inlier cut: residual distance ≤ INLIER_CUT · σ̂ (Rousseeuw & Leroy's 2.5).
 INLIER_CUT = 2.5
 #: Relative floor of the inlier cut (× rms radius of the positions), so exact formations are all inliers.
@@ -134,6 +137,8 @@ def fit_similarity(positions: ArrayLike, tau: ArrayLike, max_pairs: int = MAX_PA
     1. LMedS: every pair (i, j) with τ_i ≠ τ_j gives the exact a, b through both; the pair with the smallest
        median over all agents of the squared residual |p_k − a τ_k − b|² wins (first one on ties). All pairs
        while N(N−1)/2 ≤ max_pairs; beyond, max_pairs pairs drawn with `seed` (the same pairs at every time).
+       Breakdown: the fit is right while the median falls among agents in formation, i.e. while fewer than
+       half the agents are out of formation.
     2. Robust scale (Rousseeuw & Leroy, with their small-sample correction, in complex/2-D form):
        σ̂ = (1 + 5/(N − 2)) √(med / (2 ln 2)) — for an isotropic Gaussian residual of σ per coordinate,
        |r|² = σ²χ²₂ whose median is 2 ln 2.
