@@ -204,6 +204,8 @@ def test_file_graph_missing_file_and_reparse_on_change(tmp_path: Path) -> None:
         ({"kind": "range", "range": math.nan}, r"graph\.range must be a finite number"),
         ({"kind": "knn", "k": 0}, r"graph\.k must be an integer ≥ 1"),
         ({"kind": "knn", "k": 2.5}, r"graph\.k must be an integer ≥ 1"),
+        ({"kind": "range", "range": True}, r"graph\.range must be a finite number"),
+        ({"kind": "range", "range": "2"}, r"graph\.range must be a finite number"),
         ({"kind": "file"}, r"graph\.file must name an edge-list file"),
         ({"kind": "complete", "drop_probability": 1.0}, r"graph\.drop_probability must be a number in \[0, 1\)"),
         ({"kind": "complete", "drop_probability": -0.1}, r"graph\.drop_probability"),
@@ -212,6 +214,11 @@ def test_file_graph_missing_file_and_reparse_on_change(tmp_path: Path) -> None:
 def test_graph_spec_validation(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         GraphSpec(**kwargs)
+
+
+def test_graph_spec_accepts_numpy_scalars() -> None:
+    spec = GraphSpec("knn", range=np.float32(1.0), k=np.int64(3), drop_probability=np.float32(0.2))
+    assert build_graph(spec, np.random.default_rng(0).random((10, 2))).deg.min() >= 3
 
 
 def test_bad_positions_and_alive_are_rejected() -> None:

@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import numbers
 import os
 import re
 from collections.abc import Iterable, Sequence
@@ -57,6 +58,10 @@ BoolArray = NDArray[np.bool_]
 FloatArray = NDArray[np.float64]
 
 
+def _is_real(x: object) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
 @dataclass(frozen=True)
 class GraphSpec:
     """How the communication graph is built each cycle (the scenario's ``graph`` section).
@@ -75,16 +80,16 @@ class GraphSpec:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"graph.kind {self.kind!r} is unknown; choose one of {', '.join(KINDS)}")
-        if self.kind == "range" and not (isinstance(self.range, int | float) and math.isfinite(self.range)):
+        if self.kind == "range" and not (_is_real(self.range) and math.isfinite(self.range)):
             raise ValueError(f"graph.range must be a finite number of metres > 0 for kind 'range', got {self.range!r}")
         if self.kind == "range" and self.range <= 0.0:
             raise ValueError(f"graph.range must be > 0 [m] for kind 'range', got {self.range!r}")
-        if self.kind == "knn" and (isinstance(self.k, bool) or not isinstance(self.k, int | np.integer) or self.k < 1):
+        if self.kind == "knn" and (isinstance(self.k, bool) or not isinstance(self.k, numbers.Integral) or self.k < 1):
             raise ValueError(f"graph.k must be an integer ≥ 1 for kind 'knn', got {self.k!r}")
         if self.kind == "file" and not self.file:
             raise ValueError("graph.file must name an edge-list file (.txt/.csv/.json/.yaml) for kind 'file'")
         p = self.drop_probability
-        if not (isinstance(p, int | float) and not isinstance(p, bool) and 0.0 <= p < 1.0):
+        if not (_is_real(p) and 0.0 <= p < 1.0):
             raise ValueError(f"graph.drop_probability must be a number in [0, 1), got {p!r}")
 
 
