@@ -15,19 +15,26 @@ from formation_mpc.follower import closed_loop_step
 from formation_mpc.obstacles import FieldParams
 
 
+@njit(cache=True)
+def _step_one(pose, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_pose, out_input):
+    # a separate (not inlined) function: numba's parfor analysis cannot see through the inlined tuple code
+    qx, qy, psi, v, w = closed_loop_step(
+        d.const(pose[0]), d.const(pose[1]), d.const(pose[2]), leader0,
+        d.const(theta[0]), d.const(theta[1]), d.const(theta[2]), d.const(theta[3]),
+        s, dt, tau, limits, obstacles, active, count, field,
+    )  # fmt: skip
+    out_pose[0] = qx[0]
+    out_pose[1] = qy[0]
+    out_pose[2] = psi[0]
+    out_input[0] = v[0]
+    out_input[1] = w[0]
+
+
 @njit(cache=True, parallel=True)
 def _step_batch(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_poses, out_inputs):
     for i in prange(poses.shape[0]):
-        qx, qy, psi, v, w = closed_loop_step(
-            d.const(poses[i, 0]), d.const(poses[i, 1]), d.const(poses[i, 2]), leader0[i],
-            d.const(theta[i, 0]), d.const(theta[i, 1]), d.const(theta[i, 2]), d.const(theta[i, 3]),
-            s[i], dt, tau[i], limits[i], obstacles, active[i], count[i], field,
-        )  # fmt: skip
-        out_poses[i, 0] = qx[0]
-        out_poses[i, 1] = qy[0]
-        out_poses[i, 2] = psi[0]
-        out_inputs[i, 0] = v[0]
-        out_inputs[i, 1] = w[0]
+        _step_one(poses[i], leader0[i], theta[i], s[i], dt, tau[i], limits[i], obstacles, active[i], count[i], field,
+                  out_poses[i], out_inputs[i])  # fmt: skip
 
 
 def plant_step(
