@@ -236,8 +236,9 @@ PEER_SCRIPT = textwrap.dedent(
     from formation_mpc.runtime.messages import PoseMessage, SequenceCounter, encode_pose, team_id
     from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
     team, agent, listen, connect = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    lease_ms = int(sys.argv[5])
     key = load_team_key()  # from FMPC_TEAM_KEY
-    tr = ZenohTransport(team, agent, loopback_endpoint(listen), [loopback_endpoint(connect)])
+    tr = ZenohTransport(team, agent, loopback_endpoint(listen), [loopback_endpoint(connect)], lease_ms=lease_ms)
     seq = SequenceCounter(1)
     deadline = time.monotonic() + 30.0  # never outlive a crashed test
     while time.monotonic() < deadline:
@@ -365,7 +366,7 @@ def test_zenoh_peer_process_seen_alive_then_gone_after_sigkill(
 ) -> None:
     pa, pb = free_loopback_ports(2)
     a = zenoh_factory(TEAM, 1, loopback_endpoint(pa), [])
-    proc = spawn(PEER_SCRIPT, TEAM, 7, pb, pa)
+    proc = spawn(PEER_SCRIPT, TEAM, 7, pb, pa, 1000)
     assert poll(lambda: 7 in a.alive_peers(), 20.0), _stderr_if_dead(proc)
     # Its authenticated pose broadcasts arrive too (the key reached it through FMPC_TEAM_KEY).
     dec = Decoder(TEAM, KEY, 5.0)
@@ -424,3 +425,33 @@ def test_zenoh_rogue_process_yields_only_bad_mac_drops(
     assert got[0].sender == 3
     assert got[0].seq < 1000
     assert all(isinstance(m, RoundMessage) for m in got)
+
+
+@pytest.mark.network
+def test_zenoh_hung_peer_leaves_after_its_lease_and_rejoins_when_resumed(
+    zenoh_factory: Callable[..., ZenohTransport],
+    spawn: Callable[..., subprocess.Popen[bytes]],
+    record_property: Callable[[str, object], None],
+) -> None:
+    # SIGSTOP freezes the peer with its sockets open: only the lease (500 ms, announced by the peer) reveals it.
+    pa, pb = free_loopback_ports(2)
+    a = zenoh_factory(TEAM, 1, loopback_endpoint(pa), [], lease_ms=500)
+    proc = spawn(PEER_SCRIPT, TEAM, 8, pb, pa, 500)
+    assert poll(lambda: 8 in a.alive_peers(), 20.0), _stderr_if_dead(proc)
+    proc.send_signal(signal.SIGSTOP)
+    t_stop = time.monotonic()
+    assert poll(lambda: 8 not in a.alive_peers(), 10.0, step_s=0.002)
+    gone_s = time.monotonic() - t_stop
+    proc.send_signal(signal.SIGCONT)
+    t_cont = time.monotonic()
+    assert poll(lambda: 8 in a.alive_peers(), 10.0, step_s=0.002)
+    back_s = time.monotonic() - t_cont
+    record_property("liveliness_leave_after_sigstop_s", gone_s)
+    record_property("liveliness_rejoin_after_sigcont_s", back_s)
+    print(f"\nliveliness: SIGSTOPped peer (lease 500 ms) gone after {gone_s * 1e3:.0f} ms, back {back_s * 1e3:.0f} ms")
+    # After resuming, its messages flow again and pass the decoder (its sequence numbers kept increasing).
+    dec = Decoder(TEAM, KEY, 5.0)
+    a.receive()  # discard what queued before the check
+    poses: list[object] = []
+    assert poll(lambda: collect(a, dec, poses, time.time) >= 3, 10.0)
+    assert all(isinstance(m, PoseMessage) and m.sender == 8 for m in poses)

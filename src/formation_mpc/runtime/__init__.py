@@ -18,15 +18,21 @@ from formation_mpc.runtime.messages import (
     encode_round,
     team_id,
 )
+from formation_mpc.runtime.transport import FaultyTransport, InProcBus, InProcTransport, Transport, TransportError
 
 __all__ = [
     "Decoder",
     "Drop",
+    "FaultyTransport",
+    "InProcBus",
+    "InProcTransport",
     "Kind",
     "Limits",
     "PoseMessage",
     "RoundMessage",
     "SequenceCounter",
+    "Transport",
+    "TransportError",
     "encode",
     "encode_pose",
     "encode_round",

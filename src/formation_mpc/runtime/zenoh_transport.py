@@ -30,6 +30,9 @@ from formation_mpc.runtime.transport import DEFAULT_MAX_QUEUE, TransportError, _
 
 #: Payloads longer than this are discarded in the Zenoh callback, before they are copied (messages are 132 B).
 MAX_PAYLOAD_BYTES = 1024
+#: Link lease of a node's session [ms]. A killed process is seen gone at once (its sockets close); a hung one,
+#: or one cut off the network, only when its lease expires: Zenoh's 10 s default is too slow for a formation.
+DEFAULT_LEASE_MS = 1000
 
 
 def round_key(team: str, agent_id: int | str) -> str:
@@ -105,7 +108,8 @@ class ZenohTransport:
     """A node's `Transport` over a Zenoh peer session.
 
     team: team name; agent_id: this node's id (u32); listen_endpoint, connect_endpoints, multicast, lease_ms:
-    see `zenoh_config`; announce: declare this node's liveliness token (False for a passive listener such as
+    see `zenoh_config` (the lease announced by this node bounds how long peers take to notice it hang, default
+    DEFAULT_LEASE_MS); announce: declare this node's liveliness token (False for a passive listener such as
     a recorder, which then is not anyone's peer); max_queue: messages buffered between `receive()` calls
     (oldest dropped when full, counted in `overflowed`).
 
@@ -122,7 +126,7 @@ class ZenohTransport:
         multicast: bool = False,
         *,
         announce: bool = True,
-        lease_ms: int | None = None,
+        lease_ms: int | None = DEFAULT_LEASE_MS,
         max_queue: int = DEFAULT_MAX_QUEUE,
     ) -> None:
         self.team = check_team_name(team)
