@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
+from formation_mpc.runtime import zenoh_transport
 from formation_mpc.runtime.messages import (
     Decoder,
     Drop,
@@ -342,6 +343,11 @@ def test_zenoh_two_transports_exchange_round_messages(zenoh_factory: Callable[..
     assert got_b == sent  # all arrive, in order, bit-exact
     assert got_a == [pmsg(2, 1, t=50.0)]  # a's own 50 rounds are not delivered to a
     assert sum(dec_b.drops.values()) == 0
+
+    # An oversized payload is discarded in the callback, before it is copied or queued.
+    b.publish_round(bytes(zenoh_transport.MAX_PAYLOAD_BYTES + 1))
+    assert poll(lambda: a.oversized == 1, 10.0)
+    assert a.receive() == []
 
     b.close()  # a graceful leave is seen, too
     assert poll(lambda: a.alive_peers() == set(), 5.0)
