@@ -11,6 +11,7 @@ import textwrap
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 
@@ -278,7 +279,7 @@ def zenoh_factory() -> Iterator[Callable[..., ZenohTransport]]:
     """Yields a ZenohTransport factory; every transport made is closed afterwards."""
     made: list[ZenohTransport] = []
 
-    def make(*args: object, **kw: object) -> ZenohTransport:
+    def make(*args: Any, **kw: Any) -> ZenohTransport:
         tr = ZenohTransport(*args, **kw)
         made.append(tr)
         return tr
