@@ -218,18 +218,22 @@ class RolloutProblem:
     def n_agents(self) -> int:
         return int(self.x0.shape[0])
 
-    def evaluate(self, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def evaluate(
+        self, theta: ArrayLike, leader0: ArrayLike | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(J (N,), ∇_θ J (N, 4)) at per-agent parameters theta (N, 4) or one shared θ (4,).
 
+        leader0: (N, 3) leader poses at t_0 replacing the problem's (each round of consensus moves them).
         The gradient is exact and zero in the components that are not free; it is not bounded here
         (see `bound_gradient`).
         """
         th = _rows(theta, self.n_agents, 4)
+        lead = self.leader0 if leader0 is None else _rows(leader0, self.n_agents, 3)
         out_j = np.empty(self.n_agents)
         out_g = np.empty((self.n_agents, 4))
         rollout_batch(
             self.x0,
-            self.leader0,
+            lead,
             th,
             self.tau,
             self.limits,

@@ -1,0 +1,149 @@
+"""PI distributed optimization of θ and consensus on the leader's start pose (ALGORITHM.md §4).
+
+Team problem: minimize Σ_i J_i(θ), each agent i holding its own copy θ^i. One communication round of
+length α, for agent i with the neighbours N_i it heard this round:
+
+    θ^i ← Π_bounds( θ^i − α [k_G g^i + k_P Σ_{j∈N_i} (θ^i − θ^j) + k_I z^i] ),   z^i ← z^i + α Σ_{j∈N_i} (θ^i − θ^j)
+
+g^i the agent's bounded gradient (`rollout.bound_gradient`), Π_bounds the box projection, applied to the
+free components only. The integral z^i is *stored at the node* (not per edge): on an undirected graph
+Σ_i z^i ≡ 0 whatever the links did, so every agreed fixed point satisfies Σ_i ∇J_i(θ*) = 0 — the team
+optimum. A joining agent starts with z = 0.
+
+Leader pose consensus (paper Algorithm 1, step 3b): local averaging with weight c/(1 + deg_i),
+wrap-safe for the heading through sin of differences:
+
+    q^i ← q^i + c/(1+|N_i|) Σ_j (q^j − q^i),   ψ^i ← ψ^i + c/(1+|N_i|) Σ_j sin(ψ^j − ψ^i)
+
+With c = 1 it is the average of the agent and its neighbours; it reaches agreement (not the average),
+which is all Algorithm 1 needs. The same averaging serves the optional agreement rounds on θ.
+
+Each function here is one agent's update from its own state and its neighbours' messages; the
+`*_batch` forms apply it to every agent at once over padded neighbour arrays and equal a loop over
+the single-agent form (tested), so the per-robot runtime and the simulator share one definition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from formation_mpc.graph import laplacian_apply_masked
+
+
+@dataclass(frozen=True)
+class PIGains:
+    """Gains of the PI optimizer: k_G on the gradient, k_P and k_I on the disagreement, step α [s]."""
+
+    k_G: float = 1.0
+    k_P: float = 2.5
+    k_I: float = 1.5
+    step: float = 0.1
+
+
+def pi_step(
+    theta: ArrayLike,
+    z: ArrayLike,
+    grad: ArrayLike,
+    theta_nbrs: ArrayLike,
+    gains: PIGains,
+    free: ArrayLike,
+    bounds: ArrayLike,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One agent's PI round: (θ^i (4,), z^i (4,)) after hearing its neighbours' θ^j (K, 4) (K may be 0).
+
+    grad: (4,) the agent's (bounded) gradient at θ^i; free: (4,) bool; bounds: (4, 2) box for θ.
+    """
+    theta = np.asarray(theta, dtype=float)
+    nbrs = np.asarray(theta_nbrs, dtype=float).reshape(-1, 4)
+    dis = (theta[None, :] - nbrs).sum(axis=0)
+    return _pi_update(theta, np.asarray(z, dtype=float), np.asarray(grad, dtype=float), dis, gains, free, bounds)
+
+
+def pi_step_batch(
+    theta: NDArray[np.float64],
+    z: NDArray[np.float64],
+    grad: NDArray[np.float64],
+    nbr: NDArray[np.int64],
+    deg: NDArray[np.int64],
+    heard: NDArray[np.bool_],
+    gains: PIGains,
+    free: ArrayLike,
+    bounds: ArrayLike,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`pi_step` for N agents at once: theta, z, grad (N, 4); nbr (N, K) padded −1, deg (N,), heard (N, K)."""
+    dis = laplacian_apply_masked(nbr, deg, heard, np.ascontiguousarray(theta))
+    return _pi_update(theta, z, grad, dis, gains, free, bounds)
+
+
+def _pi_update(theta, z, grad, dis, gains: PIGains, free, bounds):
+    free = np.asarray(free, dtype=bool)
+    bounds = np.asarray(bounds, dtype=float)
+    a = gains.step
+    new = theta - a * (gains.k_G * grad + gains.k_P * dis + gains.k_I * z)
+    new = np.where(free, np.clip(new, bounds[:, 0], bounds[:, 1]), theta)
+    z_new = np.where(free, z + a * dis, z)
+    return new, z_new
+
+
+def leader_consensus_step(pose: ArrayLike, pose_nbrs: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
+    """One agent's leader-pose estimate (3,) [m, m, rad] after averaging with its neighbours' (K, 3)."""
+    pose = np.asarray(pose, dtype=float)
+    nbrs = np.asarray(pose_nbrs, dtype=float).reshape(-1, 3)
+    w = gain / (1.0 + nbrs.shape[0])
+    out = pose.copy()
+    out[:2] += w * (nbrs[:, :2] - pose[:2]).sum(axis=0)
+    out[2] += w * np.sin(nbrs[:, 2] - pose[2]).sum()
+    return out
+
+
+def leader_consensus_batch(
+    poses: NDArray[np.float64], nbr: NDArray[np.int64], heard: NDArray[np.bool_], gain: float = 1.0
+) -> NDArray[np.float64]:
+    """`leader_consensus_step` for N agents: poses (N, 3), nbr (N, K) padded −1, heard (N, K) bool."""
+    idx = np.where(heard, nbr, 0)
+    others = poses[idx]  # (N, K, 3)
+    cnt = heard.sum(axis=1)
+    w = (gain / (1.0 + cnt))[:, None]
+    dq = np.where(heard[:, :, None], others[:, :, :2] - poses[:, None, :2], 0.0).sum(axis=1)
+    dpsi = np.where(heard, np.sin(others[:, :, 2] - poses[:, None, 2]), 0.0).sum(axis=1)
+    out = poses.copy()
+    out[:, :2] += w * dq
+    out[:, 2] += w[:, 0] * dpsi
+    return out
+
+
+def average_step(values: ArrayLike, values_nbrs: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
+    """One agent's local average of a vector (d,) with its neighbours' (K, d): an agreement round on θ."""
+    v = np.asarray(values, dtype=float)
+    nbrs = np.asarray(values_nbrs, dtype=float).reshape(-1, v.shape[0])
+    return v + gain / (1.0 + nbrs.shape[0]) * (nbrs - v).sum(axis=0)
+
+
+def average_batch(
+    values: NDArray[np.float64], nbr: NDArray[np.int64], heard: NDArray[np.bool_], gain: float = 1.0
+) -> NDArray[np.float64]:
+    """`average_step` for N agents: values (N, d)."""
+    idx = np.where(heard, nbr, 0)
+    diff = np.where(heard[:, :, None], values[idx] - values[:, None, :], 0.0).sum(axis=1)
+    return values + (gain / (1.0 + heard.sum(axis=1)))[:, None] * diff
+
+
+def spread(values: NDArray[np.float64], alive: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
+    """Per-component disagreement max_i x_c − min_i x_c over alive agents: (d,) for values (N, d)."""
+    v = values if alive is None else values[alive]
+    if v.shape[0] == 0:
+        return np.zeros(values.shape[1])
+    return v.max(axis=0) - v.min(axis=0)
+
+
+def angle_spread(angles: NDArray[np.float64], alive: NDArray[np.bool_] | None = None) -> float:
+    """Disagreement of headings [rad]: the range of the angles about their circular mean (wrap-safe)."""
+    a = angles if alive is None else angles[alive]
+    if a.shape[0] == 0:
+        return 0.0
+    mean = np.arctan2(np.sin(a).mean(), np.cos(a).mean())
+    dev = (a - mean + np.pi) % (2.0 * np.pi) - np.pi
+    return float(dev.max() - dev.min())

@@ -1,0 +1,158 @@
+"""Algorithm 1, behavior-based virtual-leader MPC: predict, optimize while executing, switch at t_0.
+
+Every δ_execute, at time t, each agent i (ALGORITHM.md §5):
+
+1. sets t_0 = t + δ_execute and predicts, with the parameters it is *executing*, its own pose x_0^i at t_0
+   (its own closed loop, the plant model) and the leader pose at t_0 (the closed-form arc);
+2. runs communication rounds until t_0: exchange θ^i and the leader-pose estimate with the neighbours it
+   hears, one PI step on θ (`consensus.pi_step`) with the gradient of its own rollout from x_0^i, one
+   consensus step on the leader pose; optionally the last `agreement_rounds` rounds only average θ and the
+   leader pose (no gradient), which drives the disagreement at the switch down geometrically;
+3. at t_0 switches its executed values Ψ̄, γ̄, v̄_l, ω̄_l, q̄_l, ψ̄_l to the negotiated ones (γ̄ included, which
+   the paper's step 5 omits) and keeps θ^i and z^i as the warm start of the next cycle.
+
+`TeamMPC` holds these per-agent states as arrays (N, ·) and runs the rounds for all agents at once,
+through the same per-agent update functions' batched forms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from formation_mpc.consensus import (
+    PIGains,
+    angle_spread,
+    average_batch,
+    leader_consensus_batch,
+    pi_step_batch,
+    spread,
+)
+from formation_mpc.graph import Graph, round_mask
+from formation_mpc.obstacles import FieldParams
+from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
+from formation_mpc.unicycle import step_exact
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Settings of Algorithm 1 shared by the team.
+
+    cost: weights and horizon (steps, dt); field: obstacle field and cost band; free: (4,) bool over
+    (Ψ, γ, v_l, ω_l); bounds: (4, 2) box for θ; gradient_clip: bound on each agent's gradient norm;
+    gains: PI gains and step α; rounds: communication rounds per cycle (PI rounds + agreement rounds);
+    agreement_rounds: how many of the last rounds only average; consensus_gain: leader-pose averaging gain;
+    delta_execute: cycle length [s].
+    """
+
+    cost: CostParams
+    field: FieldParams
+    free: NDArray[np.bool_]
+    bounds: NDArray[np.float64]
+    gradient_clip: float = 10.0
+    gains: PIGains = dataclasses.field(default_factory=PIGains)
+    rounds: int = 40
+    agreement_rounds: int = 0
+    consensus_gain: float = 1.0
+    delta_execute: float = 0.4
+
+
+@dataclass
+class CycleLog:
+    """What one cycle's switch records: θ per agent, leader estimates, disagreement, team cost."""
+
+    theta: NDArray[np.float64]  # (N, 4) the values switched to
+    leader: NDArray[np.float64]  # (N, 3) the leader poses at t_0 switched to
+    theta_spread: NDArray[np.float64]  # (4,) max_i − min_i per component
+    leader_spread: NDArray[np.float64]  # (2,) [m] position (largest component range), [rad] heading
+    cost: float  # Σ_i J_i(θ^i) at the last PI round
+
+
+class TeamMPC:
+    """The MPC state of N agents and one cycle of Algorithm 1 for all of them.
+
+    theta, z: (N, 4) the negotiated parameters and the node-stored PI integrals; theta_exec (N, 4) and
+    leader_exec (N, 3) the executed values and the leader pose at the last switch time t_switch [s].
+    """
+
+    def __init__(self, settings: MPCSettings, theta0: ArrayLike, leader0: ArrayLike, n_agents: int, t0: float = 0.0):
+        self.settings = settings
+        self.theta = np.ascontiguousarray(np.broadcast_to(np.asarray(theta0, dtype=float), (n_agents, 4))).copy()
+        self.z = np.zeros((n_agents, 4))
+        self.theta_exec = self.theta.copy()
+        self.leader_exec = np.ascontiguousarray(np.broadcast_to(np.asarray(leader0, dtype=float), (n_agents, 3)))
+        self.leader_exec = self.leader_exec.copy()
+        self.leader_est = self.leader_exec.copy()
+        self.t_switch = float(t0)
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.theta.shape[0])
+
+    def leader_at(self, t: float) -> NDArray[np.float64]:
+        """Each agent's executed leader pose at time t (N, 3): the arc of its executed (v̄_l, ω̄_l)."""
+        s = t - self.t_switch
+        return step_exact(self.leader_exec, self.theta_exec[:, 2], self.theta_exec[:, 3], s)
+
+    def optimize(
+        self,
+        x0: NDArray[np.float64],
+        t0: float,
+        tau: NDArray[np.float64],
+        limits: NDArray[np.float64],
+        goal: ArrayLike,
+        obstacles: NDArray[np.float64],
+        graph: Graph,
+        rng: np.random.Generator,
+        alive: NDArray[np.bool_] | None = None,
+    ) -> float:
+        """Steps 1b–4 for the cycle ending at t0: leader prediction, then all rounds; returns Σ_i J_i.
+
+        x0: (N, 3) each agent's predicted pose at t0 (step 1a, by the caller's plant model).
+        Dead agents (alive False) keep their state.
+        """
+        st = self.settings
+        self.leader_est = self.leader_at(t0)
+        goal_rows = np.broadcast_to(np.asarray(goal, dtype=float), (self.n_agents, 2))
+        problem = RolloutProblem(x0, self.leader_est, tau, limits, goal_rows, obstacles, st.field, st.cost, st.free)
+        live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
+        cost = 0.0
+        n_pi = st.rounds - st.agreement_rounds
+        for r in range(st.rounds):
+            heard = round_mask(graph, rng)
+            if r < n_pi:
+                j, g = problem.evaluate(self.theta, self.leader_est)
+                cost = float(j[live].sum())
+                g = bound_gradient(g, st.gradient_clip)
+                theta, z = pi_step_batch(self.theta, self.z, g, graph.nbr, graph.deg, heard, st.gains, st.free,
+                                         st.bounds)  # fmt: skip
+            else:
+                theta = np.where(st.free, average_batch(self.theta, graph.nbr, heard), self.theta)
+                z = self.z
+            leader = leader_consensus_batch(self.leader_est, graph.nbr, heard, st.consensus_gain)
+            self.theta = np.where(live[:, None], theta, self.theta)
+            self.z = np.where(live[:, None], z, self.z)
+            self.leader_est = np.where(live[:, None], leader, self.leader_est)
+        return cost
+
+    def switch(self, t0: float, alive: NDArray[np.bool_] | None = None, cost: float = float("nan")) -> CycleLog:
+        """Step 5: execute the negotiated values from t0 on; returns the cycle's log."""
+        self.theta_exec = self.theta.copy()
+        self.leader_exec = self.leader_est.copy()
+        self.t_switch = float(t0)
+        pos = spread(self.leader_exec[:, :2], alive)
+        return CycleLog(
+            theta=self.theta_exec.copy(), leader=self.leader_exec.copy(), theta_spread=spread(self.theta_exec, alive),
+            leader_spread=np.array([pos.max(), angle_spread(self.leader_exec[:, 2], alive)]), cost=cost,
+        )  # fmt: skip
+
+    def join(self, i: int, theta: ArrayLike, leader_exec: ArrayLike) -> None:
+        """Agent i (re)joins: zero integral, and it adopts the given θ and executed leader pose."""
+        self.theta[i] = theta
+        self.theta_exec[i] = theta
+        self.z[i] = 0.0
+        self.leader_exec[i] = leader_exec
+        self.leader_est[i] = leader_exec

@@ -1,0 +1,194 @@
+"""The team simulator: N agents' plants at the plant step, Algorithm 1 running on all of them.
+
+Each agent applies the ε-point controller with its *executed* parameters while the optimizer works on the
+next ones (paper Sec. III-B). Because the plant does not depend on the rounds in flight, one cycle is
+simulated as: predict x_0 at t_0 (the agents' own model), run the cycle's communication rounds, step
+the plants over [t, t_0], switch. Everything is vectorized over agents; the only Python loops are over
+cycles, rounds and plant steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation_mpc.centralized import solve_centralized
+from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges
+from formation_mpc.mpc import CycleLog, MPCSettings, TeamMPC
+from formation_mpc.obstacles import reachable
+from formation_mpc.plant import plant_step
+from formation_mpc.rollout import RolloutProblem
+
+
+@dataclass(frozen=True)
+class TeamSetup:
+    """A fully resolved team task (what a scenario file becomes).
+
+    tau (N, 2) offsets [m]; limits (N, 4) [ε, k_track, v_max, ω_max]; poses0 (N, 3) initial poses;
+    leader0 (3,) initial leader pose; theta0 (4,) initial (Ψ, γ, v_l, ω_l); obstacles (M, 3);
+    waypoints (W, 2) and their arrival radius [m]; duration and plant_dt [s]; mpc; graph; seed;
+    optimizer "pi" (distributed) or "centralized" (the SciPy reference, one shared θ).
+    """
+
+    tau: NDArray[np.float64]
+    limits: NDArray[np.float64]
+    poses0: NDArray[np.float64]
+    leader0: NDArray[np.float64]
+    theta0: NDArray[np.float64]
+    obstacles: NDArray[np.float64]
+    waypoints: NDArray[np.float64]
+    waypoint_radius: float
+    duration: float
+    plant_dt: float
+    mpc: MPCSettings
+    graph: GraphSpec
+    seed: int = 0
+    optimizer: str = "pi"
+    log_every: int = 1
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.tau.shape[0])
+
+
+@dataclass
+class RunResult:
+    """A run's records. Arrays per logged plant step (T,), per cycle (C,), as documented in the README."""
+
+    time: NDArray[np.float64]  # (T,) [s]
+    poses: NDArray[np.float64]  # (T, N, 3) [m, m, rad]
+    inputs: NDArray[np.float64]  # (T, N, 2) [m/s, rad/s], the input applied from time[k] on
+    desired: NDArray[np.float64]  # (T, N, 2) commanded desired points q_fd from the executed values [m]
+    cycle_time: NDArray[np.float64]  # (C,) switch times t_0 [s]
+    theta: NDArray[np.float64]  # (C, N, 4) θ^i switched to
+    leader: NDArray[np.float64]  # (C, N, 3) leader pose estimates at t_0 switched to
+    theta_spread: NDArray[np.float64]  # (C, 4) disagreement per θ component at the switch
+    leader_spread: NDArray[np.float64]  # (C, 2) leader-pose disagreement [m, rad] at the switch
+    team_cost: NDArray[np.float64]  # (C,) Σ_i J_i at the cycle's last PI round
+    goal: NDArray[np.float64]  # (C, 2) the goal broadcast during the cycle
+    waypoint_index: NDArray[np.int64]  # (C,)
+    tau: NDArray[np.float64]
+    obstacles: NDArray[np.float64]
+    waypoints: NDArray[np.float64]
+    reached: bool  # the last waypoint was reached
+    wall_time: float = 0.0
+
+    def arrays(self) -> dict[str, NDArray]:
+        """The arrays written to run.npz."""
+        out = {k: v for k, v in dataclasses.asdict(self).items() if isinstance(v, np.ndarray)}
+        out["reached"] = np.array(self.reached)
+        return out
+
+
+def _desired_points(team: TeamMPC, t: float, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+    lead = team.leader_at(t)
+    a = lead[:, 2] + team.theta_exec[:, 0]
+    g = team.theta_exec[:, 1:2] * tau
+    c, s = np.cos(a), np.sin(a)
+    return lead[:, :2] + np.stack([c * g[:, 0] - s * g[:, 1], s * g[:, 0] + c * g[:, 1]], axis=1)
+
+
+def simulate(setup: TeamSetup, progress: Callable[[float, float], None] | None = None) -> RunResult:
+    """Run the team task to the last waypoint or the duration; `progress(t, duration)` is called per cycle."""
+    import time as _time
+
+    wall0 = _time.perf_counter()
+    st = setup.mpc
+    n = setup.n_agents
+    rng = np.random.default_rng(setup.seed)
+    team = TeamMPC(st, setup.theta0, setup.leader0, n)
+    steps_per_cycle = round(st.delta_execute / setup.plant_dt)
+    if abs(steps_per_cycle * setup.plant_dt - st.delta_execute) > 1e-9:
+        raise ValueError("mpc.delta_execute must be a whole number of world.plant_dt steps")
+    n_cycles = int(np.ceil(setup.duration / st.delta_execute - 1e-9))
+    poses = setup.poses0.copy()
+    reach = setup.limits[:, 2] * (st.delta_execute * 2 + st.cost.steps * st.cost.dt) + setup.limits[:, 0]
+    wp = 0
+    goal = setup.waypoints[wp]
+    rec_t, rec_p, rec_u, rec_d = [], [], [], []
+    logs: list[CycleLog] = []
+    goals, wp_idx, cycle_t = [], [], []
+    reached = False
+    t = 0.0
+    k_global = 0
+    for c in range(n_cycles):
+        t0 = (c + 1) * st.delta_execute
+        # obstacles an agent can meet this cycle and in the next horizon, culled once per cycle
+        active, count = reachable(poses[:, :2], reach, setup.obstacles, st.field)
+        # step 1a: each agent predicts its pose at t0 with its executed parameters (its own plant model)
+        x0 = poses
+        for k in range(steps_per_cycle):
+            s = np.full(n, t + k * setup.plant_dt - team.t_switch)
+            x0, _ = plant_step(x0, team.leader_exec, team.theta_exec, s, setup.plant_dt, setup.tau, setup.limits,
+                               setup.obstacles, active, count, st.field)  # fmt: skip
+        # steps 2–4: the communication rounds, on this cycle's graph
+        graph = build_graph(setup.graph, poses[:, :2]) if setup.graph.kind != "file" else _file_graph(setup, n)
+        if setup.optimizer == "centralized":
+            cost = _centralized_cycle(team, setup, x0, t0, goal)
+        else:
+            cost = team.optimize(x0, t0, setup.tau, setup.limits, goal, setup.obstacles, graph, rng)
+        # meanwhile the plants execute the current values until t0
+        for k in range(steps_per_cycle):
+            tk = t + k * setup.plant_dt
+            s = np.full(n, tk - team.t_switch)
+            nxt, u = plant_step(poses, team.leader_exec, team.theta_exec, s, setup.plant_dt, setup.tau, setup.limits,
+                                setup.obstacles, active, count, st.field)  # fmt: skip
+            if k_global % setup.log_every == 0:
+                rec_t.append(tk)
+                rec_p.append(poses)
+                rec_u.append(u)
+                rec_d.append(_desired_points(team, tk, setup.tau))
+            poses = nxt
+            k_global += 1
+        t = t0
+        goals.append(goal)
+        wp_idx.append(wp)
+        logs.append(team.switch(t0, cost=cost))
+        cycle_t.append(t0)
+        # the only central act: broadcast the next goal once the (agreed) leader is within the radius
+        leader_pos = team.leader_exec[:, :2].mean(axis=0)
+        if np.linalg.norm(leader_pos - goal) <= setup.waypoint_radius:
+            if wp == len(setup.waypoints) - 1:
+                reached = True
+            else:
+                wp += 1
+                goal = setup.waypoints[wp]
+        if progress is not None:
+            progress(t, setup.duration)
+        if reached:
+            break
+    rec_t.append(t)
+    rec_p.append(poses)
+    rec_u.append(np.full((n, 2), np.nan))
+    rec_d.append(_desired_points(team, t, setup.tau))
+    return RunResult(
+        time=np.array(rec_t), poses=np.array(rec_p), inputs=np.array(rec_u), desired=np.array(rec_d),
+        cycle_time=np.array(cycle_t), theta=np.array([lg.theta for lg in logs]),
+        leader=np.array([lg.leader for lg in logs]), theta_spread=np.array([lg.theta_spread for lg in logs]),
+        leader_spread=np.array([lg.leader_spread for lg in logs]), team_cost=np.array([lg.cost for lg in logs]),
+        goal=np.array(goals), waypoint_index=np.array(wp_idx, dtype=np.int64), tau=setup.tau,
+        obstacles=setup.obstacles, waypoints=setup.waypoints, reached=reached,
+        wall_time=_time.perf_counter() - wall0,
+    )  # fmt: skip
+
+
+def _file_graph(setup: TeamSetup, n: int):
+    from formation_mpc.graph import load_edge_list
+
+    assert setup.graph.file is not None
+    return graph_from_edges(n, load_edge_list(setup.graph.file, n), drop_probability=setup.graph.drop_probability)
+
+
+def _centralized_cycle(team: TeamMPC, setup: TeamSetup, x0: NDArray[np.float64], t0: float, goal) -> float:
+    """The SciPy reference in place of the rounds: one shared θ and one leader pose for the whole team."""
+    st = setup.mpc
+    leader = team.leader_at(t0)[0]
+    problem = RolloutProblem(x0, leader, setup.tau, setup.limits, goal, setup.obstacles, st.field, st.cost, st.free)
+    res = solve_centralized(problem, team.theta[0], st.bounds, tol=1e-9, max_iter=100)
+    team.theta[:] = res.theta
+    team.leader_est = np.tile(leader, (team.n_agents, 1))
+    return res.cost
