@@ -96,3 +96,62 @@ def desired_motion_case_split(
     to_c = c - np.asarray(q_fd, dtype=float)
     phi_fd = float(np.arctan2(to_c[1], to_c[0]))
     return -np.sign(omega_l) * np.pi / 2.0 + phi_fd, float(np.hypot(*to_c) * abs(omega_l))
+
+
+@njit(cache=True)
+def _desired_motion_batch(tau, q_l, psi_l, Psi, gamma, v_l, omega_l, q_fd, h_fd, v_fd):
+    for i in range(tau.shape[0]):
+        qx, qy, hx, hy, v = desired_motion(
+            tau[i, 0],
+            tau[i, 1],
+            d.const(q_l[i, 0]),
+            d.const(q_l[i, 1]),
+            d.const(psi_l[i]),
+            d.const(Psi[i]),
+            d.const(gamma[i]),
+            d.const(v_l[i]),
+            d.const(omega_l[i]),
+        )
+        q_fd[i, 0] = qx[0]
+        q_fd[i, 1] = qy[0]
+        h_fd[i, 0] = hx[0]
+        h_fd[i, 1] = hy[0]
+        v_fd[i] = v[0]
+
+
+def desired_motion_batch(
+    tau: ArrayLike,
+    q_l: ArrayLike,
+    psi_l: ArrayLike,
+    Psi: ArrayLike,
+    gamma: ArrayLike,
+    v_l: ArrayLike,
+    omega_l: ArrayLike,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Desired motion of N agents by the kernel `desired_motion`: (q_fd (N, 2) [m], h_fd (N, 2), v_fd (N,) [m/s]).
+
+    tau (N, 2) [m] leader frame; q_l (2,) or (N, 2) [m] world; ψ_l, Ψ [rad], γ [-], v_l [m/s], ω_l [rad/s]
+    scalars or (N,). ω_fd = ω_l. Values only (the kernel's derivative slots are dropped).
+    """
+    tau = np.ascontiguousarray(np.atleast_2d(np.asarray(tau, dtype=float)))
+    n = tau.shape[0]
+
+    def col(x: ArrayLike) -> NDArray[np.float64]:
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=float), (n,)))
+
+    q_fd = np.empty((n, 2))
+    h_fd = np.empty((n, 2))
+    v_fd = np.empty(n)
+    _desired_motion_batch(
+        tau,
+        np.ascontiguousarray(np.broadcast_to(np.asarray(q_l, dtype=float), (n, 2))),
+        col(psi_l),
+        col(Psi),
+        col(gamma),
+        col(v_l),
+        col(omega_l),
+        q_fd,
+        h_fd,
+        v_fd,
+    )
+    return q_fd, h_fd, v_fd
