@@ -1,12 +1,187 @@
-"""Command-line interface: `formation-mpc SUBCOMMAND ...`."""
+"""Command-line interface: `formation-mpc SUBCOMMAND ...`.
+
+Each subcommand is one `_add_<name>` function that declares its parser and one `_cmd_<name>` function that
+runs it and returns the exit code. Exit codes: 0 success, 1 failure while running (e.g. cannot write),
+2 bad usage or bad input (one line on stderr, no traceback).
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import math
 import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from formation_mpc import __version__
+
+Handler = Callable[[argparse.Namespace], int]
 
 
-def main(argv: list[str] | None = None) -> int:
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line: `PROG: error: MESSAGE (see PROG --help)`."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# --- argument types: each raises ArgumentTypeError, which argparse turns into a one-line error -----------
+
+
+def _number(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return x
+
+
+def finite_float(text: str) -> float:
+    """A finite float."""
+    return _number(text)
+
+
+def positive_float(text: str) -> float:
+    """A finite float > 0."""
+    x = _number(text)
+    if x <= 0.0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return x
+
+
+def count_at_least_2(text: str) -> int:
+    """An integer ≥ 2."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if n < 2:
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ 2, got {text!r}")
+    return n
+
+
+# --- analyze heading ------------------------------------------------------------------------------------
+
+
+def _add_analyze(sub: Any) -> None:
+    p = sub.add_parser("analyze", help="analyses of the paper's results", description="Analyses of the paper.")
+    which = p.add_subparsers(dest="analysis", metavar="ANALYSIS", parser_class=_Parser, required=True)
+    hp = which.add_parser(
+        "heading",
+        help="heading-error analysis of Theorem II.3 (Fig. 2)",
+        description="Heading error e = ψ_f − ψ_fd once ε-tracking holds: ė = −(v_fd/ε) sin e − ω_fd (1 − cos e), "
+        "V = 1 − cos e. Prints the unstable equilibrium e*, the interval where V̇ ≤ 0 and convergence times.",
+    )
+    hp.add_argument("--v-fd", type=positive_float, required=True, help="desired speed v_fd [m/s], > 0")
+    hp.add_argument("--eps", type=positive_float, required=True, help="ε-point distance [m], > 0")
+    hp.add_argument("--omega-fd", type=finite_float, required=True, help="desired turn rate ω_fd [rad/s]")
+    hp.add_argument("--n-e0", type=count_at_least_2, default=361, help="initial errors on [−π, π] (default 361)")
+    hp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    hp.add_argument("--out", type=Path, help="directory to write the figures and heading.json into")
+    hp.set_defaults(func=_cmd_analyze_heading)
+
+
+def _cmd_analyze_heading(args: argparse.Namespace) -> int:
+    from formation_mpc.analysis import analyze_heading
+
+    result = analyze_heading(args.v_fd, args.eps, args.omega_fd, n_e0=args.n_e0)
+    summary = result.to_dict()
+    if args.out is not None:
+        from formation_mpc.viz import save_figure
+        from formation_mpc.viz.heading import convergence_figure, lyapunov_figure
+
+        out: Path = args.out
+        files = [
+            save_figure(lyapunov_figure(result), out / "heading_lyapunov.png"),
+            save_figure(convergence_figure(result), out / "heading_convergence.png"),
+        ]
+        summary["figures"] = [str(f) for f in files]
+        (out / "heading.json").write_text(json.dumps(summary, indent=1) + "\n")
+        summary["json"] = str(out / "heading.json")
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    lo, hi = result.vdot_nonpositive_interval
+    nlo, nhi = result.vdot_nonpositive_interval_numeric
+    times = result.convergence_time_s
+    finite = times[~(times == math.inf)]
+    print(
+        f"heading error e = psi_f - psi_fd with v_fd = {result.v_fd:g} m/s, eps = {result.eps:g} m, "
+        f"omega_fd = {result.omega_fd:g} rad/s"
+    )
+    print(f"stable equilibrium    e  = 0 (rate v_fd/eps = {result.rate:g} 1/s)")
+    print(f"unstable equilibrium  e* = {result.unstable_equilibrium:.9f} rad")
+    left, right = ("[", ")") if result.omega_fd > 0 else ("(", "]") if result.omega_fd < 0 else ("[", "]")
+    print(f"Vdot <= 0 on {left}{lo:.9f}, {hi:.9f}{right} rad (the end at +-pi is where V is largest, Vdot = 0)")
+    print(f"  numerically from a grid of Vdot: [{nlo:.9f}, {nhi:.9f}] rad")
+    print(
+        f"convergence to {result.fraction:g} of V(e_0) from {times.size} starts on [-pi, pi]: "
+        f"{finite.size} converged, max {finite.max():.4f} s, median {float(sorted(finite)[finite.size // 2]):.4f} s"
+        + (f"; {times.size - finite.size} start(s) at e* never converge" if finite.size < times.size else "")
+    )
+    print(f"  integrated vs closed form: max |difference| {result.closed_form_max_abs_diff:.2e} s")
+    if args.out is not None:
+        print("wrote " + ", ".join([*summary["figures"], summary["json"]]))
+    return 0
+
+
+# --- demo -----------------------------------------------------------------------------------------------
+
+
+def _add_demo(sub: Any) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="run the main job and write its figures",
+        description="For now: the heading analysis for ω_fd = 5 and 100 and one follower tracking a leader on an "
+        "arc; writes PNG figures and summary.json.",
+    )
+    p.add_argument("--out", type=Path, default=Path("results/demo"), help="output directory (default results/demo)")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from formation_mpc.demo import run_demo
+
+    summary = run_demo(args.out)
+    for line in summary["report"]:
+        print(line)
+    print(f"wrote {len(summary['files'])} files into {args.out}: " + ", ".join(Path(f).name for f in summary["files"]))
+    return 0
+
+
+# --- entry point ----------------------------------------------------------------------------------------
+
+#: Subcommands in the order `--help` lists them; later issues append here.
+SUBCOMMANDS: list[Callable[[Any], None]] = [_add_analyze, _add_demo]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser of `formation-mpc`."""
+    parser = _Parser(prog="formation-mpc", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser, required=True)
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `formation-mpc` console script; returns the exit code."""
-    del argv
-    print("formation-mpc: no subcommands yet", file=sys.stderr)
-    return 2
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as stop:  # argparse exits on --help, --version and usage errors
+        return stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)
+    handler: Handler = args.func
+    try:
+        return handler(args)
+    except ValueError as err:  # bad input found past argparse: one line, no traceback
+        print(f"formation-mpc {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"formation-mpc {args.command}: error: {err}", file=sys.stderr)
+        return 1
