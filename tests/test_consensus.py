@@ -1,0 +1,169 @@
+"""PI distributed optimization reaches the centralized optimum; consensus updates are per-agent functions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from formation_mpc.centralized import solve_centralized
+from formation_mpc.consensus import (
+    PIGains,
+    angle_spread,
+    average_batch,
+    average_step,
+    leader_consensus_batch,
+    leader_consensus_step,
+    pi_step,
+    pi_step_batch,
+)
+from formation_mpc.follower import limits_array
+from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges, is_connected, round_mask, union_connected
+from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
+
+BOUNDS = np.array([[-np.pi, np.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
+FREE = np.array([True, True, False, True])
+GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1)
+
+
+def _static_problem(n: int = 6, seed: int = 0) -> RolloutProblem:
+    """Agents off their desired points with different offsets: each J_i has its own optimum, the team one more."""
+    rng = np.random.default_rng(seed)
+    tau = np.c_[np.zeros(n), (np.arange(n) - (n - 1) / 2) * 0.5]
+    x0 = np.c_[tau + rng.normal(scale=0.4, size=(n, 2)), rng.normal(scale=0.4, size=n)]
+    obstacles = np.array([[2.0, 0.6, 0.4]])
+    # a short horizon and slow tracking keep the formation term sensitive to Ψ: a well-conditioned test problem
+    cost = CostParams(1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 20, 0.05)
+    return RolloutProblem(x0, [0.0, 0.0, 0.0], tau, limits_array(0.1, 0.3, 1.0, 4.0, n), [6.0, 2.0], obstacles,
+                          cost=cost, free=FREE)  # fmt: skip
+
+
+def _run_pi(problem, graphs, rounds, theta0, *, clip=1e3, joins=None):
+    """Rounds of PI on graphs[r % len]; joins: {round: agent} agents absent (and z=0) before that round."""
+    n = problem.n_agents
+    theta = np.tile(np.asarray(theta0, dtype=float), (n, 1))
+    z = np.zeros((n, 4))
+    alive = np.ones(n, dtype=bool)
+    joins = joins or {}
+    for i in joins.values():
+        alive[i] = False
+    for r in range(rounds):
+        for at, i in joins.items():
+            if r == at:
+                alive[i] = True
+                theta[i] = theta[alive].mean(axis=0) + 0.3 * FREE  # joins with a different opinion, zero integral
+                z[i] = 0.0
+        g = graphs[(r // 5) % len(graphs)]
+        if not alive.all():
+            keep = alive[g.nbr] & (g.nbr >= 0)
+            nbr = np.where(keep, g.nbr, -1)
+            order = np.argsort(~keep, axis=1, kind="stable")
+            nbr = np.take_along_axis(nbr, order, axis=1)
+            deg = np.where(alive, keep.sum(axis=1), 0)
+            g = graph_from_edges(n, [(i, j) for i in range(n) for j in nbr[i, : deg[i]] if i < j], alive=alive)
+        _, grad = problem.evaluate(theta)
+        grad = bound_gradient(grad, clip)
+        new_theta, new_z = pi_step_batch(theta, z, grad, g.nbr, g.deg, g.nbr >= 0, GAINS, FREE, BOUNDS)
+        theta = np.where(alive[:, None], new_theta, theta)
+        z = np.where(alive[:, None], new_z, z)
+        assert np.allclose(z[alive].sum(axis=0), 0.0, atol=1e-9), "the node-stored integrals always sum to zero"
+    return theta
+
+
+def _path(n, edges_extra=()):
+    return graph_from_edges(n, [(i, i + 1) for i in range(n - 1)] + list(edges_extra))
+
+
+@pytest.fixture(scope="module")
+def optimum():
+    problem = _static_problem()
+    res = solve_centralized(problem, [0.0, 1.0, 0.5, 0.0], BOUNDS)
+    assert res.success
+    assert res.grad_norm < 1e-7
+    return problem, res.theta
+
+
+def test_distributed_reaches_centralized_optimum_on_connected_graph(optimum) -> None:
+    problem, theta_star = optimum
+    theta = _run_pi(problem, [_path(problem.n_agents)], 1500, [0.0, 1.0, 0.5, 0.0])
+    np.testing.assert_allclose(theta, np.tile(theta_star, (problem.n_agents, 1)), atol=1e-6)
+
+
+def test_distributed_reaches_optimum_on_switching_graph(optimum) -> None:
+    problem, theta_star = optimum
+    n = problem.n_agents
+    ring_a = _path(n)
+    star = graph_from_edges(n, [(0, j) for j in range(1, n)])
+    theta = _run_pi(problem, [ring_a, star], 1500, [0.0, 1.0, 0.5, 0.0])
+    np.testing.assert_allclose(theta, np.tile(theta_star, (n, 1)), atol=1e-6)
+
+
+def test_distributed_reaches_optimum_on_only_jointly_connected_graphs(optimum) -> None:
+    problem, theta_star = optimum
+    n = problem.n_agents
+    evens = graph_from_edges(n, [(i, i + 1) for i in range(0, n - 1, 2)])
+    odds = graph_from_edges(n, [(i, i + 1) for i in range(1, n - 1, 2)])
+    assert not is_connected(evens)
+    assert not is_connected(odds)
+    assert union_connected([evens, odds])
+    theta = _run_pi(problem, [evens, odds], 4000, [0.0, 1.0, 0.5, 0.0])
+    np.testing.assert_allclose(theta, np.tile(theta_star, (n, 1)), atol=1e-6)
+
+
+def test_joining_agent_does_not_bias_the_result(optimum) -> None:
+    problem, theta_star = optimum
+    n = problem.n_agents
+    theta = _run_pi(problem, [_path(n)], 2000, [0.0, 1.0, 0.5, 0.0], joins={300: n - 1})
+    np.testing.assert_allclose(theta, np.tile(theta_star, (n, 1)), atol=1e-6)
+
+
+def test_bounded_gradient_still_reaches_optimum_when_agents_gradients_are_within_bound(optimum) -> None:
+    problem, theta_star = optimum
+    _, g_star = problem.evaluate(theta_star)
+    clip = 1.5 * np.linalg.norm(g_star, axis=1).max()
+    theta = _run_pi(problem, [_path(problem.n_agents)], 1500, [0.0, 1.0, 0.5, 0.0], clip=clip)
+    np.testing.assert_allclose(theta, np.tile(theta_star, (problem.n_agents, 1)), atol=1e-6)
+
+
+def test_batched_updates_equal_per_agent_updates() -> None:
+    rng = np.random.default_rng(4)
+    n = 12
+    g = build_graph(GraphSpec("range", range=1.5, drop_probability=0.3), rng.uniform(0, 4, (n, 2)))
+    heard = round_mask(g, rng)
+    theta = rng.normal(size=(n, 4))
+    z = rng.normal(size=(n, 4))
+    grad = rng.normal(size=(n, 4))
+    poses = np.c_[rng.normal(size=(n, 2)), rng.uniform(-np.pi, np.pi, n)]
+    bt, bz = pi_step_batch(theta, z, grad, g.nbr, g.deg, heard, GAINS, FREE, BOUNDS)
+    bl = leader_consensus_batch(poses, g.nbr, heard, 0.8)
+    ba = average_batch(theta, g.nbr, heard)
+    for i in range(n):
+        js = g.nbr[i, : g.deg[i]][heard[i, : g.deg[i]]]
+        t1, z1 = pi_step(theta[i], z[i], grad[i], theta[js], GAINS, FREE, BOUNDS)
+        np.testing.assert_allclose(bt[i], t1, atol=1e-14)
+        np.testing.assert_allclose(bz[i], z1, atol=1e-14)
+        np.testing.assert_allclose(bl[i], leader_consensus_step(poses[i], poses[js], 0.8), atol=1e-14)
+        np.testing.assert_allclose(ba[i], average_step(theta[i], theta[js]), atol=1e-14)
+
+
+def test_leader_consensus_is_wrap_safe_and_agrees() -> None:
+    n = 8
+    g = _path(n)
+    rng = np.random.default_rng(1)
+    poses = np.c_[rng.normal(size=(n, 2)), np.pi - 0.05 + rng.uniform(0, 0.1, n)]
+    poses[:, 2] = (poses[:, 2] + np.pi) % (2 * np.pi) - np.pi  # headings straddle ±π
+    assert angle_spread(poses[:, 2]) < 0.1
+    for _ in range(1000):
+        poses = leader_consensus_batch(poses, g.nbr, g.nbr >= 0)
+    assert angle_spread(poses[:, 2]) < 1e-9
+    assert np.ptp(poses[:, :2], axis=0).max() < 1e-9
+    heading = np.arctan2(np.sin(poses[0, 2]), np.cos(poses[0, 2]))
+    assert abs(abs(heading) - np.pi) < 0.06, "agreement near ±π, not a jump through 0"
+
+
+def test_pi_projection_keeps_bounds_and_fixed_components() -> None:
+    theta = np.array([3.1, 0.31, 0.5, 0.99])
+    grad = np.array([-50.0, 50.0, 7.0, -50.0])
+    t1, z1 = pi_step(theta, np.zeros(4), grad, np.zeros((0, 4)), GAINS, FREE, BOUNDS)
+    np.testing.assert_allclose(t1[[0, 1, 3]], [np.pi, 0.3, 1.0])
+    assert t1[2] == 0.5, "v_l is not free: it stays"
+    np.testing.assert_array_equal(z1, 0.0)
