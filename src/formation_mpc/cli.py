@@ -153,10 +153,85 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- scenarios and run ----------------------------------------------------------------------------------
+
+
+def _add_scenarios(sub: Any) -> None:
+    p = sub.add_parser("scenarios", help="list the built-in scenarios", description="List the built-in scenarios.")
+    p.add_argument("--show", metavar="NAME", help="print one built-in scenario's YAML")
+    p.set_defaults(func=_cmd_scenarios)
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from formation_mpc.scenario import builtin_names, builtin_text, load_scenario
+
+    if args.show:
+        print(builtin_text(args.show), end="")
+        return 0
+    for name in builtin_names():
+        scn = load_scenario(name)
+        print(f"{name:14s} {scn.n_agents:5d} agents  {scn.description}")
+    return 0
+
+
+def _add_run(sub: Any) -> None:
+    p = sub.add_parser(
+        "run",
+        help="simulate a scenario (the team runs Algorithm 1)",
+        description="Simulate a built-in scenario or a YAML file; writes run.npz, run.json and summary.json.",
+    )
+    p.add_argument("scenario", metavar="SCENARIO_OR_FILE", help="a built-in name (see `scenarios`) or a .yaml path")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario value, e.g. --set mpc.weights.goal=1 (repeatable)")  # fmt: skip
+    p.add_argument("--out", type=Path, default=None, help="output directory (default results/<scenario name>)")
+    p.add_argument("--seed", type=int, default=None, help="seed (overrides the scenario's)")
+    p.add_argument("--optimizer", choices=["pi", "centralized"], default=None,
+                   help="distributed PI (default from the scenario) or the SciPy centralized reference")  # fmt: skip
+    p.add_argument("--log-every", type=count_at_least_1, default=1, help="record every k-th plant step (default 1)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_run)
+
+
+def count_at_least_1(text: str) -> int:
+    """An integer ≥ 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ 1, got {text!r}")
+    return n
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from formation_mpc.runner import run_scenario
+
+    overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
+    summary, out = run_scenario(args.scenario, overrides, args.out, optimizer=args.optimizer,
+                                log_every=args.log_every)  # fmt: skip
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    th = summary["max_disagreement_theta"]
+    lead = summary["max_disagreement_leader"]
+    print(f"simulated {summary['simulated_time_s']:.1f} s in {summary['cycles']} cycles "
+          f"({summary['wall_time_s']:.1f} s wall, {summary['real_time_factor']:.2f}x real time)")  # fmt: skip
+    print(f"final waypoint reached: {'yes' if summary['final_waypoint_reached'] else 'NO'} "
+          f"({summary['waypoints_reached']} waypoints)")  # fmt: skip
+    print(f"closest obstacle clearance: {summary['min_obstacle_clearance_m']:.3f} m; closest agent pair "
+          f"{summary['closest_pair']} at {summary['min_agent_separation_m']:.3f} m")  # fmt: skip
+    print("max disagreement at switch: theta " + ", ".join(f"{x:.2e}" for x in th)
+          + f"; leader {lead[0]:.2e} m, {lead[1]:.2e} rad")  # fmt: skip
+    print(f"formation error (robust): mean {summary['formation_mean_distance_m']:.4f} m, "
+          f"max {summary['formation_max_distance_m']:.4f} m")  # fmt: skip
+    print(f"wrote {out / 'run.npz'}, {out / 'run.json'}, {out / 'summary.json'}")
+    return 0
+
+
 # --- entry point ----------------------------------------------------------------------------------------
 
 #: Subcommands in the order `--help` lists them; later issues append here.
-SUBCOMMANDS: list[Callable[[Any], None]] = [_add_analyze, _add_demo]
+SUBCOMMANDS: list[Callable[[Any], None]] = [_add_analyze, _add_demo, _add_scenarios, _add_run]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,11 +17,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_mpc.centralized import solve_centralized
+from formation_mpc.consensus import PIGains
 from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges
 from formation_mpc.mpc import CycleLog, MPCSettings, TeamMPC
 from formation_mpc.obstacles import reachable
 from formation_mpc.plant import plant_step
-from formation_mpc.rollout import RolloutProblem
+from formation_mpc.rollout import CostParams, RolloutProblem
+from formation_mpc.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,29 @@ class TeamSetup:
     @property
     def n_agents(self) -> int:
         return int(self.tau.shape[0])
+
+    @classmethod
+    def from_scenario(cls, scn: Scenario, *, optimizer: str | None = None, log_every: int = 1) -> TeamSetup:
+        """The team task a validated scenario describes (start noise drawn with the scenario's seed)."""
+        opt = scn.optimizer
+        rho = scn.rho()
+        r = [float(x) for x in rho]
+        steps = round(scn.mpc.horizon / scn.mpc.dt)
+        cost = CostParams(r[0], r[1], r[2], r[3], r[4], scn.formation.gamma_desired, steps, scn.mpc.dt)
+        settings = MPCSettings(
+            cost=cost, field=scn.field_params(), free=scn.free_mask(), bounds=scn.bounds_array(),
+            gradient_clip=scn.mpc.gradient_clip, gains=PIGains(opt.k_G, opt.k_P, opt.k_I, opt.step),
+            rounds=opt.rounds, agreement_rounds=getattr(opt, "agreement_rounds", 0),
+            consensus_gain=opt.consensus_gain, delta_execute=scn.mpc.delta_execute,
+        )  # fmt: skip
+        g = scn.graph
+        return cls(
+            tau=scn.offsets(), limits=scn.limits(), poses0=scn.initial_poses(), leader0=scn.leader_pose0(),
+            theta0=scn.theta0(), obstacles=scn.obstacles_array(), waypoints=scn.waypoints_array(),
+            waypoint_radius=scn.waypoints.radius, duration=scn.world.duration, plant_dt=scn.world.plant_dt,
+            mpc=settings, graph=GraphSpec(g.kind, g.range, g.k, g.file, g.drop_probability), seed=scn.seed,
+            optimizer=optimizer or opt.method, log_every=log_every,
+        )  # fmt: skip
 
 
 @dataclass
