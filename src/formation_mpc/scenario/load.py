@@ -183,6 +183,8 @@ def read_raw(name_or_path: str) -> tuple[dict[str, Any], str, Path | None]:
     path = Path(name_or_path).expanduser()
     is_file_like = path.suffix.lower() in _SUFFIXES or path.is_file()
     folder: Path | None
+    if path.is_dir():
+        raise ScenarioError(f"scenario path {str(path)!r} is a folder; give a .yaml file or a built-in name")
     if name_or_path in builtin_names() or not is_file_like:
         text, source, folder = builtin_text(name_or_path), f"{name_or_path}.yaml", None
     else:

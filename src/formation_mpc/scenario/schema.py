@@ -348,9 +348,45 @@ def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
 
-def _suggest(word: str, choices: Sequence[str]) -> str | None:
-    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+def _suggest(word: str, choices: Sequence[str], cutoff: float = 0.6) -> str | None:
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=cutoff)
     return close[0] if close else None
+
+
+def _sections() -> dict[str, type]:
+    """Every mapping of the schema by its dotted path ("" for the top level, "obstacles[i]" for an obstacle)."""
+    return {
+        "": Scenario,
+        "world": World,
+        "agents": Agents,
+        "agents.limits": Limits,
+        "formation": Formation,
+        "leader": Leader,
+        "obstacles[i]": Obstacle,
+        "field": ObstacleField,
+        "waypoints": Waypoints,
+        "mpc": MPC,
+        "mpc.weights": Weights,
+        "mpc.bounds": ParamBounds,
+        "optimizer": Optimizer,
+        "graph": GraphSettings,
+    }
+
+
+def _unknown_key(path: str, key: str, known: Sequence[str]) -> ScenarioError:
+    """The error for `key` in the mapping at `path`: a near sibling, else the same key in another section."""
+    full = _join(path, key)
+    near = _suggest(key, known, cutoff=0.8)
+    elsewhere = [_join(p, key) for p, cls in _sections().items() if key in (f.name for f in dataclasses.fields(cls))]
+    if near is not None:
+        hint = f"did you mean '{_join(path, near)}'?"
+    elif elsewhere:
+        hint = "did you mean " + " or ".join(f"'{e}'" for e in elsewhere[:2]) + "?"
+    elif (near := _suggest(key, known)) is not None:
+        hint = f"did you mean '{_join(path, near)}'?"
+    else:
+        hint = f"known keys: {', '.join(known)}"
+    return ScenarioError(f"unknown key '{full}'; {hint}", full)
 
 
 class _Section:
@@ -365,10 +401,7 @@ class _Section:
         known = [f.name for f in dataclasses.fields(cls)]
         for key in raw:
             if key not in known:
-                full = _join(path, str(key))
-                near = _suggest(str(key), known)
-                hint = f"did you mean '{_join(path, near)}'?" if near else f"known keys: {', '.join(known)}"
-                raise ScenarioError(f"unknown key '{full}'; {hint}", full)
+                raise _unknown_key(path, str(key), known)
         self.raw, self.path, self.cls = raw, path, cls
 
     def has(self, key: str) -> bool:
@@ -608,11 +641,15 @@ def _agents(raw: Any, n_offsets: int) -> Agents:
     path = s.path_of("initial")
     initial_raw = s.get("initial")
     initial: str | tuple[tuple[float, float, float], ...]
+    allowed = f"must be 'formation' or a list of {count} poses [x, y, psi] (one per agent)"
     if isinstance(initial_raw, str):
-        initial = choice(initial_raw, path, ("formation",))
+        if initial_raw != "formation":
+            raise _fail(path, initial_raw, allowed)
+        initial = initial_raw
     else:
-        allowed = f"must be 'formation' or a list of {count} poses [x, y, psi] (one per agent)"
-        rows = a_list(initial_raw, path, f"{count} poses [x, y, psi] (or 'formation')")
+        if not isinstance(initial_raw, list | tuple):
+            raise _fail(path, initial_raw, allowed)
+        rows = list(initial_raw)
         if len(rows) != count:
             raise _fail(path, initial_raw, f"{allowed}, got {len(rows)}")
         initial = tuple(pose(r, f"{path}[{i}]") for i, r in enumerate(rows))
@@ -755,7 +792,7 @@ def _check_together(sc: Scenario) -> None:
     bounds = sc.bounds_array()
     for k, name in enumerate(THETA_NAMES):
         value = getattr(sc.leader, name)
-        lo, hi = bounds[k]
+        lo, hi = (float(b) for b in bounds[k])
         if name in sc.mpc.free and not lo <= value <= hi:
             raise _fail(
                 f"leader.{name}", value, f"must lie within mpc.bounds.{name} = [{lo:g}, {hi:g}] ({name} is free)"
