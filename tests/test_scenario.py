@@ -46,6 +46,10 @@ BAD_OVERRIDES = [
     (["mpc.horizon=soon"], "mpc.horizon = 'soon': must be a number > 0"),
     (["seed=yes"], "seed = true: must be an integer >= 0"),
     (["optimizer.rounds=2.5"], "optimizer.rounds = 2.5: must be an integer >= 1"),
+    (
+        ["optimizer.agreement_rounds=40"],
+        "optimizer.agreement_rounds = 40: must be an integer >= 0 and < optimizer.rounds",
+    ),
     (["mpc.weights=3"], "mpc.weights = 3: must be a mapping"),
     (["mpc.free=Psi"], "mpc.free = 'Psi': must be a list of parameter names"),
     (["waypoints.points=[[1, a]]"], "waypoints.points[0] = [1, 'a']: must be a list [x, y] of finite numbers"),

@@ -182,6 +182,7 @@ class Optimizer:
     k_I: float = 1.5  #: integral consensus gain [-]
     step: float = 0.01  #: α, integration step per communication round [s]
     rounds: int = 40  #: communication rounds per MPC cycle
+    agreement_rounds: int = 0  #: of those, the last ones that only average θ and the leader pose (no gradient)
     consensus_gain: float = 1.0  #: leader-pose consensus gain per round [-]
 
 
@@ -752,13 +753,19 @@ def _mpc(raw: Any, world: World) -> MPC:
 
 def _optimizer(raw: Any) -> Optimizer:
     s = _Section(raw, "optimizer", Optimizer)
+    rounds = integer(s.get("rounds"), s.path_of("rounds"), ge=1)
+    agreement = integer(s.get("agreement_rounds"), s.path_of("agreement_rounds"), ge=0)
+    if agreement >= rounds:
+        allowed = f"must be an integer >= 0 and < optimizer.rounds = {rounds} (at least one gradient round)"
+        raise _fail(s.path_of("agreement_rounds"), agreement, allowed)
     return Optimizer(
         method=choice(s.get("method"), s.path_of("method"), OPTIMIZER_METHODS),
         k_G=s.number("k_G", gt=0.0),
         k_P=s.number("k_P", ge=0.0),
         k_I=s.number("k_I", ge=0.0),
         step=s.number("step", gt=0.0),
-        rounds=integer(s.get("rounds"), s.path_of("rounds"), ge=1),
+        rounds=rounds,
+        agreement_rounds=agreement,
         consensus_gain=s.number("consensus_gain", ge=0.0),
     )
 

@@ -45,6 +45,7 @@ optimizer:
   k_I: 1.5
   step: 0.01
   rounds: 40
+  agreement_rounds: 0     # of those, the last ones that only average (no gradient)
   consensus_gain: 1.0
 graph:
   kind: range

@@ -65,6 +65,7 @@ optimizer:
   k_I: 1.5
   step: 0.01              # s per round
   rounds: 40              # per cycle: 40 x 0.01 s = delta_execute
+  agreement_rounds: 0     # of those, the last ones that only average (no gradient)
   consensus_gain: 1.0
 graph:
   kind: range
