@@ -31,13 +31,16 @@ def line(n: int, spacing: float = 0.5) -> NDArray[np.float64]:
 def gt(scale: float = 1.0) -> NDArray[np.float64]:
     """The "GT" of the Georgia Tech logo, 16 agents: a G of 10 and a T of 6, letters about 1.5·scale m tall.
 
+    Neighbouring agents are at least 0.3·scale m apart.
+
     The text reads along the direction of travel (+x in the leader frame).
     """
     r = 0.75
     g_centre = np.array([-0.95, 0.0])
-    arc_deg = np.array([30.0, 75.0, 120.0, 165.0, 210.0, 255.0, 300.0, 345.0])
+    # the G: an arc open to the right, a bar in from its right end and a short stroke down from the bar
+    arc_deg = np.array([40.0, 85.0, 130.0, 175.0, 220.0, 265.0, 310.0])
     arc = g_centre + r * np.stack([np.cos(np.radians(arc_deg)), np.sin(np.radians(arc_deg))], axis=1)
-    bar = np.array([[g_centre[0] + 0.3, 0.0], [g_centre[0] + 0.72, 0.0]])
+    bar = np.array([[g_centre[0] + 0.35, 0.0], [g_centre[0] + 0.75, 0.0], [g_centre[0] + 0.75, -0.3]])
     t_bar = np.array([[0.3, 0.75], [0.75, 0.75], [1.2, 0.75]])
     t_stem = np.array([[0.75, 0.3], [0.75, -0.15], [0.75, -0.6]])
     return _centred(np.concatenate([arc, bar, t_bar, t_stem]) * scale)
