@@ -16,7 +16,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -320,7 +320,6 @@ def _offsets(form: Formation) -> NDArray[np.float64]:
 # --------------------------------------------------------------------------------------------- validation
 
 _MISSING: Any = object()
-_T = TypeVar("_T")
 
 
 def show(value: Any, limit: int = 80) -> str:
