@@ -63,9 +63,10 @@ optimizer:
   k_G: 1.0
   k_P: 2.5
   k_I: 1.5
-  step: 0.01              # s per round
-  rounds: 40              # per cycle: 40 x 0.01 s = delta_execute
-  agreement_rounds: 0     # of those, the last ones that only average (no gradient)
+  step: 0.05              # alpha: PI integration step per round (the ODE's time step, not the round's wall time)
+  rounds: 40              # per cycle: one round every 0.01 s of delta_execute = 0.4 s
+  agreement_rounds: 25    # the last 25 rounds only average theta and the leader pose: the disagreement at the
+                          # switch then stays below 1e-3 (measured: 2.5e-4 in paper-line); 15 PI rounds remain
   consensus_gain: 1.0
 graph:
   kind: range
