@@ -1,0 +1,128 @@
+"""A run as an animation, headless: agents, obstacles, waypoints, the leader estimate and communication links.
+
+GIF through Pillow (always available); MP4 through the ffmpeg binary of imageio-ffmpeg when it is installed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from formation_mpc.viz.paper import (
+    AGENT_SIZE,
+    _world_axes,
+    draw_obstacles,
+    draw_waypoints,
+    leader_path,
+    read_run,
+    triangle,
+    waypoint_radius,
+)
+
+FORMATS = ("gif", "mp4")
+
+
+def frame_indices(n_logged: int, max_frames: int) -> NDArray[np.int64]:
+    """Logged time indices of the frames: all of them if there are at most max_frames, else max_frames equally
+    spaced ones including the first and the last."""
+    if n_logged < 1 or max_frames < 1:
+        raise ValueError(f"need at least one logged time and max_frames ≥ 1, got {n_logged} and {max_frames}")
+    return np.unique(np.linspace(0, n_logged - 1, min(n_logged, max_frames)).round().astype(np.int64))
+
+
+def link_segments(positions: NDArray[np.float64], comm_range: float | None) -> NDArray[np.float64]:
+    """Segments (L, 2, 2) [m] between agents closer than comm_range [m] (the range graph); none if it is None."""
+    if comm_range is None or positions.shape[0] < 2:
+        return np.zeros((0, 2, 2))
+    pairs = cKDTree(positions).query_pairs(float(comm_range), output_type="ndarray")
+    return positions[pairs] if len(pairs) else np.zeros((0, 2, 2))
+
+
+def _comm_range(meta: dict[str, Any]) -> float | None:
+    graph = meta.get("scenario", {}).get("graph") or {}
+    r = graph.get("range")
+    return float(r) if isinstance(r, int | float) and r > 0 else None
+
+
+def _mp4_writer(fps: int) -> Any:
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise ValueError("MP4 output needs ffmpeg: `pip install imageio-ffmpeg`, or use --gif") from None
+    import matplotlib as mpl
+    from matplotlib.animation import FFMpegWriter
+
+    mpl.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
+    return FFMpegWriter(fps=fps)
+
+
+def animate_run(
+    run_dir: str | Path, out_path: str | Path, fmt: str = "gif", fps: int = 20, max_frames: int = 300, dpi: int = 80
+) -> tuple[Path, int]:
+    """Render the run in run_dir as an animation at out_path; returns (out_path, frames written).
+
+    One frame per logged time, thinned to at most max_frames. Links are the range graph of the scenario's
+    graph.range (recomputed per frame). Raises ValueError for a missing or malformed run, a bad format,
+    or MP4 without imageio-ffmpeg.
+    """
+    from matplotlib.animation import PillowWriter
+
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if fps < 1:
+        raise ValueError(f"fps must be ≥ 1, got {fps}")
+    arrays, meta = read_run(run_dir)
+    writer = _mp4_writer(fps) if fmt == "mp4" else PillowWriter(fps=fps)
+    time = np.asarray(arrays["time"], dtype=float)
+    poses = np.asarray(arrays["poses"], dtype=float)
+    cycle_time = np.asarray(arrays["cycle_time"], dtype=float)
+    path = leader_path(arrays)
+    leader = np.asarray(arrays["leader"], dtype=float)
+    comm_range = _comm_range(meta)
+    radius = waypoint_radius(meta)
+    frames = frame_indices(time.shape[0], max_frames)
+
+    fig = Figure(figsize=(9.0, 4.5), layout="constrained")
+    FigureCanvasAgg(fig)  # headless: frames are rendered by Agg whatever the default backend
+    ax = fig.subplots()
+    draw_obstacles(ax, arrays["obstacles"])
+    draw_waypoints(ax, arrays["waypoints"], radius)
+    _world_axes(ax, arrays, radius)
+    links = LineCollection([], colors="0.6", linewidths=0.8, label="communication link", zorder=2)
+    ax.add_collection(links)
+    (trail,) = ax.plot([], [], "-", color="tab:red", linewidth=1.2, label="leader estimate (path)")
+    (lead,) = ax.plot([], [], "*", color="tab:red", markersize=10, zorder=4)
+    from matplotlib.patches import Polygon
+
+    agents = [Polygon(triangle(p, AGENT_SIZE), facecolor="tab:blue", edgecolor="k", linewidth=0.6, zorder=5,
+                      label="agent" if i == 0 else None) for i, p in enumerate(poses[0])]  # fmt: skip
+    for a in agents:
+        ax.add_patch(a)
+    ax.legend(loc="upper right", fontsize="small")
+    title = ax.set_title("")
+
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with writer.saving(fig, str(out), dpi):
+        for k in frames:
+            pos = poses[k, :, :2]
+            links.set_segments(list(link_segments(pos, comm_range)))
+            for a, p in zip(agents, poses[k], strict=True):
+                a.set_xy(triangle(p, AGENT_SIZE))
+            c = int(np.searchsorted(cycle_time, time[k] + 1e-9, side="right"))  # cycles switched by now
+            trail.set_data(path[:c, 0], path[:c, 1])
+            if c > 0:
+                lead.set_data([path[c - 1, 0]], [path[c - 1, 1]])
+                psi = float(np.mean(leader[c - 1, :, 2]))
+                title.set_text(f"t = {time[k]:5.1f} s, leader estimate ψ_l = {psi:+.2f} rad")
+            else:
+                title.set_text(f"t = {time[k]:5.1f} s")
+            writer.grab_frame()
+    return out, int(frames.shape[0])

@@ -1,0 +1,159 @@
+"""Figures of Sec. IV (Fig. 3, Fig. 4) and the animation: structure under Agg, not pixels."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np
+import pytest
+from matplotlib.patches import Circle, Polygon
+from PIL import Image
+
+from formation_mpc.runner import run_scenario
+from formation_mpc.viz import paper as vp
+from formation_mpc.viz.animate import animate_run, frame_indices, link_segments
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    _, out = run_scenario("paper-line", ["world.duration=2"], tmp_path_factory.mktemp("viz") / "run")
+    return out
+
+
+@pytest.fixture(scope="module")
+def run(run_dir: Path) -> tuple[dict, dict]:
+    return vp.read_run(run_dir)
+
+
+def _gid(ax, gid: str, kind: type) -> list:
+    return [p for p in ax.patches if isinstance(p, kind) and p.get_gid() == gid]
+
+
+def test_triangle_points_along_heading_and_is_centred() -> None:
+    for psi in (0.0, 0.7, -2.5):
+        tri = vp.triangle((1.0, -2.0, psi), size=0.3)
+        np.testing.assert_allclose(tri.mean(axis=0), [1.0, -2.0], atol=1e-12)  # centroid on the pose
+        tip = tri[0] - tri.mean(axis=0)
+        assert math.isclose(math.atan2(tip[1], tip[0]), psi, abs_tol=1e-12)
+        assert math.isclose(np.linalg.norm(tri[0] - (tri[1] + tri[2]) / 2), 0.3, rel_tol=1e-12)
+
+
+def test_environment_figure_structure(run: tuple[dict, dict]) -> None:
+    arrays, meta = run
+    fig = vp.environment_figure(arrays, vp.waypoint_radius(meta))
+    (ax,) = fig.axes
+    assert len(_gid(ax, "obstacle", Circle)) == arrays["obstacles"].shape[0]
+    wps = _gid(ax, "waypoint", Circle)
+    assert len(wps) == arrays["waypoints"].shape[0]
+    assert all(w.get_linestyle() == ":" and not w.get_fill() for w in wps)
+    assert all(w.get_radius() == meta["scenario"]["waypoints"]["radius"] for w in wps)
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["obstacle", "waypoint", "nominal positions", "leader path"]
+    path_line = next(line for line in ax.get_lines() if line.get_label() == "leader path")
+    np.testing.assert_allclose(np.asarray(path_line.get_xydata()), arrays["leader"][:, :, :2].mean(axis=1))
+
+
+def test_snapshot_has_one_triangle_per_agent_at_its_pose(run: tuple[dict, dict]) -> None:
+    arrays, meta = run
+    t = float(arrays["time"][-1]) / 2
+    fig = vp.snapshot_figure(arrays, t, vp.waypoint_radius(meta))
+    (ax,) = fig.axes
+    k = vp.time_index(arrays, t)
+    tris = _gid(ax, "agent", Polygon)
+    assert len(tris) == arrays["poses"].shape[1]
+    for tri, pose in zip(tris, arrays["poses"][k], strict=True):
+        np.testing.assert_allclose(tri.get_xy()[:3].mean(axis=0), pose[:2], atol=1e-9)
+    assert len(_gid(ax, "obstacle", Circle)) == arrays["obstacles"].shape[0]
+    # the leader path stops at the cycles switched by the snapshot's time
+    path_line = next(line for line in ax.get_lines() if line.get_label() == "leader path")
+    assert len(path_line.get_xdata()) == int(np.sum(arrays["cycle_time"] <= arrays["time"][k] + 1e-9))
+    assert {"agent", "obstacle", "waypoint", "leader path"} <= {t.get_text() for t in ax.get_legend().get_texts()}
+
+
+def test_bar_chart_has_two_bars_per_trial_with_the_values() -> None:
+    trials = [("leader only", 1.23, 0.2), ("all ones", 0.4, 0.05)]
+    fig = vp.bars_figure(trials)
+    (ax,) = fig.axes
+    bars = ax.patches
+    assert len(bars) == 4
+    heights = sorted(b.get_height() for b in bars)
+    assert heights == sorted([1.23, 0.2, 0.4, 0.05])
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["leader only", "all ones"]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["max distance", "mean distance"]
+
+
+def test_fit_figure_draws_actual_desired_and_fitted(run: tuple[dict, dict]) -> None:
+    arrays, _ = run
+    k = vp.largest_naive_error_index(arrays)
+    d = np.linalg.norm(arrays["poses"][:, :, :2] - arrays["desired"], axis=-1).max(axis=1)
+    assert d[k] == d.max()
+    fig = vp.fit_figure(arrays, k)
+    (ax,) = fig.axes
+    n = arrays["poses"].shape[1]
+    actual, desired, fitted = (_gid(ax, g, Circle) for g in ("actual", "desired", "fitted"))
+    assert len(actual) == len(desired) == len(fitted) == n
+    assert all(c.get_linestyle() == "-" and not c.get_fill() for c in actual)
+    assert all(c.get_linestyle() == ":" and not c.get_fill() for c in desired)
+    assert all(c.get_fill() for c in fitted)
+    np.testing.assert_allclose([c.center for c in actual], arrays["poses"][k, :, :2])
+    np.testing.assert_allclose([c.center for c in desired], arrays["desired"][k])
+    assert len(ax.get_legend().get_texts()) == 3
+
+
+def test_fig4_row_has_four_panels(run: tuple[dict, dict]) -> None:
+    arrays, meta = run
+    times = vp.snapshot_times(arrays)
+    assert times == pytest.approx([arrays["time"][-1] / 3, 2 * arrays["time"][-1] / 3])
+    fig = vp.fig4_row_figure(arrays, vp.waypoint_radius(meta), times, [("a", 1.0, 0.5), ("b", 0.5, 0.1)])
+    assert len(fig.axes) == 4
+
+
+def test_plot_run_writes_figures(run_dir: Path, tmp_path: Path) -> None:
+    files = vp.plot_run(run_dir, tmp_path / "figs")
+    assert [f.name for f in files] == ["environment.png", "snapshot_1.png", "snapshot_2.png", "fit.png"]
+    for f in files:
+        with Image.open(f) as im:
+            assert im.format == "PNG"
+
+
+@pytest.mark.parametrize("bad", ["missing", "empty", "garbage"])
+def test_read_run_rejects_bad_dirs_in_one_line(tmp_path: Path, bad: str) -> None:
+    d = tmp_path / "r"
+    if bad != "missing":
+        d.mkdir()
+    if bad == "garbage":
+        (d / "run.npz").write_bytes(b"not a zip")
+        (d / "run.json").write_text("{}")
+    with pytest.raises(ValueError, match="formation-mpc run") as err:
+        vp.read_run(d)
+    assert "\n" not in str(err.value)
+
+
+def test_frame_indices_and_links() -> None:
+    np.testing.assert_array_equal(frame_indices(5, 300), np.arange(5))
+    idx = frame_indices(1001, 11)
+    np.testing.assert_array_equal(idx, np.arange(0, 1001, 100))
+    pos = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0]])
+    seg = link_segments(pos, 1.5)
+    assert seg.shape == (1, 2, 2)
+    assert sorted(map(tuple, seg[0])) == [(0.0, 0.0), (1.0, 0.0)]
+    assert link_segments(pos, None).shape == (0, 2, 2)
+
+
+def test_animate_writes_gif_with_expected_frames(run_dir: Path, tmp_path: Path) -> None:
+    n_logged = np.load(run_dir / "run.npz")["time"].shape[0]
+    out, n = animate_run(run_dir, tmp_path / "run.gif", fmt="gif", fps=10, max_frames=12)
+    assert n == 12 < n_logged
+    with Image.open(out) as im:
+        assert im.n_frames == 12
+        assert im.info["duration"] == 100  # ms per frame at 10 fps
+
+
+def test_animate_rejects_bad_format(run_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="format must be one of gif, mp4"):
+        animate_run(run_dir, tmp_path / "x.avi", fmt="avi")
