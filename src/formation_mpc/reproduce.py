@@ -1,0 +1,165 @@
+"""`formation-mpc reproduce`: the paper's four trials of Sec. IV-B (line and GT; "leader only" and "all ones").
+
+Writes per formation the Fig. 4 row and a Fig. 3-style picture, and in the output directory results.csv,
+results.json and README.md with the table and the figures.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from formation_mpc.io import load_run
+from formation_mpc.runner import run_scenario
+
+#: The trials: name → cost weights ρ = (obstacle, scale, formation, heading) of Sec. III-C.
+TRIALS: dict[str, dict[str, float]] = {
+    "leader-only": {"obstacle": 0.0, "scale": 0.0, "formation": 0.0, "heading": 1.0},
+    "all-ones": {"obstacle": 1.0, "scale": 1.0, "formation": 1.0, "heading": 1.0},
+}
+#: Bar-chart labels of the trials (the paper's wording).
+TRIAL_LABELS = {"leader-only": "leader only", "all-ones": "all ones"}
+FORMATIONS = ("paper-line", "paper-gt")
+
+#: results.csv columns and their meanings.
+COLUMNS = {
+    "formation": "built-in scenario",
+    "trial": "leader-only: rho = (0,0,0,1); all-ones: rho = (1,1,1,1)",
+    "weights": "rho = (obstacle, scale, formation, heading)",
+    "mean_distance_m": "time average of the mean robust formation distance (Sec. IV-A) [m]",
+    "max_distance_m": "max over the run of the max robust formation distance [m]",
+    "mean_sq_error_m2": "time average of the mean squared robust formation error [m²]",
+    "max_sq_error_m2": "max of the max squared robust formation error [m²]",
+    "min_obstacle_clearance_m": "closest approach of an agent centre to an obstacle surface [m] (< 0: penetrated)",
+    "final_waypoint_reached": "the leader reached the last waypoint",
+    "max_disagreement": "max over switches and over θ components of max_i θ^i − min_i θ^i",
+    "wall_time_s": "wall-clock time of the simulation [s]",
+}
+
+
+def trial_overrides(trial: str, duration: float | None = None) -> list[str]:
+    """The scenario overrides (`--set` strings) of a trial, plus world.duration when given [s]."""
+    if trial not in TRIALS:
+        raise ValueError(f"trial must be one of {', '.join(TRIALS)}, got {trial!r}")
+    out = [f"mpc.weights.{k}={v:g}" for k, v in TRIALS[trial].items()]
+    return out + ([f"world.duration={duration:g}"] if duration is not None else [])
+
+
+def _row(formation: str, trial: str, summary: dict[str, Any]) -> dict[str, Any]:
+    w = TRIALS[trial]
+    theta = [float(x) for x in summary["max_disagreement_theta"]]
+    return {
+        "formation": formation,
+        "trial": trial,
+        "weights": "(" + ",".join(f"{w[k]:g}" for k in ("obstacle", "scale", "formation", "heading")) + ")",
+        "mean_distance_m": summary["formation_mean_distance_m"],
+        "max_distance_m": summary["formation_max_distance_m"],
+        "mean_sq_error_m2": summary["formation_mean_sq_error_m2"],
+        "max_sq_error_m2": summary["formation_max_sq_error_m2"],
+        "min_obstacle_clearance_m": summary["min_obstacle_clearance_m"],
+        "final_waypoint_reached": bool(summary["final_waypoint_reached"]),
+        "max_disagreement": max(theta) if theta else 0.0,
+        "wall_time_s": summary["wall_time_s"],
+    }
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        return f"{v:.4g}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def table_lines(rows: Sequence[dict[str, Any]], markdown: bool = False) -> list[str]:
+    """The results as text lines: a Markdown table if markdown, else aligned columns."""
+    cols = list(COLUMNS)
+    cells = [[_fmt(r[c]) for c in cols] for r in rows]
+    if markdown:
+        return ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)] + ["| " + " | ".join(c) + " |" for c in cells]
+    width = [max(len(c), *(len(x[i]) for x in cells)) if cells else len(c) for i, c in enumerate(cols)]
+    return ["  ".join(c.ljust(w) for c, w in zip(line, width, strict=True)) for line in [cols, *cells]]
+
+
+def write_figures(formation_dir: Path, formation: str) -> list[Path]:
+    """The figures of one formation from its trial runs in formation_dir/<trial>/: fig4_row.png and its panels
+    (environment, two snapshots at 1/3 and 2/3 of the "all ones" run, bar chart) and fig3_fit.png (at the
+    largest distance to a commanded point in "all ones"); returns the paths."""
+    from formation_mpc.viz import paper as vp
+    from formation_mpc.viz import save_figure
+
+    runs = {t: load_run(formation_dir / t) for t in TRIALS}
+    summaries = {t: json.loads((formation_dir / t / "summary.json").read_text()) for t in TRIALS}
+    bars = [(TRIAL_LABELS[t], float(s["formation_max_distance_m"]), float(s["formation_mean_distance_m"]))
+            for t, s in summaries.items()]  # fmt: skip
+    arrays, meta = runs["all-ones"]
+    r = vp.waypoint_radius(meta)
+    times = vp.snapshot_times(arrays)
+    figs = formation_dir / "figures"
+    row = vp.fig4_row_figure(arrays, r, times, bars)
+    row.suptitle(f"{formation}: Fig. 4 row (environment and snapshots of 'all ones')")
+    files = [
+        save_figure(row, figs / "fig4_row.png"),
+        save_figure(vp.environment_figure(arrays, r), figs / "environment.png"),
+    ]
+    for i, t in enumerate(times, start=1):
+        files.append(save_figure(vp.snapshot_figure(arrays, t, r), figs / f"snapshot_{i}.png"))
+    files.append(save_figure(vp.bars_figure(bars), figs / "bars.png"))
+    files.append(save_figure(vp.fit_figure(arrays, vp.largest_naive_error_index(arrays)), figs / "fig3_fit.png"))
+    return files
+
+
+def reproduce(
+    out_dir: str | Path, duration: float | None = None, formations: Sequence[str] = FORMATIONS, verbose: bool = True
+) -> list[dict[str, Any]]:
+    """Run the paper's trials and write their figures, results.csv, results.json and README.md into out_dir;
+    returns the rows (one per trial, keys `COLUMNS`). duration [s] shortens every run (for a quick check)."""
+    out = Path(out_dir)
+    if duration is not None and not (duration > 0 and math.isfinite(duration)):
+        raise ValueError(f"duration must be a finite number of seconds > 0, got {duration!r}")
+    rows: list[dict[str, Any]] = []
+    figures: dict[str, list[Path]] = {}
+    for formation in formations:
+        for trial in TRIALS:
+            if verbose:
+                print(f"running {formation} / {trial} ...", flush=True)
+            summary, _ = run_scenario(formation, trial_overrides(trial, duration), out / formation / trial)
+            rows.append(_row(formation, trial, summary))
+        figures[formation] = write_figures(out / formation, formation)
+    _write_results(out, rows, figures, duration)
+    if verbose:
+        print("\n".join(table_lines(rows)))
+        print(f"wrote {out / 'results.csv'}, {out / 'results.json'}, {out / 'README.md'}")
+    return rows
+
+
+def _write_results(
+    out: Path, rows: list[dict[str, Any]], figures: dict[str, list[Path]], duration: float | None
+) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "results.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(COLUMNS))
+        w.writeheader()
+        w.writerows(rows)
+    (out / "results.json").write_text(json.dumps({"columns": COLUMNS, "rows": rows}, indent=1) + "\n")
+    lines = [
+        "# The paper's trials (Sec. IV-B, Fig. 4)",
+        "",
+        'Line and GT formations, each with "leader only" ρ = (0,0,0,1) and "all ones" ρ = (1,1,1,1)'
+        + (f", every run cut to {duration:g} s." if duration is not None else "."),
+        "Distances are the robust similarity-fit measure of Sec. IV-A. Regenerate with `formation-mpc reproduce`.",
+        "",
+        *table_lines(rows, markdown=True),
+        "",
+        "Columns: " + "; ".join(f"`{k}`: {v}" for k, v in COLUMNS.items()) + ".",
+        "",
+    ]
+    for formation, files in figures.items():
+        lines += [f"## {formation}", ""]
+        lines += [f"![{p.stem}]({p.relative_to(out).as_posix()})" for p in files if p.stem in ("fig4_row", "fig3_fit")]
+        lines += ["", "Panels: " + ", ".join(f"[{p.stem}]({p.relative_to(out).as_posix()})" for p in files), ""]
+    (out / "README.md").write_text("\n".join(lines))
