@@ -215,10 +215,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     th = summary["max_disagreement_theta"]
     lead = summary["max_disagreement_leader"]
     print(f"simulated {summary['simulated_time_s']:.1f} s in {summary['cycles']} cycles "
-          f"({summary['wall_time_s']:.1f} s wall, {summary['real_time_factor']:.2f}x real time)")  # fmt: skip
+          f"({summary['wall_time_s']:.1f} s wall, {summary['real_time_factor'] or 0:.2f}x real time)")  # fmt: skip
     print(f"final waypoint reached: {'yes' if summary['final_waypoint_reached'] else 'NO'} "
           f"({summary['waypoints_reached']} waypoints)")  # fmt: skip
-    print(f"closest obstacle clearance: {summary['min_obstacle_clearance_m']:.3f} m; closest agent pair "
+    clear = summary["min_obstacle_clearance_m"]
+    print(f"closest obstacle clearance: {'no obstacles' if clear is None else f'{clear:.3f} m'}; closest agent pair "
           f"{summary['closest_pair']} at {summary['min_agent_separation_m']:.3f} m")  # fmt: skip
     print("max disagreement at switch: theta " + ", ".join(f"{x:.2e}" for x in th)
           + f"; leader {lead[0]:.2e} m, {lead[1]:.2e} rad")  # fmt: skip

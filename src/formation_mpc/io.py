@@ -22,7 +22,7 @@ SUMMARY_KEYS = {
     "cycles": "MPC cycles (switches) executed",
     "final_waypoint_reached": "whether the leader reached the last waypoint",
     "waypoints_reached": "how many waypoints the leader reached",
-    "min_obstacle_clearance_m": "closest approach of any agent centre to any obstacle surface [m] (< 0: collision)",
+    "min_obstacle_clearance_m": "closest approach of an agent centre to an obstacle surface [m] (< 0: hit; null: none)",
     "min_agent_separation_m": "closest approach between two agents' centres over the run [m]",
     "closest_pair": "the two agents of that closest approach",
     "max_disagreement_theta": "max over switches of max_i θ^i_c − min_i θ^i_c, per component (Ψ, γ, v_l, ω_l)",
@@ -72,8 +72,9 @@ def summarize(result: RunResult) -> dict[str, Any]:
 
 
 def _jsonable(v: Any) -> Any:
+    # JSON has no inf or NaN: a clearance with no obstacles (inf) or an undefined number is null
     if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+        return None
     return v
 
 
