@@ -157,3 +157,24 @@ def test_animate_writes_gif_with_expected_frames(run_dir: Path, tmp_path: Path) 
 def test_animate_rejects_bad_format(run_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="format must be one of gif, mp4"):
         animate_run(run_dir, tmp_path / "x.avi", fmt="avi")
+
+
+def test_cli_plot_and_animate(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from formation_mpc.cli import main
+
+    assert main(["plot", str(run_dir), "--out", str(tmp_path / "figs")]) == 0
+    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == [
+        "environment.png",
+        "fit.png",
+        "snapshot_1.png",
+        "snapshot_2.png",
+    ]
+    assert main(["animate", str(run_dir), "--gif", "--max-frames", "4", "--out", str(tmp_path / "a.gif")]) == 0
+    with Image.open(tmp_path / "a.gif") as im:
+        assert im.n_frames == 4
+    capsys.readouterr()
+    for cmd in (["plot", str(tmp_path / "nope")], ["animate", str(tmp_path)]):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1
+        assert "formation-mpc run" in err

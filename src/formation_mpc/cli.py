@@ -229,10 +229,87 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- reproduce, plot, animate ---------------------------------------------------------------------------
+
+
+def _add_reproduce(sub: Any) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="run the paper's four trials (Sec. IV-B) and write Fig. 3/4 and results.csv",
+        description="Line and GT formations, each with 'leader only' rho = (0,0,0,1) and 'all ones' rho = (1,1,1,1): "
+        "per formation the Fig. 4 row and a Fig. 3-style picture; results.csv, results.json and README.md in DIR.",
+    )
+    p.add_argument("--out", type=Path, default=Path("results/reproduce"), help="output directory "
+                   "(default results/reproduce)")  # fmt: skip
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="cut every run to this many seconds (a quick check; default: the scenarios' own)")  # fmt: skip
+    p.set_defaults(func=_cmd_reproduce)
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from formation_mpc.reproduce import reproduce
+
+    reproduce(args.out, duration=args.duration)
+    return 0
+
+
+def _add_plot(sub: Any) -> None:
+    p = sub.add_parser(
+        "plot",
+        help="redraw a run's figures from its files",
+        description="Environment, two snapshots (1/3 and 2/3 of the run) and a Fig. 3-style picture of a run "
+        "directory (written by `run`), into RUN_DIR/figures/.",
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a directory with run.npz and run.json")
+    p.add_argument("--out", type=Path, default=None, help="figure directory (default RUN_DIR/figures)")
+    p.set_defaults(func=_cmd_plot)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from formation_mpc.viz.paper import plot_run
+
+    files = plot_run(args.run_dir, args.out)
+    print("wrote " + ", ".join(str(f) for f in files))
+    return 0
+
+
+def _add_animate(sub: Any) -> None:
+    p = sub.add_parser(
+        "animate",
+        help="render a run as a GIF or MP4 (headless)",
+        description="Agents, obstacles, waypoints, the leader estimate and the range graph's links per frame.",
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a directory with run.npz and run.json")
+    fmt = p.add_mutually_exclusive_group()
+    fmt.add_argument("--gif", dest="fmt", action="store_const", const="gif", help="GIF through Pillow (default)")
+    fmt.add_argument("--mp4", dest="fmt", action="store_const", const="mp4", help="MP4 (needs imageio-ffmpeg)")
+    p.add_argument("--out", type=Path, default=None, help="output file (default RUN_DIR/run.gif or run.mp4)")
+    p.add_argument("--fps", type=count_at_least_1, default=20, help="frames per second (default 20)")
+    p.add_argument("--max-frames", type=count_at_least_1, default=300, help="at most this many frames (default 300)")
+    p.set_defaults(func=_cmd_animate, fmt="gif")
+
+
+def _cmd_animate(args: argparse.Namespace) -> int:
+    from formation_mpc.viz.animate import animate_run
+
+    out = args.out if args.out is not None else args.run_dir / f"run.{args.fmt}"
+    path, n = animate_run(args.run_dir, out, fmt=args.fmt, fps=args.fps, max_frames=args.max_frames)
+    print(f"wrote {path} ({n} frames at {args.fps} fps)")
+    return 0
+
+
 # --- entry point ----------------------------------------------------------------------------------------
 
 #: Subcommands in the order `--help` lists them; later issues append here.
-SUBCOMMANDS: list[Callable[[Any], None]] = [_add_analyze, _add_demo, _add_scenarios, _add_run]
+SUBCOMMANDS: list[Callable[[Any], None]] = [
+    _add_analyze,
+    _add_demo,
+    _add_scenarios,
+    _add_run,
+    _add_reproduce,
+    _add_plot,
+    _add_animate,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:
