@@ -31,7 +31,7 @@ SIZES = (10, 100, 1_000, 10_000)
 STEPS, DT, N_OBSTACLES = 80, 0.05, 20
 THETA0 = np.array([0.0, 1.0, 0.5, 0.2])  # (Ψ, γ, v_l, ω_l) around which the agents' θ_i scatter
 #: repeats (numba, NumPy) per N: fewer for large N and for the slow baseline, to stay within minutes
-REPEATS = {10: (200, 20), 100: (100, 10), 1_000: (30, 4), 10_000: (7, 2)}
+REPEATS = {10: (400, 30), 100: (200, 15), 1_000: (60, 6), 10_000: (12, 2)}
 SPEEDUP_TARGET, LINEARITY_TARGET = 10.0, 11.0
 
 
@@ -106,6 +106,7 @@ def run(sizes: tuple[int, ...] = SIZES, repeats: dict[int, tuple[int, int]] | No
                 "numba_1thread_ms": ms_numba_1,
                 "numpy_fd_ms": ms_numpy,
                 "speedup": ms_numpy / ms_numba,
+                "speedup_1thread": ms_numpy / ms_numba_1,
                 "obstacles_kept_mean": baseline.mean_obstacles_kept,
                 "max_abs_dJ": max_diff,
                 "agents_dJ_above_1e-9": n_disagree,
@@ -146,11 +147,12 @@ def print_table(result: dict[str, Any]) -> None:
           f"threads; load average (1 min) {cfg['load_1min_before_after'][0]:.2f} → "
           f"{cfg['load_1min_before_after'][1]:.2f}")  # fmt: skip
     print(f"{'N':>7} {'numba ms':>10} {'µs/agent':>9} {'1-thread ms':>12} {'NumPy-FD ms':>12} {'speedup':>8} "
-          f"{'kept obs':>9} {'max|ΔJ|':>9}")  # fmt: skip
+          f"{'1-thr sp.':>9} {'kept obs':>9} {'max|ΔJ|':>9}")  # fmt: skip
     for r in result["rows"]:
         print(f"{r['n_agents']:>7} {r['numba_ms']:>10.3f} {r['numba_us_per_agent']:>9.2f} "
               f"{r['numba_1thread_ms']:>12.3f} {r['numpy_fd_ms']:>12.2f} "
-              f"{r['speedup']:>7.1f}x {r['obstacles_kept_mean']:>9.2f} {r['max_abs_dJ']:>9.1e}")  # fmt: skip
+              f"{r['speedup']:>7.1f}x {r['speedup_1thread']:>8.1f}x "
+              f"{r['obstacles_kept_mean']:>9.2f} {r['max_abs_dJ']:>9.1e}")  # fmt: skip
     t = result["targets"]
     if result["ratio_10k_1k"] is not None:
         print(f"t(10,000)/t(1,000) = {result['ratio_10k_1k']:.2f} (target ≤ {t['ratio_10k_1k_max']:g}: "

@@ -52,6 +52,7 @@ def machine() -> dict[str, Any]:
         "load_average_1_5_15": list(load) if load else None,
         "numba_threads": numba.get_num_threads(),
         "numba_threading_layer": _threading_layer(),
+        "env": {k: os.environ.get(k) for k in ("OMP_WAIT_POLICY", "NUMBA_THREADING_LAYER", "NUMBA_NUM_THREADS")},
         "numpy": np.__version__,
         "numba": numba.__version__,
         "python": platform.python_version(),
