@@ -1,0 +1,79 @@
+"""Real-time factor of the team simulator (issue 4): simulated seconds per wall second.
+
+`paper-line` run to its last waypoint, and synthetic teams of 100, 1,000 and 10,000 agents (grid formation,
+20 obstacles ahead of the team, range graph, the paper defaults: 40 rounds per 0.4 s cycle) for a few cycles
+after a warm-up that compiles the kernels. Run alone: `python benchmarks/run_all.py realtime`.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from formation_mpc.formation import grid
+from formation_mpc.scenario import load_scenario, scenario_from_dict
+from formation_mpc.sim import TeamSetup, simulate
+
+SIZES = (100, 1000, 10000)
+CYCLES = {100: 10, 1000: 4, 10000: 2}
+
+
+def synthetic(n: int, cycles: int, seed: int = 0) -> TeamSetup:
+    """A grid team of n agents heading +x with 20 obstacles in its path, for `cycles` cycles."""
+    raw = load_scenario("paper-line").to_dict()
+    tau = grid(n, 0.5)
+    width = float(np.ptp(tau[:, 1])) + 2.0
+    rng = np.random.default_rng(seed)
+    front = float(tau[:, 0].max())
+    xs = rng.uniform(front + 1.5, front + 8.0, 20)
+    ys = rng.uniform(-width / 2, width / 2, 20)
+    raw.update(
+        name=f"grid-{n}",
+        agents={**raw["agents"], "count": n},
+        formation={**raw["formation"], "shape": "grid", "count": n},
+        obstacles=[{"center": [float(x), float(y)], "radius": 0.4} for x, y in zip(xs, ys, strict=True)],
+        waypoints={"points": [[front + 50.0, 0.0]], "radius": 1.0},
+        world={**raw["world"], "duration": 0.4 * cycles},
+    )
+    return TeamSetup.from_scenario(scenario_from_dict(raw), log_every=10)
+
+
+def run() -> dict[str, Any]:
+    """Real-time factors: {"paper_line": {...}, "synthetic": [{n, cycles, wall_s, rtf, us_per_agent_round}]}."""
+    simulate(synthetic(10, 1))  # compile
+    t = time.perf_counter()
+    line = simulate(TeamSetup.from_scenario(load_scenario("paper-line")))
+    wall = time.perf_counter() - t
+    out: dict[str, Any] = {
+        "paper_line": {"simulated_s": float(line.time[-1]), "wall_s": wall, "rtf": float(line.time[-1]) / wall},
+        "synthetic": [],
+    }
+    for n in SIZES:
+        setup = synthetic(n, CYCLES[n])
+        t = time.perf_counter()
+        r = simulate(setup)
+        wall = time.perf_counter() - t
+        sim_s = float(r.cycle_time[-1])
+        rounds = setup.mpc.rounds * len(r.cycle_time)
+        out["synthetic"].append(
+            {"n": n, "cycles": len(r.cycle_time), "simulated_s": sim_s, "wall_s": wall, "rtf": sim_s / wall,
+             "us_per_agent_round": wall / rounds / n * 1e6}
+        )  # fmt: skip
+    return out
+
+
+def print_table(result: dict[str, Any]) -> None:
+    """The real-time factors as a table."""
+    pl = result["paper_line"]
+    print("real-time factor (simulated s per wall s; > 1 is faster than real time)")
+    print(f"{'team':>14} {'cycles':>7} {'sim s':>7} {'wall s':>8} {'RTF':>7} {'us/agent/round':>15}")
+    print(f"{'paper-line':>14} {'-':>7} {pl['simulated_s']:7.1f} {pl['wall_s']:8.2f} {pl['rtf']:7.2f} {'-':>15}")
+    for row in result["synthetic"]:
+        print(f"{'grid ' + str(row['n']):>14} {row['cycles']:7d} {row['simulated_s']:7.1f} {row['wall_s']:8.2f} "
+              f"{row['rtf']:7.2f} {row['us_per_agent_round']:15.2f}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    print_table(run())
