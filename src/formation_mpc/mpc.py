@@ -27,7 +27,10 @@ from formation_mpc.consensus import (
     PIGains,
     angle_spread,
     average_batch,
+    average_step,
     leader_consensus_batch,
+    leader_consensus_step,
+    pi_step,
     pi_step_batch,
     spread,
 )
@@ -156,3 +159,96 @@ class TeamMPC:
         self.z[i] = 0.0
         self.leader_exec[i] = leader_exec
         self.leader_est[i] = leader_exec
+
+
+class AgentMPC:
+    """Algorithm 1 for ONE agent: its θ^i, z^i, leader estimate, executed values; the per-robot form of `TeamMPC`.
+
+    theta, z: (4,) negotiated parameters and the node-stored PI integral; leader_est: (3,) leader-pose estimate
+    at the coming t_0; theta_exec (4,), leader_exec (3,): the executed values and the leader pose at the last
+    switch time t_switch [s]. One `round` is exactly one row of one round of `TeamMPC.optimize`, through the
+    single-agent forms of the same update functions (`pi_step`, `average_step`, `leader_consensus_step`).
+    """
+
+    def __init__(self, settings: MPCSettings, theta0: ArrayLike, leader0: ArrayLike, t0: float = 0.0):
+        agreement = getattr(settings, "agreement", "average")
+        if agreement != "average":
+            raise ValueError(f"optimizer.agreement {agreement!r} is not supported by the per-robot node; use 'average'")
+        self.settings = settings
+        self.theta = np.array(np.broadcast_to(np.asarray(theta0, dtype=float), (4,)))
+        self.z = np.zeros(4)
+        self.theta_exec = self.theta.copy()
+        self.leader_exec = np.array(np.broadcast_to(np.asarray(leader0, dtype=float), (3,)))
+        self.leader_est = self.leader_exec.copy()
+        self.t_switch = float(t0)
+        self.problem: RolloutProblem | None = None
+        self.cost = float("nan")
+
+    @property
+    def pi_rounds(self) -> int:
+        """Rounds per cycle that take a PI step (the rest are agreement rounds)."""
+        return self.settings.rounds - self.settings.agreement_rounds
+
+    def leader_at(self, t: float) -> NDArray[np.float64]:
+        """The executed leader pose (3,) at time t [s]: the arc of the executed (v̄_l, ω̄_l) from the last switch."""
+        out = step_exact(self.leader_exec[None, :], self.theta_exec[2], self.theta_exec[3], t - self.t_switch)
+        return np.asarray(out[0], dtype=float)
+
+    def begin_cycle(
+        self,
+        x0: ArrayLike,
+        t0: float,
+        tau: ArrayLike,
+        limits: ArrayLike,
+        goal: ArrayLike,
+        obstacles: NDArray[np.float64],
+    ) -> None:
+        """Step 1b: the leader estimate at t0 from the executed values, and this agent's 1-agent rollout problem.
+
+        x0: (3,) the predicted pose at t0 (step 1a, by the caller's plant model); tau (2,); limits (4,);
+        goal (2,) [m]; obstacles (M, 3).
+        """
+        st = self.settings
+        self.leader_est = self.leader_at(t0)
+        x = np.asarray(x0, dtype=float).reshape(1, 3)
+        self.problem = RolloutProblem(
+            x, self.leader_est[None, :], np.asarray(tau, dtype=float).reshape(1, 2),
+            np.asarray(limits, dtype=float).reshape(1, 4), np.asarray(goal, dtype=float).reshape(1, 2),
+            obstacles, st.field, st.cost, st.free,
+        )  # fmt: skip
+        self.cost = float("nan")
+
+    def round(self, theta_nbrs: ArrayLike, leader_nbrs: ArrayLike, round_index: int) -> None:
+        """One communication round after hearing neighbours' θ^j (K, 4) and leader estimates (K, 3), K ≥ 0.
+
+        Rounds below `pi_rounds` take a PI step with this agent's bounded gradient; later ones only average θ.
+        Neighbours must be given in ascending id order (the order `TeamMPC`'s Laplacian sums them in).
+        """
+        if self.problem is None:
+            raise RuntimeError("AgentMPC.round called before begin_cycle")
+        st = self.settings
+        nbrs = np.asarray(theta_nbrs, dtype=float).reshape(-1, 4)
+        if round_index < self.pi_rounds:
+            j, g = self.problem.evaluate(self.theta[None, :], self.leader_est[None, :])
+            self.cost = float(j[0])
+            g = bound_gradient(g, st.gradient_clip)[0]
+            self.theta, self.z = pi_step(self.theta, self.z, g, nbrs, st.gains, st.free, st.bounds)
+        else:
+            self.theta = np.where(st.free, average_step(self.theta, nbrs), self.theta)
+        self.leader_est = leader_consensus_step(self.leader_est, leader_nbrs, st.consensus_gain)
+
+    def switch(self, t0: float) -> None:
+        """Step 5: execute the negotiated θ and leader estimate from t0 on."""
+        self.theta_exec = self.theta.copy()
+        self.leader_exec = self.leader_est.copy()
+        self.t_switch = float(t0)
+
+    def join(self, theta: ArrayLike, leader_exec: ArrayLike, t_switch: float | None = None) -> None:
+        """(Re)join: zero integral, adopt the given θ (4,) and executed leader pose (3,) (at t_switch if given)."""
+        self.theta = np.array(np.asarray(theta, dtype=float).reshape(4))
+        self.theta_exec = self.theta.copy()
+        self.z = np.zeros(4)
+        self.leader_exec = np.array(np.asarray(leader_exec, dtype=float).reshape(3))
+        self.leader_est = self.leader_exec.copy()
+        if t_switch is not None:
+            self.t_switch = float(t_switch)
