@@ -11,6 +11,8 @@ from formation_mpc.consensus import (
     angle_spread,
     average_batch,
     average_step,
+    flood_batch,
+    flood_step,
     leader_consensus_batch,
     leader_consensus_step,
     pi_step,
@@ -167,3 +169,24 @@ def test_pi_projection_keeps_bounds_and_fixed_components() -> None:
     np.testing.assert_allclose(t1[[0, 1, 3]], [np.pi, 0.3, 1.0])
     assert t1[2] == 0.5, "v_l is not free: it stays"
     np.testing.assert_array_equal(z1, 0.0)
+
+
+def test_flooding_reaches_exact_agreement_within_the_diameter_and_equals_per_agent_rounds() -> None:
+    n = 9
+    g = _path(n)  # diameter n − 1
+    rng = np.random.default_rng(8)
+    values = rng.normal(size=(n, 7))
+    owner = np.arange(n)
+    for r in range(n - 1):
+        heard = g.nbr >= 0
+        new_v, new_o = flood_batch(values, owner, g.nbr, heard)
+        for i in range(n):
+            js = g.nbr[i, : g.deg[i]]
+            v1, o1 = flood_step(values[i], owner[i], values[js], owner[js])
+            np.testing.assert_array_equal(new_v[i], v1)
+            assert new_o[i] == o1
+        values, owner = new_v, new_o
+        if r < n - 2:
+            assert owner.max() > 0, "the farthest agent has not heard agent 0 yet"
+    np.testing.assert_array_equal(owner, 0)
+    np.testing.assert_array_equal(values, np.tile(values[0], (n, 1)))

@@ -5,7 +5,12 @@ unicycle followers tracking an arc-moving virtual leader through the ε-point co
 that negotiates the leader's motion and the formation's rotation and scale by distributed optimization.
 """
 
+import os
 from importlib.metadata import PackageNotFoundError, version
+
+# numba's OpenMP threads spin between parallel calls by default; on a robot's shared cores (or a loaded
+# machine) that spinning makes a 0.3 ms kernel call take 15 ms. Sleep instead, unless the user chose.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 try:
     __version__ = version("formation-mpc")

@@ -131,6 +131,35 @@ def average_batch(
     return values + (gain / (1.0 + heard.sum(axis=1)))[:, None] * diff
 
 
+def flood_step(
+    values: ArrayLike, owner: int, values_nbrs: ArrayLike, owners_nbrs: ArrayLike
+) -> tuple[NDArray[np.float64], int]:
+    """One agent's min-id flooding round: (values (d,), owner) of the lowest owner id among itself and heard.
+
+    Started with owner = own id, after as many rounds as the graph's diameter every agent of a connected
+    graph holds the values of its lowest-id agent exactly: agreement, not an average. At an agreed fixed
+    point of the PI rounds it changes nothing.
+    """
+    owners = np.asarray(owners_nbrs, dtype=np.int64).reshape(-1)
+    if owners.size == 0 or owners.min() >= owner:
+        return np.asarray(values, dtype=float).copy(), int(owner)
+    k = int(np.argmin(owners))
+    return np.asarray(values_nbrs, dtype=float).reshape(owners.size, -1)[k].copy(), int(owners[k])
+
+
+def flood_batch(
+    values: NDArray[np.float64], owner: NDArray[np.int64], nbr: NDArray[np.int64], heard: NDArray[np.bool_]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """`flood_step` for N agents: values (N, d), owner (N,) int; nbr (N, K) padded −1, heard (N, K)."""
+    big = np.iinfo(np.int64).max
+    cand = np.where(heard, owner[np.where(heard, nbr, 0)], big)  # (N, K) owners heard
+    k = np.argmin(cand, axis=1)
+    best = cand[np.arange(cand.shape[0]), k]
+    take = best < owner
+    src = np.where(take, nbr[np.arange(nbr.shape[0]), k], np.arange(nbr.shape[0]))
+    return values[src], np.where(take, best, owner)
+
+
 def spread(values: NDArray[np.float64], alive: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
     """Per-component disagreement max_i x_c − min_i x_c over alive agents: (d,) for values (N, d)."""
     v = values if alive is None else values[alive]

@@ -28,6 +28,7 @@ from formation_mpc.consensus import (
     angle_spread,
     average_batch,
     average_step,
+    flood_batch,
     leader_consensus_batch,
     leader_consensus_step,
     pi_step,
@@ -47,7 +48,8 @@ class MPCSettings:
     cost: weights and horizon (steps, dt); field: obstacle field and cost band; free: (4,) bool over
     (Ψ, γ, v_l, ω_l); bounds: (4, 2) box for θ; gradient_clip: bound on each agent's gradient norm;
     gains: PI gains and step α; rounds: communication rounds per cycle (PI rounds + agreement rounds);
-    agreement_rounds: how many of the last rounds only average; consensus_gain: leader-pose averaging gain;
+    agreement_rounds: how many of the last rounds only agree (no gradient), by local averaging or by min-id
+    flooding (`agreement`); consensus_gain: leader-pose averaging gain;
     delta_execute: cycle length [s].
     """
 
@@ -59,6 +61,7 @@ class MPCSettings:
     gains: PIGains = dataclasses.field(default_factory=PIGains)
     rounds: int = 40
     agreement_rounds: int = 0
+    agreement: str = "average"  #: "average" (local averaging) or "flood" (adopt the lowest id's values)
     consensus_gain: float = 1.0
     delta_execute: float = 0.4
 
@@ -124,8 +127,15 @@ class TeamMPC:
         live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
         cost = 0.0
         n_pi = st.rounds - st.agreement_rounds
+        owner = np.arange(self.n_agents)
         for r in range(st.rounds):
             heard = round_mask(graph, rng)
+            if r >= n_pi and st.agreement == "flood":
+                both = np.concatenate([self.theta, self.leader_est], axis=1)
+                both, owner = flood_batch(both, owner, graph.nbr, heard)
+                self.theta = np.where(live[:, None], both[:, :4], self.theta)
+                self.leader_est = np.where(live[:, None], both[:, 4:], self.leader_est)
+                continue
             if r < n_pi:
                 j, g = problem.evaluate(self.theta, self.leader_est)
                 cost = float(j[live].sum())

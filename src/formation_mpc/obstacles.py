@@ -63,12 +63,14 @@ def avoid(px, py, ux, uy, obstacles, active, n_active, field):
     inv_band = 1.0 / field.d_inf
     for k in range(n_active):
         o = active[k]
+        ex = px[0] - obstacles[o, 0]
+        ey = py[0] - obstacles[o, 1]
+        if math.sqrt(ex * ex + ey * ey + _TINY) - (obstacles[o, 2] + field.margin) >= field.d_inf:
+            continue  # outside the band: weight and its derivatives are exactly zero (tested in plain floats)
         dx = d.addc(px, -obstacles[o, 0])
         dy = d.addc(py, -obstacles[o, 1])
         dist = d.sqrt(d.addc(d.add(d.mul(dx, dx), d.mul(dy, dy)), _TINY))
         clear = d.addc(dist, -(obstacles[o, 2] + field.margin))
-        if clear[0] >= field.d_inf:
-            continue  # outside the band: weight and its derivatives are exactly zero
         w = d.addc(d.neg(d.smoothstep(d.scale(clear, inv_band))), 1.0)
         nx = d.div(dx, dist)
         ny = d.div(dy, dist)
@@ -93,6 +95,10 @@ def proximity_cost(qx, qy, obstacles, active, n_active, field):
     inv_band = 1.0 / field.d_cost
     for k in range(n_active):
         o = active[k]
+        ex = qx[0] - obstacles[o, 0]
+        ey = qy[0] - obstacles[o, 1]
+        if math.sqrt(ex * ex + ey * ey + _TINY) - (obstacles[o, 2] + field.margin) >= field.d_cost:
+            continue  # outside the cost band: the hinge and its slope are exactly zero
         dx = d.addc(qx, -obstacles[o, 0])
         dy = d.addc(qy, -obstacles[o, 1])
         dist = d.sqrt(d.addc(d.add(d.mul(dx, dx), d.mul(dy, dy)), _TINY))

@@ -67,7 +67,7 @@ class TeamSetup:
         settings = MPCSettings(
             cost=cost, field=scn.field_params(), free=scn.free_mask(), bounds=scn.bounds_array(),
             gradient_clip=scn.mpc.gradient_clip, gains=PIGains(opt.k_G, opt.k_P, opt.k_I, opt.step),
-            rounds=opt.rounds, agreement_rounds=getattr(opt, "agreement_rounds", 0),
+            rounds=opt.rounds, agreement_rounds=opt.agreement_rounds, agreement=opt.agreement,
             consensus_gain=opt.consensus_gain, delta_execute=scn.mpc.delta_execute,
         )  # fmt: skip
         g = scn.graph

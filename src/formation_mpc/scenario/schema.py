@@ -182,7 +182,8 @@ class Optimizer:
     k_I: float = 1.5  #: integral consensus gain [-]
     step: float = 0.01  #: α, integration step per communication round [s]
     rounds: int = 40  #: communication rounds per MPC cycle
-    agreement_rounds: int = 0  #: of those, the last ones that only average θ and the leader pose (no gradient)
+    agreement_rounds: int = 0  #: of those, the last ones that only agree on θ and the leader pose (no gradient)
+    agreement: str = "average"  #: how: average (local averaging) | flood (adopt the lowest id heard, exact)
     consensus_gain: float = 1.0  #: leader-pose consensus gain per round [-]
 
 
@@ -750,6 +751,9 @@ def _mpc(raw: Any, world: World) -> MPC:
     )
 
 
+AGREEMENT_METHODS = ("average", "flood")
+
+
 def _optimizer(raw: Any) -> Optimizer:
     s = _Section(raw, "optimizer", Optimizer)
     rounds = integer(s.get("rounds"), s.path_of("rounds"), ge=1)
@@ -765,6 +769,7 @@ def _optimizer(raw: Any) -> Optimizer:
         step=s.number("step", gt=0.0),
         rounds=rounds,
         agreement_rounds=agreement,
+        agreement=choice(s.get("agreement"), s.path_of("agreement"), AGREEMENT_METHODS),
         consensus_gain=s.number("consensus_gain", ge=0.0),
     )
 

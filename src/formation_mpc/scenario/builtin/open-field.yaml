@@ -46,7 +46,7 @@ optimizer:
   step: 0.05              # alpha: PI integration step per round (the ODE's time step, not the round's wall time)
   rounds: 40              # per cycle: one round every 0.01 s of delta_execute = 0.4 s
   agreement_rounds: 25    # the last 25 rounds only average theta and the leader pose: the disagreement at the
-                          # switch then stays below 1e-3 (measured: 2.5e-4 in paper-line); 15 PI rounds remain
+                          # switch then stays below 1e-3 (measured: 1e-4 in paper-line); 15 PI rounds remain
   consensus_gain: 1.0
 graph:
   kind: range
