@@ -193,7 +193,7 @@ class NumpyRollout:
         along = np.cos(psi_l) * to_gx + np.sin(psi_l) * to_gy
         j_head = 1.0 - along * (1.0 / np.sqrt(dist2 + _GOAL_DELTA2))
         j_goal = 0.5 * dist2
-        total = (cost.rho_obstacle * dt) * j_obs
+        total = cost.rho_obstacle * j_obs
         total = total + cost.rho_scale * j_scale
         total = total + cost.rho_formation * j_form
         total = total + cost.rho_heading * j_head

@@ -5,15 +5,19 @@ Sec. III-A, ALGORITHM.md §3) over H steps of dt from its predicted state x_0^i 
 pose at t_0: leader arc → desired point → ε-point control with obstacle field and saturation →
 exact unicycle step — the very `follower.closed_loop_step` the plant runs. The cost is
 
-    J_i = ρ_1 Σ_k dt Σ_o c(clearance_o(q_k))          obstacle proximity over the horizon
+    J_i = ρ_1 Σ_k Σ_o c(clearance_o(q_k))             obstacle proximity, summed over the horizon's H steps
         + ρ_2 ½ (γ − γ_desired)²                       scaling
         + ρ_3 ½ ‖q(T) − q_fd(T)‖²                      formation tracking at the horizon's end
         + ρ_4 (1 − h(ψ_l(T)) · ĝ(T))                   leader heading toward the goal, ĝ the unit vector q_l → goal
         + ρ_5 ½ ‖q_l(T) − q_goal‖²                     goal distance (paper footnote 3; free v_l, no obstacles)
 
-(forms reconstructed, ALGORITHM.md §3). The rollout runs in forward-mode dual arithmetic, so the
-gradient is the exact derivative of the *discretized* rollout (saturation contributes zero slope
-where active, which is exact almost everywhere).
+(forms reconstructed, ALGORITHM.md §3). The proximity term is the usual discrete-time stage cost, a sum over
+the rollout steps, not a dt-weighted integral: with the integral it is 1/dt = 20 times weaker against the
+terminal terms, and in the paper's "all ones" GT trial the team then keeps desired points inside obstacles
+for seconds (max formation error 0.79 m, worse than "leader only"; 0.30 m with the sum).
+
+The rollout runs in forward-mode dual arithmetic, so the gradient is the exact derivative of the
+*discretized* rollout (saturation contributes zero slope where active, which is exact almost everywhere).
 
 **Bounded gradients.** The exact gradient can be huge for outer agents of a large formation (their
 desired speed grows with the offset) and the PI optimizer needs it bounded (paper Sec. III-A). The
@@ -126,7 +130,7 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
     along = d.add(d.mul(d.cos(psi_l), to_gx), d.mul(d.sin(psi_l), to_gy))
     j_head = d.addc(d.neg(d.div(along, d.sqrt(d.addc(dist2, _GOAL_DELTA2)))), 1.0)
     j_goal = d.scale(dist2, 0.5)
-    total = d.scale(j_obs, cost.rho_obstacle * dt)
+    total = d.scale(j_obs, cost.rho_obstacle)
     total = d.add(total, d.scale(j_scale, cost.rho_scale))
     total = d.add(total, d.scale(j_form, cost.rho_formation))
     total = d.add(total, d.scale(j_head, cost.rho_heading))
