@@ -37,8 +37,12 @@ def test_every_builtin_runs_a_few_cycles_with_finite_values(name: str) -> None:
     assert r.cycle_time.shape == (3,)
     assert r.poses.shape == (121, setup.n_agents, 3)
     for k, v in r.arrays().items():
-        if v.dtype.kind == "f" and k != "inputs":
+        if v.dtype.kind == "f" and k not in ("inputs", "min_clearance"):
             assert np.all(np.isfinite(v)), k
+    if setup.obstacles.shape[0]:
+        assert np.all(np.isfinite(r.min_clearance))
+    else:
+        assert np.all(r.min_clearance == np.inf), "no obstacles: clearance is inf by definition"
     assert np.all(np.isfinite(r.inputs[:-1]))
 
 

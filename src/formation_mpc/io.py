@@ -43,7 +43,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
     pos = result.poses[:, :, :2]
     fe = formation_error(pos, result.tau, times=result.time).summary()
     ne = naive_error(pos, result.desired, times=result.time).summary()
-    sep = min_separation(pos)
+    sep = result.min_separation if result.min_separation.shape == result.time.shape else min_separation(pos)
     k = int(np.argmin(sep))
     d, i, j = closest_pair(pos[k])
     t_end = float(result.time[-1])

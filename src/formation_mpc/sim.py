@@ -19,8 +19,9 @@ from numpy.typing import NDArray
 from formation_mpc.centralized import solve_centralized
 from formation_mpc.consensus import PIGains
 from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges
+from formation_mpc.metrics import min_separation
 from formation_mpc.mpc import CycleLog, MPCSettings, TeamMPC
-from formation_mpc.obstacles import reachable
+from formation_mpc.obstacles import clearance, reachable
 from formation_mpc.plant import plant_step
 from formation_mpc.rollout import CostParams, RolloutProblem
 from formation_mpc.scenario import Scenario
@@ -100,6 +101,10 @@ class RunResult:
     obstacles: NDArray[np.float64]
     waypoints: NDArray[np.float64]
     reached: bool  # the last waypoint was reached
+    min_clearance: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    # (T,) closest agent centre to an obstacle surface per logged step [m] (inf without obstacles)
+    min_separation: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    # (T,) closest pair of agent centres per logged step [m]
     wall_time: float = 0.0
 
     def arrays(self) -> dict[str, NDArray]:
@@ -190,13 +195,16 @@ def simulate(setup: TeamSetup, progress: Callable[[float, float], None] | None =
     rec_p.append(poses)
     rec_u.append(np.full((n, 2), np.nan))
     rec_d.append(_desired_points(team, t, setup.tau))
+    poses_log = np.array(rec_p)
     return RunResult(
-        time=np.array(rec_t), poses=np.array(rec_p), inputs=np.array(rec_u), desired=np.array(rec_d),
+        time=np.array(rec_t), poses=poses_log, inputs=np.array(rec_u), desired=np.array(rec_d),
         cycle_time=np.array(cycle_t), theta=np.array([lg.theta for lg in logs]),
         leader=np.array([lg.leader for lg in logs]), theta_spread=np.array([lg.theta_spread for lg in logs]),
         leader_spread=np.array([lg.leader_spread for lg in logs]), team_cost=np.array([lg.cost for lg in logs]),
         goal=np.array(goals), waypoint_index=np.array(wp_idx, dtype=np.int64), tau=setup.tau,
         obstacles=setup.obstacles, waypoints=setup.waypoints, reached=reached,
+        min_clearance=clearance(poses_log[:, :, :2], setup.obstacles),
+        min_separation=min_separation(poses_log[:, :, :2]),
         wall_time=_time.perf_counter() - wall0,
     )  # fmt: skip
 
