@@ -338,3 +338,86 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as err:
         print(f"formation-mpc {args.command}: error: {err}", file=sys.stderr)
         return 1
+
+
+# --- distributed runtime (issue 6) ------------------------------------------------------------------------
+
+
+def _add_node(sub: Any) -> None:
+    p = sub.add_parser(
+        "node",
+        help="run ONE robot of a scenario as its own process (Zenoh peer)",
+        description="One robot: its simulated unicycle, its Algorithm 1 state, a Zenoh transport on loopback. "
+        "Prints READY when its peers are alive; the start time comes from --start-at or a 'START EPOCH' stdin line.",
+    )
+    p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
+    p.add_argument("--id", type=int, required=True, help="this robot's agent id (0..N-1)")
+    p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
+    p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
+    p.add_argument("--connect-ports", default="", help="comma-separated loopback ports of the other peers")
+    p.add_argument("--lockstep", action="store_true", help="lock-step mode (simulated time, full waits)")
+    p.add_argument("--start-at", default="stdin", help="epoch seconds of cycle 0, or 'stdin' (default)")
+    p.add_argument("--drop", type=finite_float, default=0.0, help="drop probability of received messages")
+    p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
+    p.add_argument("--pose-every", type=count_at_least_1, default=None, help="POSE every k plant steps")
+    p.add_argument("--wait", type=positive_float, default=60.0, help="bound of every wait [s] (default 60)")
+    p.add_argument("--lease-ms", type=int, default=500, help="Zenoh link lease [ms] (default 500)")
+    p.add_argument("--rejoin", action="store_true", help="join a running team (adopt a neighbour's values)")
+    p.add_argument("--log", type=Path, default=None, help="JSON-lines event log file")
+    p.set_defaults(func=_cmd_node)
+
+
+def _cmd_node(args: argparse.Namespace) -> int:
+    from formation_mpc.runtime.launch import node_main
+
+    return node_main(args)
+
+
+def _add_launch(sub: Any) -> None:
+    p = sub.add_parser(
+        "launch",
+        help="run a scenario with one node per robot plus a recorder; writes the same files as `run`",
+        description="zenoh: one node process per robot on loopback (multicast off); inproc: nodes as threads of "
+        "this process. The recorder and goal broadcaster run in this process. A team key is generated per run.",
+    )
+    p.add_argument("scenario", metavar="SCENARIO_OR_FILE")
+    p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default results/<name>-launch)")
+    p.add_argument("--duration", type=positive_float, default=None, help="cut the run to this many seconds")
+    p.add_argument("--lockstep", action="store_true", help="lock-step mode (reproduces `run` exactly)")
+    p.add_argument("--drop", type=finite_float, default=0.0, help="drop probability of received messages")
+    p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_launch)
+
+
+def _cmd_launch(args: argparse.Namespace) -> int:
+    from formation_mpc.runtime.launch import launch_zenoh, run_inproc
+
+    if not 0.0 <= args.drop < 1.0:
+        raise ValueError(f"--drop must be in [0, 1), got {args.drop}")
+    if args.transport == "inproc":
+        res = run_inproc(args.scenario, args.overrides, args.out, duration=args.duration, lockstep=args.lockstep,
+                         drop_p=args.drop, seed=args.seed)  # fmt: skip
+    else:
+        res = launch_zenoh(args.scenario, args.overrides, args.out, duration=args.duration, lockstep=args.lockstep,
+                           drop_p=args.drop, seed=args.seed)  # fmt: skip
+    s = res.summary
+    if args.json:
+        print(json.dumps(s))
+        return 0
+    print(
+        f"{s['cycles']} cycles, {s['simulated_time_s']:.1f} s; final waypoint reached: "
+        f"{'yes' if s['final_waypoint_reached'] else 'NO'}; formation error mean {s['formation_mean_distance_m']:.4f} m"
+    )
+    print(f"wrote {res.out / 'run.npz'}, {res.out / 'run.json'}, {res.out / 'summary.json'}")
+    return 0
+
+
+SUBCOMMANDS += [_add_node, _add_launch]
+
+if __name__ == "__main__":  # `python -m formation_mpc.cli`, how `launch` starts its node processes
+    sys.exit(main())

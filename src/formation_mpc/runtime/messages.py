@@ -7,15 +7,22 @@ Two kinds of message travel between robot processes:
   time t_0, the cycle index and the round index inside the cycle.
 * POSE, at a low rate: the sender's measured pose (x, y, ψ) and its applied input (v, ω), used for the
   communication-range graph and for recording.
+* SWITCH, once per cycle right after the switch at t_0: the values the sender now executes (θ̄, the leader
+  pose at t_0), its cost J_i at the cycle's last PI round, the cycle index and the waypoint index it used. The
+  goal broadcaster and the recorder listen to it; nodes ignore it.
+* GOAL, once per cycle from the goal broadcaster (the only central act): the waypoint index to steer to from
+  the given cycle on, and whether the last waypoint has been reached.
 
 Layout (little-endian, ``struct``, no padding)::
 
     header  <4s B B I I Q d>   magic b"FMPC", version, kind, team id, sender id, sequence, time [s]   30 B
     ROUND   <4d 3d 3d I H>     theta, leader pose, x_0, cycle index, round index                      86 B
     POSE    <3d 2d>            pose, inputs                                                           40 B
+    SWITCH  <4d 3d d I I>      executed theta, leader pose at t_0, cost (may be NaN), cycle, waypoint 72 B
+    GOAL    <I I B>            from-cycle index, waypoint index, reached flag (0/1)                    9 B
     trailer 16 B               HMAC-SHA256(team key, header + body), truncated to 16 bytes
 
-A ROUND message is 132 bytes, a POSE message 86 bytes.
+A ROUND message is 132 bytes, a POSE message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes.
 
 Why a 16-byte tag: HMAC-SHA256 truncated to 128 bits is the standard HMAC-SHA-256-128 (RFC 4868; RFC 2104
 sec. 5 and NIST SP 800-107 allow truncation down to half the hash length). An online forger gets one guess
@@ -48,10 +55,14 @@ MIN_KEY_BYTES = 16
 _HEADER = struct.Struct("<4sBBIIQd")
 _ROUND_BODY = struct.Struct("<4d3d3dIH")
 _POSE_BODY = struct.Struct("<3d2d")
+_SWITCH_BODY = struct.Struct("<4d3ddII")
+_GOAL_BODY = struct.Struct("<IIB")
 
 HEADER_BYTES = _HEADER.size
 ROUND_BYTES = _HEADER.size + _ROUND_BODY.size + MAC_BYTES
 POSE_BYTES = _HEADER.size + _POSE_BODY.size + MAC_BYTES
+SWITCH_BYTES = _HEADER.size + _SWITCH_BODY.size + MAC_BYTES
+GOAL_BYTES = _HEADER.size + _GOAL_BODY.size + MAC_BYTES
 
 _U16 = 0xFFFF
 _U32 = 0xFFFF_FFFF
@@ -65,6 +76,8 @@ class Kind(enum.IntEnum):
 
     ROUND = 1
     POSE = 2
+    SWITCH = 3
+    GOAL = 4
 
 
 class Drop(enum.StrEnum):
@@ -195,7 +208,68 @@ class PoseMessage:
         _set(self, "inputs", _floats("inputs", self.inputs, 2))
 
 
-Message = RoundMessage | PoseMessage
+@dataclass(frozen=True, slots=True)
+class SwitchMessage:
+    """What one agent executes from a switch on (sent once per cycle, right after the switch at t_0).
+
+    team_id, sender, seq, time: as in `RoundMessage` (time = t_0 [s]); theta: the executed (Ψ, γ, v_l, ω_l);
+    leader_pose: the executed leader pose (x [m], y [m], ψ_l [rad]) at t_0; cost: the sender's J_i at the cycle's
+    last PI round (NaN if none ran); cycle: index of the cycle that ended; waypoint: the waypoint index it used.
+    """
+
+    team_id: int
+    sender: int
+    seq: int
+    time: float
+    theta: tuple[float, float, float, float]
+    leader_pose: tuple[float, float, float]
+    cost: float
+    cycle: int
+    waypoint: int
+    kind: ClassVar[Kind] = Kind.SWITCH
+
+    def __post_init__(self) -> None:
+        _set = object.__setattr__
+        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
+        _set(self, "sender", _uint("sender", self.sender, _U32))
+        _set(self, "seq", _uint("seq", self.seq, _U64))
+        _set(self, "time", _floats("time", (self.time,), 1)[0])
+        _set(self, "theta", _floats("theta", self.theta, 4))
+        _set(self, "leader_pose", _floats("leader_pose", self.leader_pose, 3))
+        _set(self, "cost", _floats("cost", (self.cost,), 1)[0])
+        _set(self, "cycle", _uint("cycle", self.cycle, _U32))
+        _set(self, "waypoint", _uint("waypoint", self.waypoint, _U32))
+
+
+@dataclass(frozen=True, slots=True)
+class GoalMessage:
+    """The goal broadcast: steer to waypoint `waypoint` from cycle `cycle` on; `reached`: the last one was reached.
+
+    team_id, sender, seq, time: as in `RoundMessage` (the sender is the broadcaster's id).
+    """
+
+    team_id: int
+    sender: int
+    seq: int
+    time: float
+    cycle: int
+    waypoint: int
+    reached: bool
+    kind: ClassVar[Kind] = Kind.GOAL
+
+    def __post_init__(self) -> None:
+        _set = object.__setattr__
+        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
+        _set(self, "sender", _uint("sender", self.sender, _U32))
+        _set(self, "seq", _uint("seq", self.seq, _U64))
+        _set(self, "time", _floats("time", (self.time,), 1)[0])
+        _set(self, "cycle", _uint("cycle", self.cycle, _U32))
+        _set(self, "waypoint", _uint("waypoint", self.waypoint, _U32))
+        if not isinstance(self.reached, bool):
+            raise ValueError(f"reached must be a bool, got {self.reached!r}")
+
+
+Message = RoundMessage | PoseMessage | SwitchMessage | GoalMessage
 
 
 def _mac(key: bytes, signed: bytes) -> bytes:
@@ -224,10 +298,31 @@ def encode_pose(msg: PoseMessage, key: bytes) -> bytes:
     return signed + _mac(check_key(key), signed)
 
 
+def encode_switch(msg: SwitchMessage, key: bytes) -> bytes:
+    """Returns the SWITCH_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+    if not isinstance(msg, SwitchMessage):
+        raise ValueError(f"encode_switch needs a SwitchMessage, got {type(msg).__name__}")
+    signed = _header(Kind.SWITCH, msg) + _SWITCH_BODY.pack(*msg.theta, *msg.leader_pose, msg.cost, msg.cycle,
+                                                           msg.waypoint)  # fmt: skip
+    return signed + _mac(check_key(key), signed)
+
+
+def encode_goal(msg: GoalMessage, key: bytes) -> bytes:
+    """Returns the GOAL_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+    if not isinstance(msg, GoalMessage):
+        raise ValueError(f"encode_goal needs a GoalMessage, got {type(msg).__name__}")
+    signed = _header(Kind.GOAL, msg) + _GOAL_BODY.pack(msg.cycle, msg.waypoint, int(msg.reached))
+    return signed + _mac(check_key(key), signed)
+
+
 def encode(msg: Message, key: bytes) -> bytes:
-    """Returns the wire form of a ROUND or POSE message (dispatching to `encode_round` / `encode_pose`)."""
+    """Returns the wire form of any message (dispatching to `encode_round`, `encode_pose`, ...)."""
     if isinstance(msg, RoundMessage):
         return encode_round(msg, key)
+    if isinstance(msg, SwitchMessage):
+        return encode_switch(msg, key)
+    if isinstance(msg, GoalMessage):
+        return encode_goal(msg, key)
     return encode_pose(msg, key)
 
 
@@ -280,8 +375,21 @@ def _all_finite(values: tuple[float, ...]) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _theta_in_range(theta: tuple[float, ...], lim: Limits) -> bool:
+    Psi, gamma, v_l, omega_l = theta
+    return (
+        abs(Psi) <= lim.angle_bound
+        and lim.gamma_min <= gamma <= lim.gamma_max
+        and abs(v_l) <= lim.v_max
+        and abs(omega_l) <= lim.omega_max
+    )
+
+
 def _pose_in_range(pose: tuple[float, ...], lim: Limits) -> bool:
     return abs(pose[0]) <= lim.world_bound and abs(pose[1]) <= lim.world_bound and abs(pose[2]) <= lim.angle_bound
+
+
+_LENGTHS = {Kind.ROUND: ROUND_BYTES, Kind.POSE: POSE_BYTES, Kind.SWITCH: SWITCH_BYTES, Kind.GOAL: GOAL_BYTES}
 
 
 class Decoder:
@@ -350,12 +458,10 @@ class Decoder:
             return self._drop(Drop.BAD_MAGIC)
         if version != VERSION:
             return self._drop(Drop.BAD_VERSION)
-        if kind_byte == Kind.ROUND:
-            kind, expected = Kind.ROUND, ROUND_BYTES
-        elif kind_byte == Kind.POSE:
-            kind, expected = Kind.POSE, POSE_BYTES
-        else:
+        if kind_byte not in _LENGTHS:
             return self._drop(Drop.BAD_KIND)
+        kind = Kind(kind_byte)
+        expected = _LENGTHS[kind]
         if len(buf) != expected:
             return self._drop(Drop.BAD_LENGTH)
         if team != self.team_id:
@@ -371,24 +477,31 @@ class Decoder:
             theta, leader, x0 = v[0:4], v[4:7], v[7:10]
             if not (math.isfinite(t) and _all_finite(v[0:10])):
                 return self._drop(Drop.NON_FINITE)
-            Psi, gamma, v_l, omega_l = theta
-            if not (
-                abs(Psi) <= lim.angle_bound
-                and lim.gamma_min <= gamma <= lim.gamma_max
-                and abs(v_l) <= lim.v_max
-                and abs(omega_l) <= lim.omega_max
-                and _pose_in_range(leader, lim)
-                and _pose_in_range(x0, lim)
-            ):
+            if not (_theta_in_range(theta, lim) and _pose_in_range(leader, lim) and _pose_in_range(x0, lim)):
                 return self._drop(Drop.OUT_OF_RANGE)
             msg = RoundMessage(team, sender, seq, t, theta, leader, x0, v[10], v[11])
-        else:
+        elif kind is Kind.POSE:
             v = _POSE_BODY.unpack_from(buf, HEADER_BYTES)
             if not (math.isfinite(t) and _all_finite(v)):
                 return self._drop(Drop.NON_FINITE)
             if not (_pose_in_range(v[0:3], lim) and abs(v[3]) <= lim.v_max and abs(v[4]) <= lim.omega_max):
                 return self._drop(Drop.OUT_OF_RANGE)
             msg = PoseMessage(team, sender, seq, t, v[0:3], v[3:5])
+        elif kind is Kind.SWITCH:
+            v = _SWITCH_BODY.unpack_from(buf, HEADER_BYTES)
+            # the cost may be NaN (no PI round ran) but not infinite
+            if not (math.isfinite(t) and _all_finite(v[0:7]) and not math.isinf(v[7])):
+                return self._drop(Drop.NON_FINITE)
+            if not (_theta_in_range(v[0:4], lim) and _pose_in_range(v[4:7], lim)):
+                return self._drop(Drop.OUT_OF_RANGE)
+            msg = SwitchMessage(team, sender, seq, t, v[0:4], v[4:7], v[7], v[8], v[9])
+        else:
+            v = _GOAL_BODY.unpack_from(buf, HEADER_BYTES)
+            if not math.isfinite(t):
+                return self._drop(Drop.NON_FINITE)
+            if v[2] > 1:
+                return self._drop(Drop.OUT_OF_RANGE)
+            msg = GoalMessage(team, sender, seq, t, v[0], v[1], bool(v[2]))
 
         if isinstance(now, bool) or not isinstance(now, int | float):
             return self._drop(Drop.STALE)

@@ -1,0 +1,372 @@
+"""`formation-mpc launch`: one node per robot plus the recorder, then the same run files as `formation-mpc run`.
+
+Transports:
+
+* ``zenoh``: one `formation-mpc node` *process* per robot (own process group), each a Zenoh peer listening on
+  its own loopback port and dialling every other; the recorder (with the goal broadcaster) runs in the
+  launcher's process as a passive Zenoh peer. Start handshake: every node prints ``READY`` once its session is
+  open, its kernels are loaded and it sees all its peers; the launcher then writes ``START <epoch>`` to every
+  node's stdin. Every process is stopped on exit, Ctrl-C or failure (SIGTERM to its group, bounded wait, then
+  SIGKILL).
+* ``inproc``: the nodes run as *threads* of the launcher's process on one `InProcBus` (tests, single host);
+  the same Node code, the GIL serializes them, so use it for lock-step runs.
+
+A team key is generated per run (``OUT/team.key``, mode 0600) and handed to the nodes as a key file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from formation_mpc.io import write_run
+from formation_mpc.runtime.keys import generate_key
+from formation_mpc.runtime.node import BROADCASTER_ID, Node
+from formation_mpc.runtime.recorder import Recorder
+from formation_mpc.runtime.transport import InProcBus
+from formation_mpc.scenario import load_scenario
+from formation_mpc.sim import RunResult, TeamSetup
+
+TEAM = "team"
+
+
+@dataclass
+class LaunchResult:
+    """What a launch produced: the recorded run, the summary written, per-node event logs."""
+
+    result: RunResult
+    summary: dict[str, Any]
+    out: Path
+    events: dict[int, list[dict]] = field(default_factory=dict)
+    recorder_drops: dict[str, int] = field(default_factory=dict)
+
+
+def _setup(scenario: str, overrides: list[str], duration: float | None) -> tuple[Any, TeamSetup]:
+    scn = load_scenario(scenario, list(overrides) + ([f"world.duration={duration}"] if duration else []))
+    return scn, TeamSetup.from_scenario(scn)
+
+
+def run_inproc(
+    scenario: str,
+    overrides: list[str] = (),  # type: ignore[assignment]
+    out: Path | None = None,
+    *,
+    duration: float | None = None,
+    lockstep: bool = True,
+    drop_p: float = 0.0,
+    seed: int = 0,
+    pose_every: int | None = None,
+    timeout_s: float = 600.0,
+) -> LaunchResult:
+    """All nodes as threads on one `InProcBus`; returns the recorded run (written to `out` if given)."""
+    scn, setup = _setup(scenario, list(overrides), duration)
+    key = os.urandom(32)
+    bus = InProcBus(drop_p=0.0)
+    faulty = InProcBus(drop_p=drop_p, seed=seed) if drop_p > 0 else bus
+    del faulty  # drops act on what each node receives: wrap per node below
+    start = time.time() + 1.0
+    rec = Recorder(setup, bus.connect(BROADCASTER_ID), key, TEAM, lockstep=lockstep, start_time=start)
+    events: dict[int, list[dict]] = {i: [] for i in range(setup.n_agents)}
+    transports = []
+    for i in range(setup.n_agents):
+        tr = bus.connect(i)
+        if drop_p > 0:
+            import random
+
+            from formation_mpc.runtime.transport import FaultyTransport
+
+            tr = FaultyTransport(tr, drop_p, 0.0, random.Random(f"{seed}/{i}"))
+        transports.append(tr)
+    nodes = [Node(setup, i, transports[i], key, TEAM, lockstep=lockstep, start_time=start, pose_every=pose_every,
+                  log=events[i].append) for i in range(setup.n_agents)]  # fmt: skip
+    errors: list[BaseException] = []
+
+    def _run(node: Node) -> None:
+        try:
+            node.run()
+        except BaseException as exc:  # reported by the launcher
+            errors.append(exc)
+        finally:
+            node.transport.close()
+
+    wall0 = time.perf_counter()
+    threads = [threading.Thread(target=_run, args=(nd,), daemon=True) for nd in nodes]
+    for th in threads:
+        th.start()
+    end = time.monotonic() + timeout_s
+    while any(th.is_alive() for th in threads) and time.monotonic() < end and not errors:
+        rec.pump()
+        time.sleep(0.0005)
+    rec.pump()
+    if errors:
+        raise errors[0]
+    if any(th.is_alive() for th in threads):
+        raise TimeoutError(f"in-process launch did not finish within {timeout_s} s")
+    result = rec.result(wall_time=time.perf_counter() - wall0)
+    out = out if out is not None else Path("results") / f"{scn.name}-launch"
+    summary = write_run(out, result, scn.to_dict(), scn.seed, {"transport": "inproc", "lockstep": lockstep})
+    return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()})
+
+
+# --------------------------------------------------------------------------------------------- processes
+
+
+def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports: list[int], *, lockstep: bool,
+              drop_p: float, seed: int, pose_every: int | None, start_at: str, log_file: Path,
+              lease_ms: int) -> list[str]:  # fmt: skip
+    cmd = [sys.executable, "-m", "formation_mpc.cli", "node", "--scenario", scenario, "--id", str(i),
+           "--transport", "zenoh", "--key-file", str(key_file), "--listen-port", str(ports[i]),
+           "--connect-ports", ",".join(str(p) for j, p in enumerate(ports) if j != i),
+           "--drop", str(drop_p), "--seed", str(seed), "--start-at", start_at, "--log", str(log_file),
+           "--lease-ms", str(lease_ms)]  # fmt: skip
+    for o in overrides:
+        cmd += ["--set", o]
+    if lockstep:
+        cmd.append("--lockstep")
+    if pose_every:
+        cmd += ["--pose-every", str(pose_every)]
+    return cmd
+
+
+def _stop(procs: list[subprocess.Popen], wait_s: float = 3.0) -> None:
+    """SIGTERM every process group, wait boundedly, then SIGKILL what is left."""
+    for p in procs:
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+    end = time.monotonic() + wait_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=wait_s)
+
+
+class ProcessTeam:
+    """The node processes of one Zenoh launch; `kill(i)` / `restart(i)` for fault tests; `stop()` ends all."""
+
+    def __init__(self, scenario: str, overrides: list[str], out: Path, *, lockstep: bool, drop_p: float, seed: int,
+                 pose_every: int | None, n_agents: int, lease_ms: int = 500) -> None:  # fmt: skip
+        from formation_mpc.runtime.zenoh_transport import free_loopback_ports
+
+        self.scenario, self.overrides, self.out = scenario, list(overrides), out
+        self.lockstep, self.drop_p, self.seed, self.pose_every = lockstep, drop_p, seed, pose_every
+        self.n = n_agents
+        self.lease_ms = lease_ms
+        out.mkdir(parents=True, exist_ok=True)
+        self.key_file = out / "team.key"
+        if self.key_file.exists():
+            self.key_file.unlink()
+        self.key = generate_key(self.key_file)
+        self.ports = free_loopback_ports(n_agents + 1)
+        self.procs: dict[int, subprocess.Popen] = {}
+        self.start_time: float | None = None
+        self.logs: dict[int, Path] = {}
+
+    def spawn(self, i: int, start_at: str = "stdin", restart: int = 0) -> subprocess.Popen:
+        log = self.out / "nodes" / f"node-{i}{'-r' + str(restart) if restart else ''}.jsonl"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self.logs[i] = log
+        cmd = _node_cmd(self.scenario, self.overrides, i, self.key_file, self.ports, lockstep=self.lockstep,
+                        drop_p=self.drop_p, seed=self.seed + 1000 * restart, pose_every=self.pose_every,
+                        start_at=start_at, log_file=log, lease_ms=self.lease_ms)  # fmt: skip
+        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        with open(log.with_suffix(".err"), "w") as err:  # the child keeps its own copy of the descriptor
+            p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env,
+                                 start_new_session=True, text=True)  # fmt: skip
+        self.procs[i] = p
+        return p
+
+    def wait_ready(self, ids: list[int], timeout_s: float) -> None:
+        """Block until every node in ids printed READY (bounded); RuntimeError naming the missing ones."""
+        pending: dict[Any, int] = {self.procs[i].stdout: i for i in ids}
+        end = time.monotonic() + timeout_s
+        while pending:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(f"nodes {sorted(pending.values())} not ready within {timeout_s} s")
+            for i in pending.values():
+                if self.procs[i].poll() is not None:
+                    raise RuntimeError(f"node {i} exited with code {self.procs[i].returncode} before it was ready "
+                                       f"(see {self.logs[i].with_suffix('.err')})")  # fmt: skip
+            ready, _, _ = select.select(list(pending), [], [], min(left, 0.2))
+            for f in ready:
+                line = f.readline()
+                if line.strip() == "READY":
+                    del pending[f]
+
+    def start(self, ids: list[int], margin_s: float = 0.5) -> float:
+        self.start_time = time.time() + margin_s
+        for i in ids:
+            stdin = self.procs[i].stdin
+            assert stdin is not None
+            stdin.write(f"START {self.start_time!r}\n")
+            stdin.flush()
+        return self.start_time
+
+    def kill(self, i: int) -> float:
+        """SIGKILL node i (a crash); returns the wall time of the kill."""
+        p = self.procs[i]
+        t = time.time()
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=5)
+        return t
+
+    def running(self) -> list[int]:
+        return [i for i, p in self.procs.items() if p.poll() is None]
+
+    def stop(self) -> None:
+        _stop(list(self.procs.values()))
+
+
+def read_events(path: Path) -> list[dict]:
+    """The JSON-lines events a node wrote."""
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def launch_zenoh(
+    scenario: str,
+    overrides: list[str] = (),  # type: ignore[assignment]
+    out: Path | None = None,
+    *,
+    duration: float | None = None,
+    lockstep: bool = False,
+    drop_p: float = 0.0,
+    seed: int = 0,
+    pose_every: int | None = None,
+    ready_timeout_s: float = 120.0,
+    timeout_s: float = 600.0,
+    during: Any = None,
+) -> LaunchResult:
+    """One node process per robot over Zenoh plus the recorder here; returns the recorded run.
+
+    during: optional callable(team: ProcessTeam, recorder: Recorder) called repeatedly while the run goes (fault
+    injection in tests); it must return quickly.
+    """
+    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
+
+    ov = list(overrides) + ([f"world.duration={duration}"] if duration else [])
+    scn, setup = _setup(scenario, ov, None)
+    out = out if out is not None else Path("results") / f"{scn.name}-launch"
+    team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
+                       n_agents=setup.n_agents)  # fmt: skip
+    rec_tr = None
+    try:
+        rec_tr = ZenohTransport(TEAM, BROADCASTER_ID, loopback_endpoint(team.ports[-1]),
+                                [loopback_endpoint(p) for p in team.ports[:-1]], announce=False)  # fmt: skip
+        for i in range(setup.n_agents):
+            team.spawn(i)
+        team.wait_ready(list(range(setup.n_agents)), ready_timeout_s)
+        time.sleep(0.3)  # the nodes' subscriptions reach the recorder
+        start = team.start(list(range(setup.n_agents)))
+        rec = Recorder(setup, rec_tr, team.key, TEAM, lockstep=lockstep, start_time=start)
+        wall0 = time.perf_counter()
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            rec.pump()
+            if during is not None:
+                during(team, rec)
+            if not team.running():
+                break
+            time.sleep(0.001)
+        else:
+            raise TimeoutError(f"launch did not finish within {timeout_s} s")
+        time.sleep(0.2)
+        rec.pump()
+        failed = [i for i, p in team.procs.items() if p.returncode not in (0, -signal.SIGKILL)]
+        if failed:
+            raise RuntimeError(f"nodes {failed} failed; see {out / 'nodes'}")
+        result = rec.result(wall_time=time.perf_counter() - wall0)
+        summary = write_run(out, result, scn.to_dict(), scn.seed,
+                            {"transport": "zenoh", "lockstep": lockstep, "drop_p": drop_p})  # fmt: skip
+        events = {i: read_events(p) for i, p in team.logs.items()}
+        return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()})
+    finally:
+        team.stop()
+        if rec_tr is not None:
+            rec_tr.close()
+
+
+# --------------------------------------------------------------------------------------------- one node
+
+
+def node_main(args: Any) -> int:
+    """`formation-mpc node`: one robot's process over Zenoh (see the module docstring for the handshake)."""
+    import random
+
+    import numpy as np
+
+    from formation_mpc.mpc import AgentMPC
+    from formation_mpc.runtime.keys import load_team_key
+    from formation_mpc.runtime.transport import FaultyTransport
+    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
+
+    if args.transport != "zenoh":
+        raise ValueError("--transport inproc runs nodes as threads of one process: use `formation-mpc launch "
+                         "SCENARIO --transport inproc`")  # fmt: skip
+    scn = load_scenario(args.scenario, list(args.overrides))
+    setup = TeamSetup.from_scenario(scn)
+    key = load_team_key(args.key_file)
+    log_f = open(args.log, "a") if args.log else None  # noqa: SIM115 - closed in finally
+
+    def log(event: dict) -> None:
+        if log_f is not None:
+            log_f.write(json.dumps(event) + "\n")
+            log_f.flush()
+
+    def _term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
+    tr: Any = ZenohTransport(TEAM, args.id, loopback_endpoint(args.listen_port), connect, lease_ms=args.lease_ms)
+    try:
+        if args.drop > 0:
+            tr = FaultyTransport(tr, args.drop, 0.0, random.Random(f"{args.seed}/{args.id}"))
+        node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every, log=log,
+                    wait_s=args.wait)  # fmt: skip
+        # load the compiled kernels before the clock starts
+        warm = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
+        warm.begin_cycle(node.robot.predict(warm.leader_exec, warm.theta_exec, 0.0, 2), 0.4, setup.tau[args.id],
+                         setup.limits[args.id], setup.waypoints[0], setup.obstacles)  # fmt: skip
+        warm.round(np.zeros((0, 4)), np.zeros((0, 3)), 0)
+        if not args.rejoin:
+            end = time.monotonic() + args.wait
+            while len(node.alive()) < setup.n_agents - 1:
+                if time.monotonic() > end:
+                    raise RuntimeError(f"agent {args.id}: peers not all alive within {args.wait} s")
+                time.sleep(0.01)
+        print("READY", flush=True)
+        if args.start_at == "stdin":
+            ready, _, _ = select.select([sys.stdin], [], [], args.wait)
+            line = sys.stdin.readline() if ready else ""
+            if not line.startswith("START "):
+                raise RuntimeError(f"agent {args.id}: no START line on stdin within {args.wait} s")
+            node.start_time = float(line.split()[1])
+        else:
+            node.start_time = float(args.start_at)
+        if args.rejoin:
+            node.rejoin()
+        log({"event": "start", "wall": time.time(), "start_time": node.start_time})
+        node.run()
+        return 0
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        tr.close()
+        if log_f is not None:
+            log_f.close()

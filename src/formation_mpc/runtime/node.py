@@ -1,0 +1,414 @@
+"""One robot's process: its plant interface, its `AgentMPC`, a transport and a decoder (Algorithm 1 per robot).
+
+Each cycle c (t = c δ_execute, t_0 = t + δ_execute) a node
+
+1. predicts its pose x_0 at t_0 with its executed values (`plant_step` for N = 1, its own model) and publishes
+   its POSE at t;
+2. takes as neighbours the alive peers (liveliness) whose latest authenticated pose is within the scenario's
+   communication range (kind "range"; kind "complete": every alive peer) — in lock-step mode exactly the
+   simulator's range graph of the poses at t;
+3. runs the rounds: publish ROUND (θ^i, leader estimate, x_0, c, r), collect the neighbours' ROUND messages of
+   (c, r) — waiting boundedly; missing ones count as dropped — and calls `AgentMPC.round` with them in
+   ascending id order;
+4. executes the current values on its robot until t_0, switches, publishes SWITCH, and takes the goal of the
+   next cycle from the goal broadcaster's GOAL message.
+
+Timing: in lock-step mode (`lockstep=True`) time is the simulated t and every wait is for the full set of
+expected messages (the messages are the tick barrier), bounded by `wait_s`; in wall-clock mode cycle c starts
+at `start_time + c δ_execute` (epoch seconds) and round r ends at a deadline spread over 80 % of the cycle.
+
+`GoalBroadcaster` is the only central act (ALGORITHM.md §5): it listens to the SWITCH reports and publishes the
+waypoint index of the next cycle.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation_mpc.mpc import AgentMPC
+from formation_mpc.obstacles import reachable
+from formation_mpc.plant import plant_step
+from formation_mpc.runtime.messages import (
+    Decoder,
+    Drop,
+    GoalMessage,
+    Limits,
+    PoseMessage,
+    RoundMessage,
+    SequenceCounter,
+    SwitchMessage,
+    encode,
+    team_id,
+)
+from formation_mpc.runtime.transport import Transport
+from formation_mpc.sim import TeamSetup
+
+#: Agent id of the goal broadcaster / recorder on the team's transport (above every robot id).
+BROADCASTER_ID = 0xFFFF_FF00
+#: Fraction of a cycle the rounds may use in wall-clock mode (the rest is margin for the switch).
+ROUND_BUDGET = 0.8
+_POLL_S = 0.0005
+
+
+class NodeError(RuntimeError):
+    """A node could not go on (e.g. a lock-step wait ran out of time); the message says which."""
+
+
+class RobotInterface(Protocol):
+    """A robot's pose source and command sink, as a node drives it.
+
+    `pose()` returns the measured pose (3,) [m, m, rad]; `execute(leader_exec, theta_exec, s, dt)` applies the
+    closed-loop control of the executed values for one plant step dt [s] at time s [s] since the switch and
+    returns the input applied (2,) [m/s, rad/s].
+    """
+
+    def pose(self) -> NDArray[np.float64]: ...
+
+    def execute(self, leader_exec: NDArray[np.float64], theta_exec: NDArray[np.float64], s: float,
+                dt: float) -> NDArray[np.float64]: ...  # fmt: skip
+
+
+class SimulatedRobot:
+    """Software in the loop: one unicycle stepped with `plant_step` (N = 1), the simulator's plant."""
+
+    def __init__(self, setup: TeamSetup, agent_id: int, pose0: NDArray[np.float64] | None = None) -> None:
+        self.setup = setup
+        self.i = agent_id
+        self._pose = np.array(setup.poses0[agent_id] if pose0 is None else pose0, dtype=float).reshape(1, 3)
+        st = setup.mpc
+        self.reach = setup.limits[agent_id : agent_id + 1, 2] * (st.delta_execute * 2 + st.cost.steps * st.cost.dt)
+        self.reach = self.reach + setup.limits[agent_id : agent_id + 1, 0]
+        self.cull()
+
+    def cull(self) -> None:
+        """Re-select the obstacles this robot can meet this cycle and the next horizon (once per cycle)."""
+        self.active, self.count = reachable(self._pose[:, :2], self.reach, self.setup.obstacles, self.setup.mpc.field)
+
+    def pose(self) -> NDArray[np.float64]:
+        return self._pose[0].copy()
+
+    def predict(self, leader_exec, theta_exec, s0: float, steps: int) -> NDArray[np.float64]:
+        """The pose (3,) after `steps` plant steps from now under the executed values (the robot's own model)."""
+        x = self._pose
+        for k in range(steps):
+            x, _ = self._step(x, leader_exec, theta_exec, s0 + k * self.setup.plant_dt)
+        return np.asarray(x[0], dtype=float)
+
+    def _step(self, x, leader_exec, theta_exec, s):
+        i, su = self.i, self.setup
+        return plant_step(x, leader_exec[None, :], theta_exec[None, :], np.array([s]), su.plant_dt,
+                          su.tau[i : i + 1], su.limits[i : i + 1], su.obstacles, self.active, self.count,
+                          su.mpc.field)  # fmt: skip
+
+    def execute(self, leader_exec, theta_exec, s: float, dt: float) -> NDArray[np.float64]:
+        self._pose, u = self._step(self._pose, leader_exec, theta_exec, s)
+        return np.asarray(u[0], dtype=float)
+
+
+@dataclass
+class NodeStats:
+    """What a node counts: decoder drops per reason, rounds with missing neighbour messages, events (JSON-able)."""
+
+    missing: int = 0
+    rounds: int = 0
+    events: list[dict] = field(default_factory=list)
+
+
+class Node:
+    """Agent `agent_id` of the team task `setup`, talking through `transport` under the team `key`.
+
+    lockstep: simulated time, full waits (the equivalence mode); start_time: epoch seconds of cycle 0 in
+    wall-clock mode; pose_every: publish POSE every k plant steps (default: 4 per cycle); wait_s: bound of
+    each lock-step wait [s]; robot: the plant interface (default `SimulatedRobot`); n_cycles: stop after this
+    many cycles (default: the scenario's duration); log: called with event dicts (peer joins/leaves, ...).
+    """
+
+    def __init__(
+        self,
+        setup: TeamSetup,
+        agent_id: int,
+        transport: Transport,
+        key: bytes,
+        team: str = "team",
+        *,
+        lockstep: bool = True,
+        start_time: float | None = None,
+        pose_every: int | None = None,
+        wait_s: float = 30.0,
+        robot: SimulatedRobot | None = None,
+        n_cycles: int | None = None,
+        log: Callable[[dict], None] | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        if setup.graph.kind not in ("range", "complete"):
+            raise ValueError(f"graph.kind {setup.graph.kind!r} is not supported by nodes; use 'range' or 'complete'")
+        if not 0 <= agent_id < setup.n_agents:
+            raise ValueError(f"--id {agent_id} is outside 0..{setup.n_agents - 1} for this scenario")
+        self.setup = setup
+        self.i = agent_id
+        self.transport = transport
+        self.key = key
+        self.team = team_id(team)
+        self.lockstep = lockstep
+        st = setup.mpc
+        self.spc = round(st.delta_execute / setup.plant_dt)
+        self.pose_every = pose_every or max(1, self.spc // 4)
+        if self.spc % self.pose_every:
+            raise ValueError(f"pose_every {self.pose_every} must divide the {self.spc} plant steps of a cycle")
+        self.start_time = start_time
+        self.wait_s = wait_s
+        self.clock = clock
+        self.robot = robot or SimulatedRobot(setup, agent_id)
+        self.agent = AgentMPC(st, setup.theta0, setup.leader0)
+        self.n_cycles = n_cycles if n_cycles is not None else int(np.ceil(setup.duration / st.delta_execute - 1e-9))
+        vmax = float(np.max(setup.limits[:, 2])) * 10 + 10
+        limits = Limits(v_max=vmax, omega_max=float(np.max(setup.limits[:, 3])) * 10 + 10)
+        age = 1e9 if lockstep else 2.0 * st.delta_execute
+        self.decoder = Decoder(team, key, age, limits, max_future_s=1e9 if lockstep else st.delta_execute)
+        self.seq = SequenceCounter()
+        self.stats = NodeStats()
+        self.log = log or (lambda event: None)
+        self.poses: dict[int, PoseMessage] = {}
+        self.cycle_poses: dict[tuple[int, int], PoseMessage] = {}  # (sender, plant step) at cycle starts
+        self.rounds: dict[tuple[int, int], dict[int, RoundMessage]] = {}
+        self.switches: dict[int, SwitchMessage] = {}
+        self.goal = GoalMessage(self.team, BROADCASTER_ID, 0, 0.0, 0, 0, False)
+        self.cycle = 0
+        self.u = np.zeros(2)
+        self._known_peers: set[int] = set()
+
+    # -- time and messages -------------------------------------------------------------------------------------
+
+    def now(self, t_sim: float) -> float:
+        """Team-clock time [s] (since the start): the simulated t in lock-step mode, else the wall clock."""
+        if self.lockstep or self.start_time is None:
+            return t_sim
+        return self.clock() - self.start_time
+
+    def alive(self) -> set[int]:
+        """The robot peers currently alive (ids of this scenario only); logs joins and leaves."""
+        peers = {j for j in self.transport.alive_peers() if j < self.setup.n_agents}
+        for j in sorted(peers - self._known_peers):
+            self.log({"event": "peer_join", "peer": j, "wall": self.clock()})
+        for j in sorted(self._known_peers - peers):
+            self.log({"event": "peer_leave", "peer": j, "wall": self.clock()})
+            self.decoder.forget(j)
+        self._known_peers = peers
+        return peers
+
+    def pump(self, t_sim: float) -> None:
+        """Decode and file everything received (authentication failures are counted by the decoder)."""
+        now = self.now(t_sim)
+        for data in self.transport.receive():
+            msg = self.decoder.decode(data, now)
+            if isinstance(msg, Drop):
+                continue
+            if isinstance(msg, RoundMessage):
+                if msg.cycle >= self.cycle and msg.sender < self.setup.n_agents:
+                    self.rounds.setdefault((msg.cycle, msg.round_index), {})[msg.sender] = msg
+            elif isinstance(msg, PoseMessage):
+                if msg.sender < self.setup.n_agents:
+                    self.poses[msg.sender] = msg
+                    k = round(msg.time / self.setup.plant_dt)
+                    if self.lockstep and k % self.spc == 0 and k >= self.cycle * self.spc:
+                        self.cycle_poses[(msg.sender, k)] = msg
+            elif isinstance(msg, SwitchMessage):
+                if msg.sender < self.setup.n_agents:
+                    self.switches[msg.sender] = msg
+            elif msg.cycle >= self.goal.cycle:
+                self.goal = msg
+
+    def _wait(self, done: Callable[[], bool], t_sim: float, deadline: float | None, what: str) -> bool:
+        """Pump until done() or the deadline (team clock, wall mode) / wait_s (lock-step); returns done()."""
+        limit = time.monotonic() + self.wait_s
+        while True:
+            self.pump(t_sim)
+            if done():
+                return True
+            if deadline is not None and self.now(t_sim) >= deadline:
+                return False
+            if time.monotonic() >= limit:
+                if self.lockstep:
+                    raise NodeError(f"agent {self.i}: no {what} within {self.wait_s} s (lock-step)")
+                return False
+            time.sleep(_POLL_S)
+
+    def _publish_pose(self, t: float, pose: NDArray[np.float64], u: NDArray[np.float64]) -> None:
+        msg = PoseMessage(self.team, self.i, self.seq.next(), t, tuple(pose), tuple(u))
+        self.transport.publish_pose(encode(msg, self.key))
+
+    # -- joining -----------------------------------------------------------------------------------------------
+
+    def rejoin(self, deadline_s: float = 5.0) -> bool:
+        """A restarted node: zero integral, adopt a neighbour's executed θ and leader pose (its SWITCH report).
+
+        Returns True if one was heard within deadline_s [s] wall time (else it keeps its own values).
+        """
+        end = time.monotonic() + deadline_s
+        while time.monotonic() < end:
+            self.pump(self.now(0.0))
+            peers = self.alive()
+            heard = [m for j, m in self.switches.items() if j in peers]
+            if heard:
+                m = max(heard, key=lambda s: (s.cycle, -s.sender))
+                self.agent.join(m.theta, m.leader_pose, t_switch=m.time)
+                self.cycle = m.cycle + 1
+                self.log({"event": "rejoined", "from": m.sender, "cycle": self.cycle, "wall": self.clock()})
+                return True
+            time.sleep(0.01)
+        return False
+
+    # -- one cycle ---------------------------------------------------------------------------------------------
+
+    def neighbours(self, t: float) -> list[int]:
+        """Ascending ids of the alive peers within communication range of this robot's pose at t."""
+        peers = self.alive()
+        poses = self.poses
+        if self.lockstep:
+            # the poses at exactly t: a peer out of range may already be further on
+            k = round(t / self.setup.plant_dt)
+            self._wait(lambda: all((j, k) in self.cycle_poses for j in peers), t, None, f"POSE of cycle {self.cycle}")
+            poses = {j: self.cycle_poses.pop((j, k)) for j in peers}
+        if self.setup.graph.kind == "complete":
+            return sorted(peers)
+        me = self.robot.pose()[:2]
+        r = self.setup.graph.range
+        out = []
+        for j in sorted(peers):
+            p = poses.get(j)
+            if p is not None and math.hypot(p.pose[0] - me[0], p.pose[1] - me[1]) <= r:
+                out.append(j)
+        return out
+
+    def run_cycle(self) -> bool:
+        """One cycle of Algorithm 1; returns False when the run is over (last waypoint reached or duration)."""
+        su, st, a, c = self.setup, self.setup.mpc, self.agent, self.cycle
+        t = c * st.delta_execute
+        t0 = t + st.delta_execute
+        if not self.lockstep:
+            self._sleep_until(t)
+        self.robot.cull()
+        x0 = self.robot.predict(a.leader_exec, a.theta_exec, t - a.t_switch, self.spc)
+        step = 0
+        step = self._advance(t, step, 1)  # the pose at t is published (with its input) before the rounds
+        nbrs = self.neighbours(t)
+        goal = su.waypoints[min(self.goal.waypoint, len(su.waypoints) - 1)]
+        a.begin_cycle(x0, t0, su.tau[self.i], su.limits[self.i], goal, su.obstacles)
+        for r in range(st.rounds):
+            t_r = t + r * st.delta_execute / st.rounds
+            msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta), tuple(a.leader_est),
+                               tuple(x0), c, r)  # fmt: skip
+            self.transport.publish_round(encode(msg, self.key))
+            deadline = None if self.lockstep else t + (r + 1) * ROUND_BUDGET * st.delta_execute / st.rounds
+            box = self.rounds.setdefault((c, r), {})
+            self._wait(functools.partial(self._heard_all, box, nbrs), t_r, deadline, f"ROUND {c}/{r}")
+            heard = [j for j in nbrs if j in box]
+            self.stats.rounds += 1
+            self.stats.missing += len(nbrs) - len(heard)
+            th = np.array([box[j].theta for j in heard]).reshape(-1, 4)
+            ld = np.array([box[j].leader_pose for j in heard]).reshape(-1, 3)
+            a.round(th, ld, r)
+            del self.rounds[(c, r)]
+            if not self.lockstep:
+                due = int((self.now(t_r) - t) / su.plant_dt)
+                step = self._advance(t, step, min(max(due, step), self.spc))
+        step = self._advance(t, step, self.spc)
+        if not self.lockstep:
+            self._sleep_until(t0)
+        a.switch(t0)
+        sw = SwitchMessage(self.team, self.i, self.seq.next(), self.now(t0), tuple(a.theta_exec), tuple(a.leader_exec),
+                           a.cost, c, self.goal.waypoint)  # fmt: skip
+        self.transport.publish_round(encode(sw, self.key))
+        self.cycle = c + 1
+        # the goal of the next cycle: broadcast once the leader estimates of this switch are in
+        if self.lockstep:
+            self._wait(lambda: self.goal.cycle >= c + 1, t0, None, f"GOAL of cycle {c + 1}")
+        else:
+            self._wait(lambda: self.goal.cycle >= c + 1, t0, t0 + 0.1 * st.delta_execute, "GOAL")
+        return not (self.goal.reached and self.goal.cycle >= c + 1) and self.cycle < self.n_cycles
+
+    def _heard_all(self, box: dict[int, RoundMessage], want: list[int]) -> bool:
+        if self.lockstep:
+            return all(j in box for j in want)
+        alive = self.alive()  # a neighbour that left is not waited for
+        return all(j in box or j not in alive for j in want)
+
+    def _advance(self, t: float, step: int, to: int) -> int:
+        """Execute plant steps step..to−1 of the cycle starting at t, publishing POSE every pose_every steps."""
+        su, a = self.setup, self.agent
+        k0 = round(t / su.plant_dt)
+        for k in range(step, to):
+            tk = t + k * su.plant_dt
+            pose = self.robot.pose()
+            self.u = self.robot.execute(a.leader_exec, a.theta_exec, tk - a.t_switch, su.plant_dt)
+            if (k0 + k) % self.pose_every == 0:
+                self._publish_pose(self.now(tk) if not self.lockstep else tk, pose, self.u)
+        return max(step, to)
+
+    def _sleep_until(self, t_team: float) -> None:
+        assert self.start_time is not None
+        while True:
+            self.pump(t_team)
+            left = self.start_time + t_team - self.clock()
+            if left <= 0:
+                return
+            time.sleep(min(left, 0.002))
+
+    def run(self) -> None:
+        """Cycles until the last waypoint is reached or the duration is over; publishes the final POSE."""
+        if not self.lockstep and self.start_time is None:
+            raise ValueError("wall-clock mode needs a start time (--start-at)")
+        if not self.lockstep:  # started late (or restarted): begin with the next whole cycle
+            late = self.now(0.0) / self.setup.mpc.delta_execute
+            if late > self.cycle:
+                self.cycle = int(late) + 1
+        while self.run_cycle():
+            pass
+        t = self.cycle * self.setup.mpc.delta_execute
+        self._publish_pose(self.now(t) if not self.lockstep else t, self.robot.pose(), np.zeros(2))
+        self.log({"event": "done", "cycle": self.cycle, "drops": {str(k): v for k, v in self.decoder.drops.items()},
+                  "missing": self.stats.missing, "rounds": self.stats.rounds, "wall": self.clock()})  # fmt: skip
+
+
+class GoalBroadcaster:
+    """The only central act: from the agents' SWITCH reports of cycle c, the waypoint index of cycle c + 1.
+
+    The goal advances when the mean of the executed leader positions (over the reporting agents, in id order —
+    the simulator's mean) is within the waypoint radius; at the last waypoint it reports `reached`.
+    """
+
+    def __init__(self, setup: TeamSetup, transport: Transport, key: bytes, team: str = "team") -> None:
+        self.setup = setup
+        self.transport = transport
+        self.key = key
+        self.team = team_id(team)
+        self.seq = SequenceCounter()
+        self.wp = 0
+        self.reached = False
+        self.decided = -1  # last cycle decided
+
+    def decide(self, cycle: int, reports: dict[int, SwitchMessage], t: float) -> GoalMessage:
+        """Decide and publish the goal of cycle + 1 from the reports of `cycle` (agent id → SWITCH)."""
+        su = self.setup
+        lead = np.array([reports[j].leader_pose[:2] for j in sorted(reports)])
+        if (
+            not self.reached
+            and lead.size
+            and np.linalg.norm(lead.mean(axis=0) - su.waypoints[self.wp]) <= (su.waypoint_radius)
+        ):
+            if self.wp == len(su.waypoints) - 1:
+                self.reached = True
+            else:
+                self.wp += 1
+        msg = GoalMessage(self.team, BROADCASTER_ID, self.seq.next(), t, cycle + 1, self.wp, self.reached)
+        self.transport.publish_round(encode(msg, self.key))
+        self.decided = cycle
+        return msg
