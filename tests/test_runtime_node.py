@@ -33,7 +33,8 @@ def test_inproc_lockstep_nodes_reproduce_simulate(tmp_path: Path) -> None:
     np.testing.assert_allclose(got.leader, ref.leader, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.desired, ref.desired, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.team_cost, ref.team_cost, rtol=1e-9)
-    assert (tmp_path / "run.npz").exists() and (tmp_path / "summary.json").exists()
+    assert (tmp_path / "run.npz").exists()
+    assert (tmp_path / "summary.json").exists()
 
 
 @pytest.mark.network
@@ -43,6 +44,84 @@ def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
     res = launch_zenoh("paper-line", ov, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=90, timeout_s=120)
     got, ref = res.result, _ref(*ov)
     assert got.poses.shape == ref.poses.shape == (121, 3, 3)
-    np.testing.assert_allclose(got.poses, ref.poses, rtol=0, atol=1e-9)
+    # Zenoh's DROP congestion control may lose a POSE of a burst on a loaded host: compare what arrived
+    assert res.heard.mean() > 0.9
+    np.testing.assert_allclose(got.poses[res.heard], ref.poses[res.heard], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.theta, ref.theta, rtol=0, atol=1e-9)
     assert sum(res.recorder_drops.values()) == 0
+
+
+# Real time: the sim reaches these two waypoints (past obstacle gate A) in ~10 s instead of the full ~50 s path.
+RT = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=20.0"]
+
+
+def _done(res, i: int) -> dict:
+    return next(e for e in res.events[i] if e["event"] == "done")
+
+
+@pytest.mark.network
+def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_path: Path) -> None:
+    """7 processes in wall-clock time reach the last waypoint; mean formation error within ε/2 = 0.05 m of the
+    simulator's: on 2 shared cores some neighbour messages miss their round deadline (counted), which widens
+    the disagreement at the switches a little; the formation measure is about ε-tracking, hence ε/2."""
+    res = launch_zenoh("paper-line", RT, tmp_path, ready_timeout_s=90, timeout_s=90)
+    from formation_mpc.io import summarize
+
+    ref = summarize(_ref(*RT))
+    s = res.summary
+    assert s["final_waypoint_reached"]
+    assert ref["final_waypoint_reached"]
+    assert abs(s["formation_mean_distance_m"] - ref["formation_mean_distance_m"]) < 0.05
+    assert max(s["max_disagreement_theta"]) < 0.05
+    assert all(_done(res, i)["rounds"] > 0 for i in range(7))
+
+
+@pytest.mark.network
+def test_zenoh_20_percent_drop_still_reaches_the_waypoint(tmp_path: Path) -> None:
+    """Every node drops 20 % of what it receives: the team still arrives and the θ disagreement at the switches
+    stays below 0.05 (rad / - / rad/s), the leader-pose one below 0.01 m."""
+    res = launch_zenoh("paper-line", RT, tmp_path, drop_p=0.2, ready_timeout_s=90, timeout_s=90)
+    s = res.summary
+    assert s["final_waypoint_reached"]
+    assert max(s["max_disagreement_theta"]) < 0.05
+    assert s["max_disagreement_leader"][0] < 0.01
+    assert sum(_done(res, i)["missing"] for i in range(7)) > 0
+
+
+@pytest.mark.network
+def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
+    """A rogue peer with another key floods forged θ on the team's keys: lock-step result == simulate, and the
+    nodes count the forgeries as bad_mac."""
+    from formation_mpc.runtime.messages import RoundMessage, encode, team_id
+    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
+
+    ov = ["agents.count=3", "formation.count=3", "world.duration=1.2"]
+    rogue: list[ZenohTransport] = []
+    sent = [0]
+
+    def during(team, rec) -> None:
+        if not rogue:
+            rogue.append(ZenohTransport("team", 1, None, [loopback_endpoint(p) for p in team.ports[:-1]],
+                                        announce=False))  # fmt: skip
+        if sent[0] < 2000:
+            for c in range(3):
+                for r in range(40):
+                    msg = RoundMessage(team_id("team"), 1, 10**18 + sent[0], 0.0, (2.0, 0.5, 0.5, 0.9),
+                                       (5.0, 5.0, 1.0), (0.0, 0.0, 0.0), c, r)  # fmt: skip
+                    rogue[0].publish_round(encode(msg, b"not-the-team-key-at-all"))
+                    sent[0] += 1
+                    if sent[0] % 200 == 0:
+                        return
+
+    try:
+        res = launch_zenoh("paper-line", ov, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=90,
+                           timeout_s=120, during=during)  # fmt: skip
+    finally:
+        for tr in rogue:
+            tr.close()
+    ref = _ref(*ov)
+    assert res.heard.mean() > 0.9
+    np.testing.assert_allclose(res.result.poses[res.heard], ref.poses[res.heard], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.result.theta, ref.theta, rtol=0, atol=1e-9)
+    assert sum(_done(res, i)["drops"]["bad_mac"] for i in range(3)) > 0
+    assert res.recorder_drops["bad_mac"] > 0

@@ -49,6 +49,7 @@ class LaunchResult:
     out: Path
     events: dict[int, list[dict]] = field(default_factory=dict)
     recorder_drops: dict[str, int] = field(default_factory=dict)
+    heard: Any = None  # (T, N) bool: pose samples the recorder received (the rest carried forward)
 
 
 def _setup(scenario: str, overrides: list[str], duration: float | None) -> tuple[Any, TeamSetup]:
@@ -115,7 +116,7 @@ def run_inproc(
     result = rec.result(wall_time=time.perf_counter() - wall0)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     summary = write_run(out, result, scn.to_dict(), scn.seed, {"transport": "inproc", "lockstep": lockstep})
-    return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()})
+    return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard)
 
 
 # --------------------------------------------------------------------------------------------- processes
@@ -294,7 +295,7 @@ def launch_zenoh(
         summary = write_run(out, result, scn.to_dict(), scn.seed,
                             {"transport": "zenoh", "lockstep": lockstep, "drop_p": drop_p})  # fmt: skip
         events = {i: read_events(p) for i, p in team.logs.items()}
-        return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()})
+        return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard)
     finally:
         team.stop()
         if rec_tr is not None:

@@ -62,6 +62,7 @@ class Recorder:
         self.first_report: dict[int, float] = {}
         self.goals: dict[int, GoalMessage] = {}
         self.done = False
+        self.heard = np.zeros((0, setup.n_agents), dtype=bool)
 
     def now(self) -> float:
         if self.lockstep or self.start_time is None:
@@ -110,10 +111,12 @@ class Recorder:
         poses = np.full((len(steps), n, 3), np.nan)
         inputs = np.full((len(steps), n, 2), np.nan)
         last = su.poses0.copy()
+        self.heard = np.zeros((len(steps), n), dtype=bool)  # which (time, agent) samples arrived (others carried)
         for row, k in enumerate(steps):
             for j, (p, u) in self.poses[k].items():
                 last[j] = p
                 inputs[row, j] = u
+                self.heard[row, j] = True
             poses[row] = last
         if steps:
             inputs[-1] = np.nan  # the final row: no input applied from it (as in `simulate`)
