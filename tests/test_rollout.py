@@ -67,7 +67,9 @@ def _configs(kind: str, n: int, seed: int):
 @pytest.mark.parametrize("kind", ["generic", "near_obstacles", "omega_near_zero", "saturated"])
 def test_gradient_matches_central_differences(kind: str) -> None:
     n = 64
-    problem, theta = _configs(kind, n, seed=hash(kind) % 2**32)
+    # a fixed seed per kind (str hashes are randomized per process)
+    seed = {"generic": 1, "near_obstacles": 2, "omega_near_zero": 3, "saturated": 4}[kind]
+    problem, theta = _configs(kind, n, seed=seed)
     if kind == "near_obstacles":
         assert np.all(problem.count[:12] > 0), "the obstacle configurations must see obstacles"
     _, grad = problem.evaluate(theta)

@@ -35,7 +35,7 @@ def test_every_builtin_runs_a_few_cycles_with_finite_values(name: str) -> None:
     setup = _setup(name, "world.duration=1.2")
     r = simulate(setup)
     assert r.cycle_time.shape == (3,)
-    assert r.poses.shape == (121, setup.n_agents, 3)
+    assert r.poses.shape == (-(-120 // setup.log_every) + 1, setup.n_agents, 3)
     for k, v in r.arrays().items():
         if v.dtype.kind == "f" and k not in ("inputs", "min_clearance"):
             assert np.all(np.isfinite(v)), k

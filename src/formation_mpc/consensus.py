@@ -73,17 +73,20 @@ def pi_step_batch(
     free: ArrayLike,
     bounds: ArrayLike,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """`pi_step` for N agents at once: theta, z, grad (N, 4); nbr (N, K) padded −1, deg (N,), heard (N, K)."""
+    """`pi_step` for N agents at once: theta, z, grad (N, 4); nbr (N, K) padded −1, deg (N,), heard (N, K).
+
+    bounds: (4, 2) shared, or (N, 4, 2) per agent (a cycle's trust region around its executed θ̄).
+    """
     dis = laplacian_apply_masked(nbr, deg, heard, np.ascontiguousarray(theta))
     return _pi_update(theta, z, grad, dis, gains, free, bounds)
 
 
 def _pi_update(theta, z, grad, dis, gains: PIGains, free, bounds):
     free = np.asarray(free, dtype=bool)
-    bounds = np.asarray(bounds, dtype=float)
+    bounds = np.asarray(bounds, dtype=float)  # (4, 2), or per agent (N, 4, 2)
     a = gains.step
     new = theta - a * (gains.k_G * grad + gains.k_P * dis + gains.k_I * z)
-    new = np.where(free, np.clip(new, bounds[:, 0], bounds[:, 1]), theta)
+    new = np.where(free, np.clip(new, bounds[..., 0], bounds[..., 1]), theta)
     z_new = np.where(free, z + a * dis, z)
     return new, z_new
 

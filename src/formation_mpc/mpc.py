@@ -64,6 +64,8 @@ class MPCSettings:
     agreement: str = "average"  #: "average" (local averaging) or "flood" (adopt the lowest id's values)
     consensus_gain: float = 1.0
     delta_execute: float = 0.4
+    #: (4,) largest change of each θ component in one cycle, relative to the executed value (inf: none)
+    rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
 
 
 @dataclass
@@ -125,6 +127,7 @@ class TeamMPC:
         goal_rows = np.broadcast_to(np.asarray(goal, dtype=float), (self.n_agents, 2))
         problem = RolloutProblem(x0, self.leader_est, tau, limits, goal_rows, obstacles, st.field, st.cost, st.free)
         live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
+        bounds = self.cycle_bounds()
         cost = 0.0
         n_pi = st.rounds - st.agreement_rounds
         owner = np.arange(self.n_agents)
@@ -141,7 +144,7 @@ class TeamMPC:
                 cost = float(j[live].sum())
                 g = bound_gradient(g, st.gradient_clip)
                 theta, z = pi_step_batch(self.theta, self.z, g, graph.nbr, graph.deg, heard, st.gains, st.free,
-                                         st.bounds)  # fmt: skip
+                                         bounds)  # fmt: skip
             else:
                 theta = np.where(st.free, average_batch(self.theta, graph.nbr, heard), self.theta)
                 z = self.z
@@ -150,6 +153,15 @@ class TeamMPC:
             self.z = np.where(live[:, None], z, self.z)
             self.leader_est = np.where(live[:, None], leader, self.leader_est)
         return cost
+
+    def cycle_bounds(self) -> NDArray[np.float64]:
+        """This cycle's box for θ: the settings' bounds, or (N, 4, 2) around the executed θ̄ under rate limits."""
+        st = self.settings
+        if np.all(np.isinf(st.rate_limit)):
+            return st.bounds
+        lo = np.maximum(st.bounds[:, 0], self.theta_exec - st.rate_limit)
+        hi = np.minimum(st.bounds[:, 1], self.theta_exec + st.rate_limit)
+        return np.stack([lo, np.maximum(lo, hi)], axis=-1)
 
     def switch(self, t0: float, alive: NDArray[np.bool_] | None = None, cost: float = float("nan")) -> CycleLog:
         """Step 5: execute the negotiated values from t0 on; returns the cycle's log."""

@@ -29,6 +29,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
 
 from formation_mpc import dual as d
 
@@ -130,16 +131,26 @@ def reachable(
     beyond that neither the field nor the cost can see it during the horizon.
     """
     n, m = positions.shape[0], obstacles.shape[0]
-    active = np.full((n, max(m, 1)), -1, dtype=np.int64)
-    count = np.zeros(n, dtype=np.int64)
     if m == 0:
-        return active, count
+        return np.full((n, 1), -1, dtype=np.int64), np.zeros(n, dtype=np.int64)
     band = max(field.d_inf, field.d_cost) + field.margin
-    dist = np.linalg.norm(positions[:, None, :] - obstacles[None, :, :2], axis=-1)
-    near = dist <= (reach[:, None] + obstacles[None, :, 2] + band)
-    count[:] = near.sum(axis=1)
-    order = np.argsort(~near, axis=1, kind="stable")
-    active[:, :m] = np.where(np.arange(m)[None, :] < count[:, None], order, -1)
+    # a k-d tree over obstacle centres: each agent looks up only the obstacles within its (largest) reach,
+    # so the cost is O((N + M) log M + hits), never an N × M array
+    tree = cKDTree(obstacles[:, :2])
+    radius = reach + float(obstacles[:, 2].max()) + band
+    hits = tree.query_ball_point(positions, radius)
+    lengths = np.fromiter((len(h) for h in hits), dtype=np.int64, count=n)
+    agent = np.repeat(np.arange(n), lengths)
+    obs = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]) if lengths.sum() else np.zeros(0, np.int64)
+    dist = np.linalg.norm(positions[agent] - obstacles[obs, :2], axis=1)
+    keep = dist <= reach[agent] + obstacles[obs, 2] + band
+    agent, obs = agent[keep], obs[keep]
+    order = np.lexsort((obs, agent))  # by agent, then obstacle index (the order the kernels visit them)
+    agent, obs = agent[order], obs[order]
+    count = np.bincount(agent, minlength=n).astype(np.int64)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    active = np.full((n, max(int(count.max(initial=0)), 1)), -1, dtype=np.int64)
+    active[agent, np.arange(agent.size) - start[agent]] = obs
     return active, count
 
 

@@ -58,7 +58,7 @@ class TeamSetup:
         return int(self.tau.shape[0])
 
     @classmethod
-    def from_scenario(cls, scn: Scenario, *, optimizer: str | None = None, log_every: int = 1) -> TeamSetup:
+    def from_scenario(cls, scn: Scenario, *, optimizer: str | None = None, log_every: int | None = None) -> TeamSetup:
         """The team task a validated scenario describes (start noise drawn with the scenario's seed)."""
         opt = scn.optimizer
         rho = scn.rho()
@@ -71,14 +71,54 @@ class TeamSetup:
             rounds=opt.rounds, agreement_rounds=opt.agreement_rounds, agreement=opt.agreement,
             consensus_gain=opt.consensus_gain, delta_execute=scn.mpc.delta_execute,
         )  # fmt: skip
+        if scn.mpc.speed_feasible:
+            v_l_max = settings.bounds[2, 1] if settings.free[2] else abs(float(scn.theta0()[2]))
+            bounds, rate = speed_feasible_limits(scn.offsets(), scn.limits(), settings.bounds, settings.delta_execute,
+                                                 v_l_max)  # fmt: skip
+            settings = dataclasses.replace(settings, bounds=bounds, rate_limit=rate)
         g = scn.graph
         return cls(
             tau=scn.offsets(), limits=scn.limits(), poses0=scn.initial_poses(), leader0=scn.leader_pose0(),
             theta0=scn.theta0(), obstacles=scn.obstacles_array(), waypoints=scn.waypoints_array(),
             waypoint_radius=scn.waypoints.radius, duration=scn.world.duration, plant_dt=scn.world.plant_dt,
             mpc=settings, graph=GraphSpec(g.kind, g.range, g.k, g.file, g.drop_probability), seed=scn.seed,
-            optimizer=optimizer or opt.method, log_every=log_every,
+            optimizer=optimizer or opt.method, log_every=log_every or scn.world.log_every,
         )  # fmt: skip
+
+
+def speed_feasible_limits(
+    tau: NDArray[np.float64],
+    limits: NDArray[np.float64],
+    bounds: NDArray[np.float64],
+    delta_execute: float,
+    v_l_max: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(bounds (4, 2), per-cycle rate limits (4,)) that keep every agent's desired motion within its limits.
+
+    Agent i's spare speed is s_i = v_max_i − v_l,max (v_l,max: the largest leader speed, its upper bound if v_l
+    is free). Half of it goes to turning: a desired ε-point at offset γτ_i moves at most (γ‖τ_i‖ + ε_i)|ω_l|
+    faster than the leader (eqs. 4–7), so |ω_l| ≤ min_i (s_i/2) / (γ_max ‖τ_i‖ + ε_i), and ω_fd = ω_l needs
+    |ω_l| ≤ ω_max_i. A quarter goes to reshaping: a change of Ψ or γ between cycles moves the desired point by
+    γ‖τ_i‖ |ΔΨ| or ‖τ_i‖ |Δγ|, to be covered within one cycle δ: |ΔΨ| ≤ (s_i/4) δ / (γ_max ‖τ_i‖),
+    |Δγ| ≤ (s_i/4) δ / ‖τ_i‖. The last quarter is left for tracking. v_l keeps its bounds and no rate limit.
+    For a small team these are loose; for 1,000 robots they keep the outer ones from saturating.
+    """
+    r = np.linalg.norm(tau, axis=1)
+    eps, v_max, w_max = limits[:, 0], limits[:, 2], limits[:, 3]
+    spare = v_max - v_l_max
+    if np.any(spare <= 0.0):
+        raise ValueError(
+            f"mpc.speed_feasible: v_l up to {v_l_max:g} m/s leaves agent {int(np.argmin(spare))} no speed to spare "
+            f"(its v_max is {v_max.min():g} m/s); lower the leader's speed or raise agents.limits.v_max"
+        )
+    g_max = bounds[1, 1]
+    w_lim = float(min(np.min(0.5 * spare / (g_max * r + eps)), np.min(w_max)))
+    out = bounds.copy()
+    out[3] = np.clip(out[3], -w_lim, w_lim)
+    reshape = 0.25 * spare * delta_execute
+    r_safe = np.maximum(r, 1e-9)
+    rate = np.array([np.min(reshape / (g_max * r_safe)), np.min(reshape / r_safe), np.inf, np.inf])
+    return out, rate
 
 
 @dataclass

@@ -64,6 +64,7 @@ class World:
     duration: float = 60.0  #: max simulated time [s]; the run stops earlier at the last waypoint
     plant_dt: float = 0.01  #: plant integration step [s]
     bounds: tuple[float, float, float, float] | None = None  #: arena walls (xmin, xmax, ymin, ymax) [m]
+    log_every: int = 1  #: record every k-th plant step (large teams: keep run.npz small)
 
 
 @dataclass(frozen=True)
@@ -170,6 +171,9 @@ class MPC:
     free: tuple[str, ...] = ("Psi", "gamma", "omega_l")  #: negotiated components of θ; the rest stay fixed
     bounds: ParamBounds = field(default_factory=ParamBounds)
     gradient_clip: float = 10.0  #: max norm of an agent's gradient ∇J_i [cost units per θ unit]
+    #: tighten |ω_l| and limit how fast Ψ and γ may change per cycle so that every agent's desired motion
+    #: stays within its own v_max and ω_max (needed by large formations; see sim.speed_feasible_limits)
+    speed_feasible: bool = False
 
 
 @dataclass(frozen=True)
@@ -453,6 +457,13 @@ def number(
     return x
 
 
+def boolean(value: Any, path: str) -> bool:
+    """A YAML boolean (true/false)."""
+    if not isinstance(value, bool):
+        raise _fail(path, value, "must be true or false")
+    return value
+
+
 def integer(value: Any, path: str, *, ge: int | None = None) -> int:
     """`value` as an int (not a bool, not a float) >= ge, else ScenarioError naming `path`."""
     allowed = f"must be an integer >= {ge}" if ge is not None else "must be an integer"
@@ -587,7 +598,12 @@ def _world(raw: Any) -> World:
         if not (xmin < xmax and ymin < ymax):
             raise _fail(path, s.raw["bounds"], "must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax")
         bounds = (xmin, xmax, ymin, ymax)
-    return World(duration=s.number("duration", gt=0.0), plant_dt=s.number("plant_dt", gt=0.0), bounds=bounds)
+    return World(
+        duration=s.number("duration", gt=0.0),
+        plant_dt=s.number("plant_dt", gt=0.0),
+        bounds=bounds,
+        log_every=integer(s.get("log_every"), s.path_of("log_every"), ge=1),
+    )
 
 
 def _formation(raw: Any) -> Formation:
@@ -748,6 +764,7 @@ def _mpc(raw: Any, world: World) -> MPC:
         free=free,
         bounds=bounds,
         gradient_clip=s.number("gradient_clip", gt=0.0),
+        speed_feasible=boolean(s.get("speed_feasible"), s.path_of("speed_feasible")),
     )
 
 
