@@ -17,6 +17,9 @@ from formation_mpc import __version__
 from formation_mpc.metrics import closest_pair, formation_error, min_clearance, min_separation, naive_error
 from formation_mpc.sim import RunResult
 
+#: agent-samples (logged steps × agents) the robust formation measure of a summary uses at most
+MAX_FIT_SAMPLES = 200_000
+
 SUMMARY_KEYS = {
     "simulated_time_s": "simulated time at the end of the run [s]",
     "cycles": "MPC cycles (switches) executed",
@@ -27,7 +30,8 @@ SUMMARY_KEYS = {
     "closest_pair": "the two agents of that closest approach",
     "max_disagreement_theta": "max over switches of max_i θ^i_c − min_i θ^i_c, per component (Ψ, γ, v_l, ω_l)",
     "max_disagreement_leader": "max over switches of the leader-pose estimate spread [m, rad]",
-    "formation_mean_distance_m": "time average of the mean robust formation error (Sec. IV-A) [m]",
+    "formation_mean_distance_m": "time average of the mean robust formation error (Sec. IV-A) [m]; every logged step "
+    "up to MAX_FIT_SAMPLES agent-samples, else evenly spaced steps",
     "formation_max_distance_m": "maximum over the run of the max robust formation error [m]",
     "formation_mean_sq_error_m2": "time average of the mean squared robust formation error [m²]",
     "formation_max_sq_error_m2": "maximum of the max squared robust formation error [m²]",
@@ -41,7 +45,9 @@ SUMMARY_KEYS = {
 def summarize(result: RunResult) -> dict[str, Any]:
     """The end-of-run numbers (keys and meanings in `SUMMARY_KEYS`)."""
     pos = result.poses[:, :, :2]
-    fe = formation_error(pos, result.tau, times=result.time).summary()
+    # the robust fit costs O(pairs × N) per logged step: for big teams use evenly spaced steps only
+    stride = max(1, -(-pos.shape[0] * pos.shape[1] // MAX_FIT_SAMPLES))
+    fe = formation_error(pos[::stride], result.tau, times=result.time[::stride]).summary()
     ne = naive_error(pos, result.desired, times=result.time).summary()
     sep = result.min_separation if result.min_separation.shape == result.time.shape else min_separation(pos)
     k = int(np.argmin(sep))
