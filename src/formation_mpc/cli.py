@@ -343,6 +343,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 # --- distributed runtime (issue 6) ------------------------------------------------------------------------
 
 
+def pose_triple(text: str) -> tuple[float, float, float]:
+    """Three finite floats 'x,y,psi'."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected x,y,psi (three numbers), got {text!r}")
+    x, y, psi = (_number(v) for v in parts)
+    return x, y, psi
+
+
 def _add_node(sub: Any) -> None:
     p = sub.add_parser(
         "node",
@@ -365,6 +374,8 @@ def _add_node(sub: Any) -> None:
     p.add_argument("--wait", type=positive_float, default=60.0, help="bound of every wait [s] (default 60)")
     p.add_argument("--lease-ms", type=int, default=500, help="Zenoh link lease [ms] (default 500)")
     p.add_argument("--rejoin", action="store_true", help="join a running team (adopt a neighbour's values)")
+    p.add_argument("--initial-pose", type=pose_triple, default=None, metavar="X,Y,PSI",
+                   help="start the simulated robot here [m, m, rad] instead of the scenario's start pose")  # fmt: skip
     p.add_argument("--log", type=Path, default=None, help="JSON-lines event log file")
     p.set_defaults(func=_cmd_node)
 

@@ -31,7 +31,7 @@ from typing import Any
 
 from formation_mpc.io import write_run
 from formation_mpc.runtime.keys import generate_key
-from formation_mpc.runtime.node import BROADCASTER_ID, Node
+from formation_mpc.runtime.node import BROADCASTER_ID, Node, SimulatedRobot
 from formation_mpc.runtime.recorder import Recorder
 from formation_mpc.runtime.transport import InProcBus
 from formation_mpc.scenario import load_scenario
@@ -124,7 +124,7 @@ def run_inproc(
 
 def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports: list[int], *, lockstep: bool,
               drop_p: float, seed: int, pose_every: int | None, start_at: str, log_file: Path,
-              lease_ms: int) -> list[str]:  # fmt: skip
+              lease_ms: int, rejoin: bool = False, initial_pose: Any = None) -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "formation_mpc.cli", "node", "--scenario", scenario, "--id", str(i),
            "--transport", "zenoh", "--key-file", str(key_file), "--listen-port", str(ports[i]),
            "--connect-ports", ",".join(str(p) for j, p in enumerate(ports) if j != i),
@@ -136,6 +136,10 @@ def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports
         cmd.append("--lockstep")
     if pose_every:
         cmd += ["--pose-every", str(pose_every)]
+    if rejoin:
+        cmd.append("--rejoin")
+    if initial_pose is not None:
+        cmd += ["--initial-pose", ",".join(repr(float(v)) for v in initial_pose)]
     return cmd
 
 
@@ -175,14 +179,16 @@ class ProcessTeam:
         self.procs: dict[int, subprocess.Popen] = {}
         self.start_time: float | None = None
         self.logs: dict[int, Path] = {}
+        self.restarts: dict[int, int] = {}
 
-    def spawn(self, i: int, start_at: str = "stdin", restart: int = 0) -> subprocess.Popen:
+    def spawn(self, i: int, start_at: str = "stdin", restart: int = 0, initial_pose: Any = None) -> subprocess.Popen:
         log = self.out / "nodes" / f"node-{i}{'-r' + str(restart) if restart else ''}.jsonl"
         log.parent.mkdir(parents=True, exist_ok=True)
         self.logs[i] = log
         cmd = _node_cmd(self.scenario, self.overrides, i, self.key_file, self.ports, lockstep=self.lockstep,
                         drop_p=self.drop_p, seed=self.seed + 1000 * restart, pose_every=self.pose_every,
-                        start_at=start_at, log_file=log, lease_ms=self.lease_ms)  # fmt: skip
+                        start_at=start_at, log_file=log, lease_ms=self.lease_ms, rejoin=restart > 0,
+                        initial_pose=initial_pose)  # fmt: skip
         env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         with open(log.with_suffix(".err"), "w") as err:  # the child keeps its own copy of the descriptor
             p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env,
@@ -224,6 +230,24 @@ class ProcessTeam:
         os.killpg(p.pid, signal.SIGKILL)
         p.wait(timeout=5)
         return t
+
+    def last_pose(self, i: int) -> list[float] | None:
+        """The last pose node i published (from its event log; survives a SIGKILL), or None."""
+        for event in reversed(read_events(self.logs[i])):
+            if event.get("event") == "pose":
+                return [float(v) for v in event["pose"]]
+        return None
+
+    def restart(self, i: int) -> subprocess.Popen:
+        """Start node i again after a crash: `--rejoin`, from the pose where its robot stopped, at once.
+
+        The robot of a dead controller stands where it last was: the restarted simulated robot resumes from
+        the last pose its predecessor published. The node joins the running team (it does not wait for START).
+        """
+        if self.start_time is None:
+            raise RuntimeError("restart(i) needs a started team (call start first)")
+        self.restarts[i] = self.restarts.get(i, 0) + 1
+        return self.spawn(i, start_at=repr(self.start_time), restart=self.restarts[i], initial_pose=self.last_pose(i))
 
     def running(self) -> list[int]:
         return [i for i, p in self.procs.items() if p.poll() is None]
@@ -338,8 +362,11 @@ def node_main(args: Any) -> int:
     try:
         if args.drop > 0:
             tr = FaultyTransport(tr, args.drop, 0.0, random.Random(f"{args.seed}/{args.id}"))
+        robot = None
+        if args.initial_pose is not None:
+            robot = SimulatedRobot(setup, args.id, np.array(args.initial_pose, dtype=float))
         node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every, log=log,
-                    wait_s=args.wait)  # fmt: skip
+                    wait_s=args.wait, robot=robot, log_poses=True)  # fmt: skip
         # load the compiled kernels before the clock starts
         warm = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
         warm.begin_cycle(node.robot.predict(warm.leader_exec, warm.theta_exec, 0.0, 2), 0.4, setup.tau[args.id],

@@ -56,6 +56,7 @@ BROADCASTER_ID = 0xFFFF_FF00
 #: Fraction of a cycle the rounds may use in wall-clock mode (the rest is margin for the switch).
 ROUND_BUDGET = 0.8
 _POLL_S = 0.0005
+_WAIT_S = 0.005  # longest block in one `Transport.wait` call (bounds the reaction to a deadline or a leave)
 
 
 class NodeError(RuntimeError):
@@ -128,7 +129,8 @@ class Node:
     lockstep: simulated time, full waits (the equivalence mode); start_time: epoch seconds of cycle 0 in
     wall-clock mode; pose_every: publish POSE every k plant steps (default: 4 per cycle); wait_s: bound of
     each lock-step wait [s]; robot: the plant interface (default `SimulatedRobot`); n_cycles: stop after this
-    many cycles (default: the scenario's duration); log: called with event dicts (peer joins/leaves, ...).
+    many cycles (default: the scenario's duration); log: called with event dicts (peer joins/leaves, ...);
+    log_poses: also log every published POSE (``{"event": "pose", ...}``: where a restart resumes the robot).
     """
 
     def __init__(
@@ -147,6 +149,7 @@ class Node:
         n_cycles: int | None = None,
         log: Callable[[dict], None] | None = None,
         clock: Callable[[], float] = time.time,
+        log_poses: bool = False,
     ) -> None:
         if setup.graph.kind not in ("range", "complete"):
             raise ValueError(f"graph.kind {setup.graph.kind!r} is not supported by nodes; use 'range' or 'complete'")
@@ -184,6 +187,10 @@ class Node:
         self.cycle = 0
         self.u = np.zeros(2)
         self._known_peers: set[int] = set()
+        self.log_poses = log_poses
+        # transports that can block until a message arrives (ZenohTransport.wait); FaultyTransport has no `wait`
+        self._waiter: Callable[[float], None] | None = getattr(transport, "wait", None)
+        self.joining = False  # set by `rejoin`: adopt the neighbours' fresh SWITCH at the first cycle's start
 
     # -- time and messages -------------------------------------------------------------------------------------
 
@@ -239,32 +246,90 @@ class Node:
                 if self.lockstep:
                     raise NodeError(f"agent {self.i}: no {what} within {self.wait_s} s (lock-step)")
                 return False
-            time.sleep(_POLL_S)
+            if self._waiter is not None:  # sleep until something arrives (no busy polling: 2 shared cores)
+                left = _WAIT_S if deadline is None else min(_WAIT_S, deadline - self.now(t_sim))
+                self._waiter(left)
+            else:
+                time.sleep(_POLL_S)
 
     def _publish_pose(self, t: float, pose: NDArray[np.float64], u: NDArray[np.float64]) -> None:
         msg = PoseMessage(self.team, self.i, self.seq.next(), t, tuple(pose), tuple(u))
         self.transport.publish_pose(encode(msg, self.key))
+        if self.log_poses:
+            self.log({"event": "pose", "t": t, "pose": [float(v) for v in pose], "wall": self.clock()})
 
     # -- joining -----------------------------------------------------------------------------------------------
 
     def rejoin(self, deadline_s: float = 5.0) -> bool:
         """A restarted node: zero integral, adopt a neighbour's executed θ and leader pose (its SWITCH report).
 
-        Returns True if one was heard within deadline_s [s] wall time (else it keeps its own values).
+        Takes the latest SWITCH of an alive peer (lowest id among the latest cycle) and its waypoint, and marks
+        the node `joining`: at the start of its first cycle c it adopts again the SWITCH reports of cycle c − 1,
+        sent at that very instant, so it executes the values the team executes. Returns True if a report was
+        heard within deadline_s [s] wall time (else it keeps its own values).
         """
         end = time.monotonic() + deadline_s
         while time.monotonic() < end:
             self.pump(self.now(0.0))
-            peers = self.alive()
-            heard = [m for j, m in self.switches.items() if j in peers]
-            if heard:
-                m = max(heard, key=lambda s: (s.cycle, -s.sender))
-                self.agent.join(m.theta, m.leader_pose, t_switch=m.time)
-                self.cycle = m.cycle + 1
-                self.log({"event": "rejoined", "from": m.sender, "cycle": self.cycle, "wall": self.clock()})
+            m = self._latest_switch()
+            if m is not None:
+                self._adopt(m)
+                self.joining = True
+                self.log({"event": "rejoined", "from": m.sender, "cycle": self.cycle, "wall": self.clock(),
+                          "theta": list(m.theta)})  # fmt: skip
                 return True
             time.sleep(0.01)
         return False
+
+    def _latest_switch(self, cycle: int | None = None) -> SwitchMessage | None:
+        peers = self.alive()
+        heard = [m for j, m in self.switches.items() if j in peers and (cycle is None or m.cycle == cycle)]
+        return max(heard, key=lambda s: (s.cycle, -s.sender)) if heard else None
+
+    def _adopt(self, m: SwitchMessage) -> None:
+        # the switch instant is t_0 of its cycle exactly (m.time is when it was sent, a few ms later)
+        self.agent.join(m.theta, m.leader_pose, t_switch=(m.cycle + 1) * self.setup.mpc.delta_execute)
+        self.cycle = m.cycle + 1
+        if m.cycle >= self.goal.cycle:  # the waypoint it steered to, until the broadcaster's next GOAL
+            self.goal = GoalMessage(self.team, BROADCASTER_ID, 0, m.time, m.cycle, m.waypoint, False)
+
+    def _adopt_fresh(self, c: int, t: float) -> None:
+        """Joining at cycle c: wait (≤ 0.1 δ_execute, as the others wait for GOAL) for the SWITCH of c − 1, adopt it."""
+        st = self.setup.mpc
+        fresh = lambda: self._latest_switch(c - 1) is not None and self.goal.cycle >= c  # noqa: E731
+        self._wait(fresh, t, t + 0.1 * st.delta_execute, "SWITCH")
+        m = self._latest_switch(c - 1)
+        if m is not None:
+            self._adopt(m)
+            self.log({"event": "adopted", "from": m.sender, "cycle": c, "wall": self.clock(),
+                      "theta": list(m.theta)})  # fmt: skip
+
+    def _joining_cycle(self, c: int, t: float, step: int) -> bool:
+        """A joining node with nobody in range: execute the team's values in real time, adopt its next switch.
+
+        Negotiating alone would let its own gradient pull θ away from the team's (a far-behind robot's cost
+        asks for a larger γ); the SWITCH reports reach it over the whole team, so it follows them instead until
+        a neighbour is in range. Its SWITCH report then repeats the adopted one. Returns as `run_cycle`.
+        """
+        su, st, a = self.setup, self.setup.mpc, self.agent
+        t0 = t + st.delta_execute
+        for k in range(step, self.spc, self.pose_every):
+            self._sleep_until(t + k * su.plant_dt)
+            step = self._advance(t, step, min(k + self.pose_every, self.spc))
+        step = self._advance(t, step, self.spc)
+        self._sleep_until(t0)
+        self._wait(lambda: self._latest_switch(c) is not None, t0, t0 + 0.1 * st.delta_execute, "SWITCH")
+        m = self._latest_switch(c)
+        if m is not None:
+            self._adopt(m)
+        else:
+            a.switch(t0)
+        sw = SwitchMessage(self.team, self.i, self.seq.next(), self.now(t0), tuple(a.theta_exec), tuple(a.leader_exec),
+                           float("nan"), c, self.goal.waypoint)  # fmt: skip
+        self.transport.publish_round(encode(sw, self.key))
+        self.cycle = c + 1
+        self._wait(lambda: self.goal.cycle >= c + 1, t0, t0 + 0.1 * st.delta_execute, "GOAL")
+        return not (self.goal.reached and self.goal.cycle >= c + 1) and self.cycle < self.n_cycles
 
     # -- one cycle ---------------------------------------------------------------------------------------------
 
@@ -295,11 +360,18 @@ class Node:
         t0 = t + st.delta_execute
         if not self.lockstep:
             self._sleep_until(t)
+            if self.joining:
+                self._adopt_fresh(c, t)
         self.robot.cull()
         x0 = self.robot.predict(a.leader_exec, a.theta_exec, t - a.t_switch, self.spc)
         step = 0
         step = self._advance(t, step, 1)  # the pose at t is published (with its input) before the rounds
         nbrs = self.neighbours(t)
+        self.log({"event": "cycle", "cycle": c, "nbrs": nbrs, "wall": self.clock(), "joining": self.joining})
+        if self.joining:
+            if not nbrs:
+                return self._joining_cycle(c, t, step)
+            self.joining = False
         goal = su.waypoints[min(self.goal.waypoint, len(su.waypoints) - 1)]
         a.begin_cycle(x0, t0, su.tau[self.i], su.limits[self.i], goal, su.obstacles)
         for r in range(st.rounds):

@@ -87,7 +87,7 @@ class Recorder:
     def _decide(self) -> None:
         b = self.broadcaster
         for c in sorted(self.switches):
-            if c <= b.decided or self.done:
+            if c <= b.decided:  # after the last waypoint, too: a node that missed `reached` hears it again
                 continue
             reports = self.switches[c]
             if self.lockstep:

@@ -273,6 +273,16 @@ class FaultyTransport:
     def alive_peers(self) -> set[int]:
         return self.inner.alive_peers()
 
+    def wait(self, timeout_s: float) -> None:
+        """Blocks in the inner transport's `wait` when nothing is held back, else polls briefly (≤ 0.5 ms)."""
+        inner_wait = getattr(self.inner, "wait", None)
+        with self._lock:
+            held = bool(self._pending)
+        if inner_wait is None or held:
+            time.sleep(max(0.0, min(timeout_s, 0.0005)))
+        else:
+            inner_wait(timeout_s)
+
     def close(self) -> None:
         with self._lock:
             self._pending.clear()

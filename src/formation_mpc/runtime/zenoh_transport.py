@@ -136,6 +136,7 @@ class ZenohTransport:
         self._inbox = _Inbox(max_queue)
         self._peers: set[int] = set()
         self._closed = False
+        self._arrived = threading.Event()  # set by the callbacks: `wait` sleeps until something happens
         self.oversized = 0
         conf = zenoh_config(listen_endpoint, connect_endpoints, multicast, lease_ms)
         try:
@@ -193,6 +194,7 @@ class ZenohTransport:
         with self._lock:
             if not self._closed:
                 self._inbox.put(data)
+        self._arrived.set()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
@@ -208,6 +210,7 @@ class ZenohTransport:
                 self._peers.add(peer)
             else:
                 self._peers.discard(peer)
+        self._arrived.set()
 
     # -- Transport ---------------------------------------------------------------------------------------------
 
@@ -233,6 +236,14 @@ class ZenohTransport:
     def alive_peers(self) -> set[int]:
         with self._lock:
             return set(self._peers)
+
+    def wait(self, timeout_s: float) -> None:
+        """Blocks until a message arrived or a peer joined/left since the last `wait`, or timeout_s [s] passed.
+
+        Optional for transports: lets a node sleep instead of polling (`receive()` then drains what came).
+        """
+        self._arrived.wait(max(0.0, timeout_s))
+        self._arrived.clear()
 
     def close(self) -> None:
         with self._lock:

@@ -1,0 +1,145 @@
+"""Runtime faults over Zenoh with real processes: 2 of 8 nodes killed mid-run, one restarted and rejoining.
+
+Loopback only, multicast scouting off; every wait is bounded (launch timeouts); `launch_zenoh` stops every
+process it started in its `finally`.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation_mpc.io import summarize
+from formation_mpc.metrics import formation_error
+from formation_mpc.runtime.launch import launch_zenoh, read_events
+from formation_mpc.scenario import load_scenario
+from formation_mpc.sim import TeamSetup, simulate
+
+# 8 robots abreast, 0.5 m apart, range 1.2 m: killing the non-adjacent robots 2 and 5 leaves the range graph
+# connected (1-3 and 4-6 are 1.0 m apart). The sim reaches the last of these waypoints after 18.4 s.
+OV8 = ["formation.count=8", "agents.count=8", "waypoints.points=[[3.5,0.0],[6.0,0.5],[8.0,0.5],[10.0,1.0]]",
+       "world.duration=30.0"]  # fmt: skip
+KILLED = (2, 5)
+RESTARTED = 2
+SURVIVORS = [0, 1, 3, 4, 6, 7]
+KILL_AT_S = 2.0  # team-clock time of the kills
+RESTART_AT_S = 2.5
+
+
+def _first(events: list[dict], **match: object) -> dict | None:
+    return next((e for e in events if all(e.get(k) == v for k, v in match.items())), None)
+
+
+@pytest.mark.network
+def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
+    """Kill robots 2 and 5 of 8 at t = 2 s and restart robot 2 at once:
+
+    - every survivor logs each peer's leave < 1 s after its SIGKILL (liveliness: the killed process's sockets
+      close) and no survivor has a dead robot in its neighbour set of a later cycle;
+    - the team still reaches the last waypoint;
+    - the survivors keep formation: their formation error after the kill (the similarity fit of the 6
+      survivors to their own τ), from the kill until the last cycle, has a mean within ε/2 = 0.05 m of the
+      simulator's 8-robot run and a max below twice the simulator's max over the same 6 robots (0.145 m, in
+      obstacle gate A where the line squeezes to γ ≈ 0.33): the survivors' line is the same line with gaps,
+      each still ε-tracks its desired point; rounds that miss their deadline on 2 loaded cores widen the
+      disagreement at the switches, which shows most where the obstacles push the robots hardest;
+    - the restarted robot rejoins: it adopts a survivor's SWITCH (θ and leader estimate) before its first
+      cycle, its neighbours log its join and count it in their neighbour sets again, and at every later
+      switch its θ agrees with every survivor's within 0.05 (the bound of the 20 %-drop test).
+    """
+    st: dict[str, object] = {}
+
+    def during(team, rec) -> None:
+        now = time.time() - team.start_time
+        if "kill" not in st and now >= KILL_AT_S:
+            st["kill"] = {i: team.kill(i) for i in KILLED}
+        elif "kill" in st and "restart" not in st and now >= RESTART_AT_S:
+            st["restart_pose"] = team.last_pose(RESTARTED)
+            team.restart(RESTARTED)
+            st["restart"] = time.time()
+
+    res = launch_zenoh("paper-line", OV8, tmp_path, ready_timeout_s=90, timeout_s=90, during=during)
+    assert "restart" in st
+    kill_wall: dict[int, float] = st["kill"]  # type: ignore[assignment]
+    first_log = read_events(tmp_path / "nodes" / f"node-{RESTARTED}.jsonl")
+    restart_log = res.events[RESTARTED]
+
+    # noticed within a second, and out of the graph
+    for i in SURVIVORS:
+        for dead in KILLED:
+            leave = _first(res.events[i], event="peer_leave", peer=dead)
+            assert leave is not None, f"agent {i} never saw {dead} leave"
+            assert 0.0 <= leave["wall"] - kill_wall[dead] < 1.0
+        later = [e for e in res.events[i] if e["event"] == "cycle" and e["wall"] > kill_wall[5] + 1.0]
+        assert later
+        assert all(5 not in e["nbrs"] for e in later)
+
+    # reached, in formation
+    s = res.summary
+    assert s["final_waypoint_reached"]
+    r = res.result
+    ref = summarize(simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV8))))
+    # from the kill until the first node stopped (nodes stop at the cycle they learn the last waypoint was reached)
+    # (its last cycle excluded: there the robots stop, each at its own step)
+    t_end = (min(_first(res.events[i], event="done")["cycle"] for i in SURVIVORS) - 1) * 0.4  # type: ignore[index]
+    after = (r.time >= KILL_AT_S + 0.5) & (r.time <= t_end)
+    sim = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV8)))
+    sim_max = formation_error(sim.poses[:, SURVIVORS, :2], sim.tau[SURVIVORS]).max_distance.max()
+    fe = formation_error(r.poses[after][:, SURVIVORS, :2], r.tau[SURVIVORS], times=r.time[after]).summary()
+    print(f"\nsurvivors' formation error after the kill: mean {fe['mean_distance']:.4f} m, max "
+          f"{fe['max_distance']:.4f} m (sim: mean {ref['formation_mean_distance_m']:.4f} m, survivors' max "
+          f"{sim_max:.4f} m)")  # fmt: skip
+    assert fe["mean_distance"] < ref["formation_mean_distance_m"] + 0.05
+    assert fe["max_distance"] < 2 * sim_max
+
+    # the dead robot 5 stays where it stopped (carried forward), the restarted one resumes where it stopped
+    last5 = [e for e in read_events(tmp_path / "nodes" / "node-5.jsonl") if e["event"] == "pose"][-1]
+    np.testing.assert_allclose(r.poses[-1, 5], last5["pose"], atol=1e-12)
+    first_pose = next(e for e in restart_log if e["event"] == "pose")
+    assert st["restart_pose"] == [e for e in first_log if e["event"] == "pose"][-1]["pose"]
+    assert np.linalg.norm(np.subtract(first_pose["pose"][:2], st["restart_pose"][:2])) < 0.05  # type: ignore[index]
+
+    # it rejoined: adopted a survivor's SWITCH before executing, seen alive and counted as a neighbour again
+    rejoined = _first(restart_log, event="rejoined")
+    adopted = _first(restart_log, event="adopted")
+    assert rejoined is not None
+    assert adopted is not None
+    assert adopted["from"] in SURVIVORS
+    first_cycle = _first(restart_log, event="cycle")
+    assert first_cycle is not None
+    assert first_cycle["cycle"] == adopted["cycle"]
+    assert restart_log.index(adopted) < restart_log.index(first_cycle)
+    for i in (1, 3):  # its neighbours in the line
+        join = [e for e in res.events[i] if e["event"] == "peer_join" and e["peer"] == RESTARTED]
+        assert join
+        assert join[-1]["wall"] > st["restart"]
+        assert any(
+            RESTARTED in e["nbrs"] for e in res.events[i] if e["event"] == "cycle" and e["wall"] > join[-1]["wall"]
+        )
+    # out of range of everyone it follows the team's SWITCH reports; with a neighbour in range it negotiates
+    negotiating = [e["cycle"] for e in restart_log if e["event"] == "cycle" and e["nbrs"]]
+    assert negotiating, "the restarted robot never came within range of a neighbour"
+    free = [0, 1, 3]
+    for label, c0 in (("after adopting", adopted["cycle"]), ("negotiating", negotiating[0])):
+        rows = np.flatnonzero(r.cycle_time > c0 * 0.4 + 1e-9)
+        assert rows.size >= 5
+        gap = np.abs(r.theta[rows][:, [RESTARTED]][:, :, free] - r.theta[rows][:, SURVIVORS][:, :, free])
+        print(f"{label} from cycle {c0}: max |θ_2 − θ_j| at {rows.size} later switches {gap.max():.2e}")
+        assert np.all(np.isfinite(gap))
+        assert gap.max() < 0.05
+
+
+def test_node_initial_pose_bad_input_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    """`--initial-pose` takes exactly three finite numbers; anything else exits 2 with one line naming it."""
+    from formation_mpc.cli import main, pose_triple
+
+    assert pose_triple("1.5,-2,0.25") == (1.5, -2.0, 0.25)
+    for bad in ("1,2", "1,2,nan", "a,b,c"):
+        code = main(["node", "--scenario", "paper-line", "--id", "0", "--listen-port", "1", "--initial-pose", bad])
+        err = capsys.readouterr().err
+        assert code == 2
+        assert "--initial-pose" in err
+        assert len(err.strip().splitlines()) == 1
