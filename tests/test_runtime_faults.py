@@ -6,7 +6,12 @@ process it started in its `finally`.
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +57,9 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
     """
     st: dict[str, object] = {}
 
-    def during(team, rec) -> None:
+    def during(team) -> None:
+        if team.start_time is None:
+            return
         now = time.time() - team.start_time
         if "kill" not in st and now >= KILL_AT_S:
             st["kill"] = {i: team.kill(i) for i in KILLED}
@@ -143,3 +150,76 @@ def test_node_initial_pose_bad_input_is_one_line(capsys: pytest.CaptureFixture[s
         assert code == 2
         assert "--initial-pose" in err
         assert len(err.strip().splitlines()) == 1
+
+
+def _procs_mentioning(text: str) -> list[int]:
+    """PIDs of live (non-zombie) processes whose command line contains `text` (a test's unique directory)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdecimal() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmdline = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmdline:
+            found.append(int(d.name))
+    return found
+
+
+def _poll(cond: Callable[[], bool], timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() >= end:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def _started(out: Path, n: int) -> bool:
+    return all(_first(read_events(out / "nodes" / f"node-{i}.jsonl"), event="start") for i in range(n))
+
+
+@pytest.mark.network
+def test_launch_ctrl_c_stops_every_process_it_started(tmp_path: Path) -> None:
+    """SIGINT to a running `formation-mpc launch` (3 nodes + the recorder): it exits 130 and none of the 4
+    processes it started survives it."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "formation_mpc.cli", "launch", "paper-line", "--set", "agents.count=3",
+           "--set", "formation.count=3", "--duration", "30", "--out", str(out)]  # fmt: skip
+    launcher = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert _poll(lambda: _started(out, 3), 90.0), "the nodes did not start"
+        children = _procs_mentioning(str(out / "team.key"))
+        assert len(children) == 4  # 3 nodes and the recorder
+        os.kill(launcher.pid, signal.SIGINT)
+        launcher.wait(timeout=30)
+        assert launcher.returncode == 130
+        assert _poll(lambda: not _procs_mentioning(str(out / "team.key")), 10.0)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(timeout=10)
+        if launcher.stderr is not None:
+            launcher.stderr.close()
+        for pid in _procs_mentioning(str(out / "team.key")):
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.network
+def test_launch_failure_stops_every_process_it_started(tmp_path: Path) -> None:
+    """An exception inside a running launch (here from the `during` hook) propagates, and every node and the
+    recorder are stopped before it does."""
+
+    def during(team) -> None:
+        if team.start_time is not None and time.time() > team.start_time + 0.5:
+            raise RuntimeError("injected failure")
+
+    with pytest.raises(RuntimeError, match="injected failure"):
+        launch_zenoh("paper-line", ["agents.count=3", "formation.count=3", "world.duration=30"], tmp_path,
+                     ready_timeout_s=90, timeout_s=60, during=during)  # fmt: skip
+    try:
+        assert not _procs_mentioning(str(tmp_path / "team.key"))
+    finally:
+        for pid in _procs_mentioning(str(tmp_path / "team.key")):
+            os.kill(pid, signal.SIGKILL)

@@ -6,6 +6,7 @@ bounded (ready/stop timeouts in `launch`, lock-step waits in `Node`).
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,13 @@ def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
     np.testing.assert_allclose(got.poses[res.heard], ref.poses[res.heard], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.theta, ref.theta, rtol=0, atol=1e-9)
     assert sum(res.recorder_drops.values()) == 0
+    # the recorder process wrote the files of `run`, closest distances included (rows where every pose arrived)
+    rows = res.heard.all(axis=1)
+    assert rows.sum() > 0.5 * rows.size
+    np.testing.assert_allclose(got.min_separation[rows], ref.min_separation[rows], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.min_clearance[rows], ref.min_clearance[rows], rtol=0, atol=1e-9)
+    for name in ("run.npz", "run.json", "summary.json"):
+        assert (tmp_path / name).exists()
 
 
 # Real time: the sim reaches these two waypoints (past obstacle gate A) in ~10 s instead of the full ~50 s path.
@@ -99,10 +107,12 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
     rogue: list[ZenohTransport] = []
     sent = [0]
 
-    def during(team, rec) -> None:
-        if not rogue:
-            rogue.append(ZenohTransport("team", 1, None, [loopback_endpoint(p) for p in team.ports[:-1]],
-                                        announce=False))  # fmt: skip
+    def during(team) -> None:
+        if not rogue:  # dial every node and the recorder; flood only once connected (bounded wait)
+            rogue.append(ZenohTransport("team", 1, None, [loopback_endpoint(p) for p in team.ports], announce=False))
+            end = time.monotonic() + 5.0
+            while rogue[0].alive_peers() != {0, 1, 2} and time.monotonic() < end:
+                time.sleep(0.001)
         if sent[0] < 2000:
             for c in range(3):
                 for r in range(40):
@@ -110,7 +120,7 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
                                        (5.0, 5.0, 1.0), (0.0, 0.0, 0.0), c, r)  # fmt: skip
                     rogue[0].publish_round(encode(msg, b"not-the-team-key-at-all"))
                     sent[0] += 1
-                    if sent[0] % 200 == 0:
+                    if sent[0] % 1000 == 0:
                         return
 
     try:

@@ -386,12 +386,40 @@ def _cmd_node(args: argparse.Namespace) -> int:
     return node_main(args)
 
 
+def _add_record(sub: Any) -> None:
+    p = sub.add_parser(
+        "record",
+        help="the recorder process of a Zenoh launch: subscribes to a team, writes the files of `run`",
+        description="A passive Zenoh peer on loopback that hears every node, hosts the goal broadcaster and writes "
+        "run.npz, run.json and summary.json into --out. Prints READY; reads 'START EPOCH', then records until a "
+        "'STOP' line on stdin. `formation-mpc launch` starts it.",
+    )
+    p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", type=Path, required=True, help="output directory of the run files")
+    p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
+    p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
+    p.add_argument("--connect-ports", default="", help="comma-separated loopback ports of the nodes")
+    p.add_argument("--lockstep", action="store_true", help="the nodes run in lock-step mode")
+    p.add_argument("--meta", default="", help="JSON object added to run.json (how the run was launched)")
+    p.add_argument("--wait", type=positive_float, default=120.0, help="bound of the wait for START [s]")
+    p.add_argument("--timeout", type=positive_float, default=3600.0, help="record at most this long [s]")
+    p.set_defaults(func=_cmd_record)
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from formation_mpc.runtime.launch import record_main
+
+    return record_main(args)
+
+
 def _add_launch(sub: Any) -> None:
     p = sub.add_parser(
         "launch",
         help="run a scenario with one node per robot plus a recorder; writes the same files as `run`",
-        description="zenoh: one node process per robot on loopback (multicast off); inproc: nodes as threads of "
-        "this process. The recorder and goal broadcaster run in this process. A team key is generated per run.",
+        description="zenoh: one node process per robot on loopback (multicast off) plus a recorder process "
+        "(`formation-mpc record`, which hosts the goal broadcaster); inproc: nodes and recorder as threads of this "
+        "process. A team key is generated per run. Ctrl-C stops every process started.",
     )
     p.add_argument("scenario", metavar="SCENARIO_OR_FILE")
     p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
@@ -410,12 +438,25 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.drop < 1.0:
         raise ValueError(f"--drop must be in [0, 1), got {args.drop}")
-    if args.transport == "inproc":
-        res = run_inproc(args.scenario, args.overrides, args.out, duration=args.duration, lockstep=args.lockstep,
-                         drop_p=args.drop, seed=args.seed)  # fmt: skip
-    else:
-        res = launch_zenoh(args.scenario, args.overrides, args.out, duration=args.duration, lockstep=args.lockstep,
-                           drop_p=args.drop, seed=args.seed)  # fmt: skip
+    import signal
+
+    def _term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)  # a terminated launcher stops its processes, as on Ctrl-C
+    try:
+        if args.transport == "inproc":
+            res = run_inproc(args.scenario, args.overrides, args.out, duration=args.duration, lockstep=args.lockstep,
+                             drop_p=args.drop, seed=args.seed)  # fmt: skip
+        else:
+            res = launch_zenoh(args.scenario, args.overrides, args.out, duration=args.duration,
+                               lockstep=args.lockstep, drop_p=args.drop, seed=args.seed)  # fmt: skip
+    except KeyboardInterrupt:
+        print("formation-mpc launch: interrupted; every process it started was stopped", file=sys.stderr)
+        return 130
+    except (RuntimeError, TimeoutError) as err:
+        print(f"formation-mpc launch: error: {err}", file=sys.stderr)
+        return 1
     s = res.summary
     if args.json:
         print(json.dumps(s))
@@ -428,7 +469,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     return 0
 
 
-SUBCOMMANDS += [_add_node, _add_launch]
+SUBCOMMANDS += [_add_node, _add_record, _add_launch]
 
 if __name__ == "__main__":  # `python -m formation_mpc.cli`, how `launch` starts its node processes
     sys.exit(main())

@@ -3,11 +3,12 @@
 Transports:
 
 * ``zenoh``: one `formation-mpc node` *process* per robot (own process group), each a Zenoh peer listening on
-  its own loopback port and dialling every other; the recorder (with the goal broadcaster) runs in the
-  launcher's process as a passive Zenoh peer. Start handshake: every node prints ``READY`` once its session is
-  open, its kernels are loaded and it sees all its peers; the launcher then writes ``START <epoch>`` to every
-  node's stdin. Every process is stopped on exit, Ctrl-C or failure (SIGTERM to its group, bounded wait, then
-  SIGKILL).
+  its own loopback port and dialling every other, plus one `formation-mpc record` process: the recorder (with
+  the goal broadcaster), a passive Zenoh peer that writes the run files; the launcher reads them back.
+  Start handshake: every node prints ``READY`` once its session is open, its kernels are loaded and it sees
+  all its peers, the recorder once its session is open; the launcher then writes ``START <epoch>`` to every
+  stdin. When every node has exited it writes ``STOP`` to the recorder and waits (bounded) for its files.
+  Every process is stopped on exit, Ctrl-C or failure (SIGTERM to its group, bounded wait, then SIGKILL).
 * ``inproc``: the nodes run as *threads* of the launcher's process on one `InProcBus` (tests, single host);
   the same Node code, the GIL serializes them, so use it for lock-step runs.
 
@@ -115,7 +116,8 @@ def run_inproc(
         raise TimeoutError(f"in-process launch did not finish within {timeout_s} s")
     result = rec.result(wall_time=time.perf_counter() - wall0)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
-    summary = write_run(out, result, scn.to_dict(), scn.seed, {"transport": "inproc", "lockstep": lockstep})
+    summary = write_run(out, result, scn.to_dict(), scn.seed,
+                        {"transport": "inproc", "lockstep": lockstep, "recorder": rec.meta()})  # fmt: skip
     return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard)
 
 
@@ -196,6 +198,40 @@ class ProcessTeam:
         self.procs[i] = p
         return p
 
+    def spawn_recorder(self, meta: dict[str, Any]) -> subprocess.Popen:
+        """Start the recorder process (`formation-mpc record`), id BROADCASTER_ID, on the last port."""
+        log = self.out / "nodes" / "recorder.err"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        self.logs[BROADCASTER_ID] = log
+        cmd = [sys.executable, "-m", "formation_mpc.cli", "record", "--scenario", self.scenario, "--out", str(self.out),
+               "--key-file", str(self.key_file), "--listen-port", str(self.ports[-1]),
+               "--connect-ports", ",".join(str(p) for p in self.ports[:-1]), "--meta", json.dumps(meta)]  # fmt: skip
+        for o in self.overrides:
+            cmd += ["--set", o]
+        if self.lockstep:
+            cmd.append("--lockstep")
+        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        with open(log, "w") as err:
+            p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env,
+                                 start_new_session=True, text=True)  # fmt: skip
+        self.procs[BROADCASTER_ID] = p
+        return p
+
+    def finish_recorder(self, timeout_s: float) -> None:
+        """Tell the recorder the nodes are done (``STOP``); wait (bounded) until it wrote the run files."""
+        p = self.procs[BROADCASTER_ID]
+        if p.poll() is None:
+            assert p.stdin is not None
+            with contextlib.suppress(BrokenPipeError):
+                p.stdin.write("STOP\n")
+                p.stdin.flush()
+        try:
+            p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"the recorder did not write its files within {timeout_s} s") from None
+        if p.returncode != 0:
+            raise RuntimeError(f"the recorder failed (code {p.returncode}); see {self.logs[BROADCASTER_ID]}")
+
     def wait_ready(self, ids: list[int], timeout_s: float) -> None:
         """Block until every node in ids printed READY (bounded); RuntimeError naming the missing ones."""
         pending: dict[Any, int] = {self.procs[i].stdout: i for i in ids}
@@ -250,7 +286,8 @@ class ProcessTeam:
         return self.spawn(i, start_at=repr(self.start_time), restart=self.restarts[i], initial_pose=self.last_pose(i))
 
     def running(self) -> list[int]:
-        return [i for i, p in self.procs.items() if p.poll() is None]
+        """The ids of the robot nodes still running (the recorder not counted)."""
+        return [i for i, p in self.procs.items() if i != BROADCASTER_ID and p.poll() is None]
 
     def stop(self) -> None:
         _stop(list(self.procs.values()))
@@ -277,53 +314,126 @@ def launch_zenoh(
     timeout_s: float = 600.0,
     during: Any = None,
 ) -> LaunchResult:
-    """One node process per robot over Zenoh plus the recorder here; returns the recorded run.
+    """One node process per robot over Zenoh plus a recorder process; returns the recorded run (read back from
+    the files the recorder wrote into `out`).
 
-    during: optional callable(team: ProcessTeam, recorder: Recorder) called repeatedly while the run goes (fault
-    injection in tests); it must return quickly.
+    during: optional callable(team: ProcessTeam) called once before the START (team.start_time None), then
+    repeatedly while the run goes (fault injection in tests); it must return quickly. Every process started
+    is stopped on return, on an exception and on Ctrl-C.
     """
-    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
-
     ov = list(overrides) + ([f"world.duration={duration}"] if duration else [])
     scn, setup = _setup(scenario, ov, None)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
                        n_agents=setup.n_agents)  # fmt: skip
-    rec_tr = None
+    nodes = list(range(setup.n_agents))
     try:
-        rec_tr = ZenohTransport(TEAM, BROADCASTER_ID, loopback_endpoint(team.ports[-1]),
-                                [loopback_endpoint(p) for p in team.ports[:-1]], announce=False)  # fmt: skip
-        for i in range(setup.n_agents):
+        team.spawn_recorder({"transport": "zenoh", "lockstep": lockstep, "drop_p": drop_p})
+        for i in nodes:
             team.spawn(i)
-        team.wait_ready(list(range(setup.n_agents)), ready_timeout_s)
+        team.wait_ready([*nodes, BROADCASTER_ID], ready_timeout_s)
         time.sleep(0.3)  # the nodes' subscriptions reach the recorder
-        start = team.start(list(range(setup.n_agents)))
-        rec = Recorder(setup, rec_tr, team.key, TEAM, lockstep=lockstep, start_time=start)
-        wall0 = time.perf_counter()
+        if during is not None:
+            during(team)  # once before the start (team.start_time is None), e.g. to connect a rogue peer
+        team.start([*nodes, BROADCASTER_ID])
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            rec.pump()
             if during is not None:
-                during(team, rec)
+                during(team)
             if not team.running():
                 break
+            if team.procs[BROADCASTER_ID].poll() is not None:
+                raise RuntimeError(f"the recorder exited early (code {team.procs[BROADCASTER_ID].returncode}); "
+                                   f"see {team.logs[BROADCASTER_ID]}")  # fmt: skip
             time.sleep(0.001)
         else:
             raise TimeoutError(f"launch did not finish within {timeout_s} s")
-        time.sleep(0.2)
-        rec.pump()
-        failed = [i for i, p in team.procs.items() if p.returncode not in (0, -signal.SIGKILL)]
+        failed = [i for i in nodes if team.procs[i].returncode not in (0, -signal.SIGKILL)]
         if failed:
             raise RuntimeError(f"nodes {failed} failed; see {out / 'nodes'}")
-        result = rec.result(wall_time=time.perf_counter() - wall0)
-        summary = write_run(out, result, scn.to_dict(), scn.seed,
-                            {"transport": "zenoh", "lockstep": lockstep, "drop_p": drop_p})  # fmt: skip
-        events = {i: read_events(p) for i, p in team.logs.items()}
-        return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard)
+        team.finish_recorder(timeout_s=120.0)
+        events = {i: read_events(team.logs[i]) for i in nodes}
+        return read_launch(out, events)
     finally:
         team.stop()
-        if rec_tr is not None:
-            rec_tr.close()
+
+
+def read_launch(out: Path, events: dict[int, list[dict]] | None = None) -> LaunchResult:
+    """The `LaunchResult` of the run files a recorder wrote into `out` (run.npz, run.json, summary.json)."""
+    import dataclasses
+
+    import numpy as np
+
+    from formation_mpc.io import load_run
+
+    arrays, meta = load_run(out)
+    summary = json.loads((out / "summary.json").read_text())
+    kw: dict[str, Any] = {}
+    for f in dataclasses.fields(RunResult):
+        if f.name == "reached":
+            kw[f.name] = bool(arrays["reached"])
+        elif f.name == "wall_time":
+            kw[f.name] = float(summary.get("wall_time_s") or 0.0)
+        elif f.name in arrays:
+            kw[f.name] = arrays[f.name]
+    rec = meta.get("recorder", {})
+    heard = np.array([[c == "1" for c in row] for row in rec.get("heard", [])], dtype=bool)
+    heard = heard.reshape(-1, int(arrays["poses"].shape[1]))
+    return LaunchResult(RunResult(**kw), summary, out, events or {}, dict(rec.get("drops", {})), heard)
+
+
+# --------------------------------------------------------------------------------------------- recorder
+
+
+def record_main(args: Any) -> int:
+    """`formation-mpc record`: the recorder process of a Zenoh launch (a passive peer; hosts the goal broadcaster).
+
+    Prints READY once its session is open; reads ``START <epoch>`` from stdin (bounded by --wait), then records
+    until a ``STOP`` line (or end of input: the launcher is gone) or --timeout, and writes run.npz, run.json
+    and summary.json into --out with `io.write_run`, as `formation-mpc run` does. Exit 0 once written.
+    """
+    from formation_mpc.runtime.keys import load_team_key
+    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
+
+    meta = json.loads(args.meta) if args.meta else {}
+    if not isinstance(meta, dict):
+        raise ValueError('--meta must be a JSON object, e.g. \'{"transport": "zenoh"}\'')
+    scn = load_scenario(args.scenario, list(args.overrides))
+    setup = TeamSetup.from_scenario(scn)
+    key = load_team_key(args.key_file)
+
+    def _term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
+    tr = ZenohTransport(TEAM, BROADCASTER_ID, loopback_endpoint(args.listen_port), connect, announce=False)
+    try:
+        print("READY", flush=True)
+        ready, _, _ = select.select([sys.stdin], [], [], args.wait)
+        line = sys.stdin.readline() if ready else ""
+        if not line.startswith("START "):
+            raise RuntimeError(f"recorder: no START line on stdin within {args.wait} s")
+        rec = Recorder(setup, tr, key, TEAM, lockstep=args.lockstep, start_time=float(line.split()[1]))
+        wall0 = time.perf_counter()
+        end = time.monotonic() + args.timeout
+        while time.monotonic() < end:
+            rec.pump()
+            ready, _, _ = select.select([sys.stdin], [], [], 0.001)
+            if ready and not sys.stdin.readline().startswith("START"):  # STOP, or EOF (the launcher is gone)
+                break
+        wall = time.perf_counter() - wall0
+        stop = time.monotonic() + 0.2  # the last messages in flight
+        while time.monotonic() < stop:
+            rec.pump()
+            time.sleep(0.002)
+        result = rec.result(wall_time=wall)
+        write_run(Path(args.out), result, scn.to_dict(), scn.seed, {**meta, "recorder": rec.meta()})
+        return 0
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        tr.close()
 
 
 # --------------------------------------------------------------------------------------------- one node

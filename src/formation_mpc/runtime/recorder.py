@@ -4,9 +4,11 @@ It also hosts the `GoalBroadcaster` (the only central act): once the SWITCH repo
 expected agents in lock-step mode; in wall-clock mode all alive agents, or whoever reported within a short
 grace time) it publishes the goal of cycle c + 1.
 
-Poses are recorded at the nodes' POSE rate (every `pose_every` plant steps) and carried forward over gaps (a
-dead robot keeps its last pose); the desired points are recomputed from each agent's SWITCH reports with
-`formation.desired_points`; the inputs of the final row are NaN, as in `simulate`.
+Poses are recorded at the nodes' POSE rate (every `pose_every` plant steps) and carried forward over gaps: a
+dead robot keeps its last pose, where a robot whose controller died stands (still an obstacle to the others),
+so every row is finite and `plot`, `animate` and the formation measure work unchanged; which samples arrived
+is in run.json (`recorder.heard`, `recorder.last_heard_s`). The desired points are recomputed from each
+agent's SWITCH reports with `formation.desired_points`; the inputs of the final row are NaN, as in `simulate`.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from numpy.typing import NDArray
 
 from formation_mpc.consensus import angle_spread, spread
 from formation_mpc.formation import desired_points
+from formation_mpc.metrics import min_separation
+from formation_mpc.obstacles import clearance
 from formation_mpc.runtime.messages import Decoder, Drop, GoalMessage, Limits, PoseMessage, SwitchMessage
 from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster
 from formation_mpc.runtime.transport import Transport
@@ -62,7 +66,9 @@ class Recorder:
         self.first_report: dict[int, float] = {}
         self.goals: dict[int, GoalMessage] = {}
         self.done = False
+        self.reached_cycle: int | None = None  # the cycle at whose switch the last waypoint was reached
         self.heard = np.zeros((0, setup.n_agents), dtype=bool)
+        self._times = np.zeros(0)
 
     def now(self) -> float:
         if self.lockstep or self.start_time is None:
@@ -99,8 +105,9 @@ class Recorder:
                 return
             msg = b.decide(c, reports, float(reports[min(reports)].time))
             self.goals[c + 1] = msg
-            if msg.reached:
+            if msg.reached and not self.done:
                 self.done = True
+                self.reached_cycle = c
 
     def result(self, wall_time: float = 0.0) -> RunResult:
         """The run so far as a `RunResult` (the arrays `io.write_run` writes)."""
@@ -108,6 +115,12 @@ class Recorder:
         n = su.n_agents
         steps = sorted(self.poses)
         cycles = sorted(c for c in self.switches if self.switches[c])
+        if self.reached_cycle is not None:
+            # the run ends at that switch, as `simulate` stops there (a node that missed the news ran on alone)
+            c_end = self.reached_cycle
+            k_end = round((c_end + 1) * su.mpc.delta_execute / su.plant_dt)
+            steps = [k for k in steps if k <= k_end]
+            cycles = [c for c in cycles if c <= c_end]
         poses = np.full((len(steps), n, 3), np.nan)
         inputs = np.full((len(steps), n, 2), np.nan)
         last = su.poses0.copy()
@@ -121,6 +134,7 @@ class Recorder:
         if steps:
             inputs[-1] = np.nan  # the final row: no input applied from it (as in `simulate`)
         time_arr = np.array(steps, dtype=float) * su.plant_dt
+        self._times = time_arr
         theta = np.full((len(cycles), n, 4), np.nan)
         leader = np.full((len(cycles), n, 3), np.nan)
         cost = np.zeros(len(cycles))
@@ -144,7 +158,27 @@ class Recorder:
             leader=leader, theta_spread=th_spread, leader_spread=ld_spread, team_cost=cost,
             goal=su.waypoints[np.minimum(wp, len(su.waypoints) - 1)].reshape(-1, 2), waypoint_index=wp, tau=su.tau,
             obstacles=su.obstacles, waypoints=su.waypoints, reached=reached, wall_time=wall_time,
+            # as `simulate` computes them, from the (carried-forward) logged poses
+            min_clearance=clearance(poses[:, :, :2], su.obstacles),
+            min_separation=min_separation(poses[:, :, :2]) if n >= 2 else np.full(len(steps), np.inf),
         )  # fmt: skip
+
+    def meta(self) -> dict:
+        """What run.json records about the recording (JSON-able; call after `result`).
+
+        drops: decoder drops per reason; heard: one string per logged row, '1' where agent j's POSE of that
+        time arrived and '0' where its last pose was carried forward (a dead, restarting or lossy robot);
+        last_heard_s: per agent, the last logged time with its own POSE [s] (null if never).
+        """
+        heard = self.heard
+        times = self._times
+        last = [float(times[np.flatnonzero(heard[:, j])[-1]]) if heard[:, j].any() else None
+                for j in range(heard.shape[1])]  # fmt: skip
+        return {
+            "drops": {str(k): v for k, v in self.decoder.drops.items()},
+            "heard": ["".join("1" if h else "0" for h in row) for row in heard],
+            "last_heard_s": last,
+        }
 
     def _desired(self, times, cycles, theta, leader, t_cycle) -> NDArray[np.float64]:
         """Commanded desired points (T, N, 2) from each agent's executed values at each time."""
