@@ -3,7 +3,7 @@
 `NumpyRollout(problem)` evaluates exactly the formulas of the numba kernel `formation_mpc.rollout.rollout_agent`
 (leader arc with the series of `dual.arc_terms`, `leader.desired_motion` with the V_FD_DELTA regularization,
 the ε-point control of `follower.control`, the obstacle field `obstacles.avoid` including its `clear >= d_inf`
-skip, clip saturation, the exact unicycle step, `obstacles.proximity_cost` and the terminal costs), in the same
+skip, the joint (v, ω) saturation, the exact unicycle step, `obstacles.proximity_cost`, the terminal costs), in the same
 floating-point order, so the two agree to rounding of the transcendental functions. It is vectorized over
 agents: every quantity is an array over rows (one row per agent and perturbation), with a Python loop over the
 H time steps only. Obstacles are handled as a flat list of (row, obstacle) pairs from the problem's own culling
@@ -166,8 +166,16 @@ class NumpyRollout:
                 ux, uy = self._avoid(pex, pey, ux, uy, pair_row, ox, oy, r_inflated, n_rows)
             v = c * ux + s * uy
             w = inv_eps * (c * uy - s * ux)
-            v = np.minimum(np.maximum(v, -v_max), v_max)
-            w = np.minimum(np.maximum(w, -omega_max), omega_max)
+            # dual.saturate_pair: scale (v, ω) together into the limits, the binding channel exactly on its bound
+            av, aw = np.abs(v), np.abs(w)
+            v_binds = av * omega_max >= aw * v_max
+            sat = (av > v_max) | (aw > omega_max)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                shrink = np.where(v_binds, v_max / av, omega_max / aw)
+            v_new = np.where(v_binds, np.copysign(v_max, v), v * shrink)
+            w_new = np.where(v_binds, w * shrink, np.copysign(omega_max, w))
+            v = np.where(sat, v_new, v)
+            w = np.where(sat, w_new, w)
             # exact unicycle step over dt
             qx, qy, psi = arc(qx, qy, psi, c, s, v, w, dt)
             if cost.rho_obstacle != 0.0 and has_obstacles:

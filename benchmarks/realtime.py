@@ -27,13 +27,18 @@ def synthetic(n: int, cycles: int, seed: int = 0) -> TeamSetup:
     width = float(np.ptp(tau[:, 1])) + 2.0
     rng = np.random.default_rng(seed)
     front = float(tau[:, 0].max())
-    xs = rng.uniform(front + 1.5, front + 8.0, 20)
-    ys = rng.uniform(-width / 2, width / 2, 20)
+    xs: list[float] = []
+    ys: list[float] = []
+    while len(xs) < 20:  # obstacles with room for a robot between any two (the scenario requires 2 × margin)
+        x, y = rng.uniform(front + 1.5, front + 8.0 + 0.2 * len(xs)), rng.uniform(-width / 2, width / 2)
+        if all(np.hypot(x - a, y - b) > 0.8 + 0.6 for a, b in zip(xs, ys, strict=True)):
+            xs.append(float(x))
+            ys.append(float(y))
     raw.update(
         name=f"grid-{n}",
         agents={**raw["agents"], "count": n},
         formation={**raw["formation"], "shape": "grid", "count": n},
-        obstacles=[{"center": [float(x), float(y)], "radius": 0.4} for x, y in zip(xs, ys, strict=True)],
+        obstacles=[{"center": [x, y], "radius": 0.4} for x, y in zip(xs, ys, strict=True)],
         waypoints={"points": [[front + 50.0, 0.0]], "radius": 1.0},
         world={**raw["world"], "duration": 0.4 * cycles},
     )

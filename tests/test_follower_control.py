@@ -50,21 +50,27 @@ def test_unsaturated_control_equals_eqs_6_to_10():
     np.testing.assert_allclose(u, reference_control(poses, q_fd, h_fd, v_fd, omega_fd, eps, k), rtol=1e-12, atol=1e-12)
 
 
-def test_saturation_clips_to_each_agents_own_limits():
+def test_saturation_scales_into_each_agents_own_limits_keeping_the_direction():
     poses, q_fd, h_fd, v_fd, omega_fd, eps, k = random_case(22, n=200)
     rng = np.random.default_rng(23)
     v_max = rng.uniform(0.05, 1.0, 200)
     w_max = rng.uniform(0.2, 6.0, 200)
     free = follower_control(poses, q_fd, h_fd, v_fd, omega_fd, limits_array(eps, k, FREE, FREE, 200))
     sat = follower_control(poses, q_fd, h_fd, v_fd, omega_fd, limits_array(eps, k, v_max, w_max, 200))
-    assert np.all(np.abs(sat[:, 0]) <= v_max)
-    assert np.all(np.abs(sat[:, 1]) <= w_max)
-    np.testing.assert_array_equal(sat[:, 0], np.clip(free[:, 0], -v_max, v_max))
-    np.testing.assert_array_equal(sat[:, 1], np.clip(free[:, 1], -w_max, w_max))
-    # the case mixes bound and free agents in both channels, so the test can tell them apart
-    for col, lim in ((0, v_max), (1, w_max)):
-        bound = np.abs(free[:, col]) > lim
-        assert 10 < bound.sum() < 190
+    assert np.all(np.abs(sat[:, 0]) <= v_max * (1 + 1e-15))
+    assert np.all(np.abs(sat[:, 1]) <= w_max * (1 + 1e-15))
+    scale = np.minimum(1.0, np.minimum(v_max / np.abs(free[:, 0]), w_max / np.abs(free[:, 1])))
+    np.testing.assert_allclose(sat, free * scale[:, None], rtol=1e-14, atol=0.0)
+    # one channel sits exactly on its bound wherever the agent saturates; free agents are untouched
+    on_v = np.isclose(np.abs(sat[:, 0]), v_max, rtol=1e-14)
+    on_w = np.isclose(np.abs(sat[:, 1]), w_max, rtol=1e-14)
+    np.testing.assert_array_equal(on_v | on_w, scale < 1.0)
+    np.testing.assert_array_equal(sat[scale == 1.0], free[scale == 1.0])
+    # the case mixes bound and free agents, and both channels bind somewhere
+    assert (scale < 1.0).sum() > 10
+    assert (scale == 1.0).sum() > 0
+    assert on_v.any()
+    assert on_w.any()
 
 
 def test_batched_control_equals_loop_of_single_agents():
@@ -194,5 +200,5 @@ def test_sampled_data_plant_respects_saturation_and_converges():
     run = simulate_tracking(tau, LEADER0, V_L, 0.25, poses0, limits_array(0.1, 1.5, v_max, w_max, 3), 20.0, 0.01)
     assert np.all(np.abs(run.inputs[..., 0]) <= v_max)
     assert np.all(np.abs(run.inputs[..., 1]) <= w_max)
-    assert np.any(np.abs(run.inputs[..., 0]) == v_max)  # the limits did bind
+    assert np.any(np.isclose(np.abs(run.inputs[..., 0]), v_max, rtol=1e-14))  # the limits did bind
     assert np.all(np.linalg.norm(run.position_error[-1], axis=-1) < 1e-6)

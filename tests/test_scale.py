@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from formation_mpc.consensus import PIGains, pi_step, pi_step_batch
 from formation_mpc.follower import limits_array
@@ -92,3 +93,17 @@ def test_scale_demo_scenario_runs_a_few_cycles_for_a_thousand_robots() -> None:
     assert r.min_separation.min() > 0.3, "the grid keeps its 0.5 m spacing while moving off"
     # every switch stays inside the speed-feasible turn-rate bound
     assert np.all(np.abs(r.theta[:, :, 3]) <= setup.mpc.bounds[3, 1] + 1e-15)
+
+
+def test_obstacles_too_close_to_pass_between_are_rejected_with_the_fix() -> None:
+    from formation_mpc.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("paper-line", ["obstacles[1].center=[4.0,0.7]"])
+    msg = str(err.value)
+    assert "obstacles[0] and obstacles[1]" in msg
+    assert "2 × field.margin = 0.3 m" in msg
+    assert "replace them by one obstacle" in msg
+    assert "\n" not in msg
+    # 0.31 m apart is passable and accepted
+    load_scenario("paper-line", ["obstacles[1].center=[4.0,0.49]", "obstacles[1].radius=0.5"])

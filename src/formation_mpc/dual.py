@@ -125,6 +125,27 @@ def clip(a, lo, hi):
 
 
 @_jit
+def saturate_pair(v, w, v_max, w_max):
+    """(s v, s w) with s = min(1, v_max/|v|, w_max/|w|): both inside their bounds, their ratio kept.
+
+    Scaling a unicycle's (v, ω) together keeps the curvature of its path, and for the ε-point map of eq. (9)
+    it keeps the *direction* of the commanded ε-point velocity (only its speed drops). The slope of the
+    active branch is exact (almost everywhere), like a clip's.
+    """
+    av = abs(v[0])
+    aw = abs(w[0])
+    if av <= v_max and aw <= w_max:
+        return v, w
+    if av * w_max >= aw * v_max:  # v binds first: s = v_max / |v|, and v lands on its bound exactly
+        s = div(const(v_max), v if v[0] > 0.0 else neg(v))
+        vs = mul(v, s)
+        return (math.copysign(v_max, v[0]), vs[1], vs[2], vs[3], vs[4]), mul(w, s)
+    s = div(const(w_max), w if w[0] > 0.0 else neg(w))
+    ws = mul(w, s)
+    return mul(v, s), (math.copysign(w_max, w[0]), ws[1], ws[2], ws[3], ws[4])
+
+
+@_jit
 def smoothstep(a):
     """S(s) = 3s² − 2s³ on [0, 1], 0 below, 1 above: C¹, the blend of the obstacle field."""
     s = a[0]

@@ -4,7 +4,11 @@ One agent's control, in dual arithmetic (see `dual`):
 
     q_fdε = q_fd + ε h(ψ_fd),  q̇_fdε = v_fd h(ψ_fd) + ε ω_fd J h(ψ_fd)          (eqs. 6–7)
     q_fε = q_f + ε h(ψ_f),     u = q̇_fdε + k_track (q_fdε − q_fε), then the obstacle field (eq. 10)
-    [v, ω] = diag(1, 1/ε) R(−ψ_f) u, then |v| ≤ v_max, |ω| ≤ ω_max                     (eq. 9)
+    [v, ω] = diag(1, 1/ε) R(−ψ_f) u, then (v, ω) scaled together into |v| ≤ v_max, |ω| ≤ ω_max  (eq. 9)
+
+Saturation scales v and ω by one factor rather than clipping each: the ε-point then still moves in the
+commanded direction, only slower, so the obstacle field's "around, never into" holds even at the limits.
+(Clipping each channel turns a saturated agent's sharp swerve into a straight line into the obstacle.)
 
 Without saturation and obstacles the ε-point obeys q̇_fε = u, so its error decays as exp(−k_track t)
 (Lemma II.2). `closed_loop_step` chains leader arc → desired motion → control → exact unicycle step; the
@@ -52,7 +56,7 @@ def control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obs
     # eq. (9): body-frame components, the lateral one scaled by 1/ε
     v = d.add(d.mul(c, ux), d.mul(s, uy))
     w = d.scale(d.sub(d.mul(c, uy), d.mul(s, ux)), 1.0 / eps)
-    return d.clip(v, -limits[V_MAX], limits[V_MAX]), d.clip(w, -limits[OMEGA_MAX], limits[OMEGA_MAX])
+    return d.saturate_pair(v, w, limits[V_MAX], limits[OMEGA_MAX])
 
 
 @njit(cache=True, inline="always")

@@ -815,6 +815,31 @@ def _graph(raw: Any, base_dir: str | Path | None) -> GraphSettings:
     )
 
 
+def _check_obstacle_gaps(obstacles: NDArray[np.float64], margin: float) -> None:
+    """Two obstacles closer than 2 × field.margin leave a gap no robot fits through, and their avoidance fields
+    cancel in it (each steers along its own tangent, into the other): the field needs them as one obstacle."""
+    if obstacles.shape[0] < 2:
+        return
+    from scipy.spatial import cKDTree
+
+    reach = 2.0 * float(obstacles[:, 2].max()) + 2.0 * margin
+    pairs = np.array(sorted(cKDTree(obstacles[:, :2]).query_pairs(reach)), dtype=np.int64).reshape(-1, 2)
+    if pairs.shape[0] == 0:
+        return
+    i, j = pairs[:, 0], pairs[:, 1]
+    gap = np.linalg.norm(obstacles[i, :2] - obstacles[j, :2], axis=1) - obstacles[i, 2] - obstacles[j, 2]
+    bad = np.flatnonzero(gap < 2.0 * margin)
+    if bad.size:
+        k = int(bad[np.argmin(gap[bad])])
+        a, b = int(i[k]), int(j[k])
+        raise ScenarioError(
+            f"obstacles[{a}] and obstacles[{b}] are {gap[k]:.3g} m apart (surfaces), less than 2 × field.margin = "
+            f"{2 * margin:g} m: no robot fits between them and the avoidance field cannot steer around both; "
+            "replace them by one obstacle that covers both",
+            f"obstacles[{b}]",
+        )
+
+
 def _check_together(sc: Scenario) -> None:
     """Checks that involve several sections: free parameters within bounds, starts clear and inside the arena."""
     bounds = sc.bounds_array()
@@ -838,6 +863,7 @@ def _check_together(sc: Scenario) -> None:
             raise ScenarioError(
                 f"agents.initial: agent {i} starts at {at}, inside obstacles[{o}]; {fix}", "agents.initial"
             )
+    _check_obstacle_gaps(obstacles, sc.field.margin)
     if sc.world.bounds is not None:
         xmin, xmax, ymin, ymax = sc.world.bounds
         box = f"world.bounds = {show(list(sc.world.bounds))}"
