@@ -29,8 +29,11 @@ def synthetic(n: int, cycles: int, seed: int = 0) -> TeamSetup:
     front = float(tau[:, 0].max())
     xs: list[float] = []
     ys: list[float] = []
-    while len(xs) < 20:  # obstacles with room for a robot between any two (the scenario requires 2 × margin)
-        x, y = rng.uniform(front + 1.5, front + 8.0 + 0.2 * len(xs)), rng.uniform(-width / 2, width / 2)
+    length = max(8.0, 20 * 2.0 / max(width / 4.0, 1.0))  # enough room for 20 obstacles however narrow the team
+    for _ in range(100_000):  # obstacles with room for a robot between any two (the scenario requires 2 × margin)
+        if len(xs) == 20:
+            break
+        x, y = rng.uniform(front + 1.5, front + 1.5 + length), rng.uniform(-width / 2, width / 2)
         if all(np.hypot(x - a, y - b) > 0.8 + 0.6 for a, b in zip(xs, ys, strict=True)):
             xs.append(float(x))
             ys.append(float(y))
