@@ -171,18 +171,31 @@ def arc_terms(a):
     Both are smooth through a = 0; a series is used for |a| < 1e-2, where the closed forms lose
     digits to cancellation (truncation error there is below 1e-16 in value, 1e-11 relative in slope).
     """
+    S, C, _, _ = arc_terms_trig(a)
+    return S, C
+
+
+@_jit
+def arc_terms_trig(a):
+    """(sin a / a, (1 − cos a) / a, sin a, cos a): `arc_terms` and the rotation by a, from one sin and cos."""
     x = a[0]
+    sx = math.sin(x)
+    cx = math.cos(x)
     if abs(x) < 1e-2:
         x2 = x * x
-        s = 1.0 - x2 / 6.0 + x2 * x2 / 120.0
-        ds = x * (-1.0 / 3.0 + x2 / 30.0 - x2 * x2 / 840.0)
-        c = x * (0.5 - x2 / 24.0 + x2 * x2 / 720.0)
-        dc = 0.5 - x2 / 8.0 + x2 * x2 / 144.0
+        S = 1.0 - x2 / 6.0 + x2 * x2 / 120.0
+        dS = x * (-1.0 / 3.0 + x2 / 30.0 - x2 * x2 / 840.0)
+        C = x * (0.5 - x2 / 24.0 + x2 * x2 / 720.0)
+        dC = 0.5 - x2 / 8.0 + x2 * x2 / 144.0
     else:
-        sx = math.sin(x)
-        cx = math.cos(x)
-        s = sx / x
-        ds = (x * cx - sx) / (x * x)
-        c = (1.0 - cx) / x
-        dc = (x * sx - (1.0 - cx)) / (x * x)
-    return chain(a, s, ds), chain(a, c, dc)
+        S = sx / x
+        dS = (x * cx - sx) / (x * x)
+        C = (1.0 - cx) / x
+        dC = (x * sx - (1.0 - cx)) / (x * x)
+    return chain(a, S, dS), chain(a, C, dC), chain(a, sx, cx), chain(a, cx, -sx)
+
+
+@_jit
+def rotate(c, s, cr, sr):
+    """(cos(ψ + r), sin(ψ + r)) from (cos ψ, sin ψ) and (cos r, sin r), by angle addition; duals."""
+    return sub(mul(c, cr), mul(s, sr)), add(mul(s, cr), mul(c, sr))

@@ -22,9 +22,9 @@ from numba import njit, prange
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
-from formation_mpc.leader import desired_motion
+from formation_mpc.leader import desired_motion_h
 from formation_mpc.obstacles import FieldParams, as_obstacles, avoid
-from formation_mpc.unicycle import arc
+from formation_mpc.unicycle import arc, arc_h
 
 #: Columns of the per-agent limits array (N, 4).
 EPS, K_TRACK, V_MAX, OMEGA_MAX = 0, 1, 2, 3
@@ -37,10 +37,15 @@ def control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obs
     (qx, qy, ψ): the agent's pose; q_fd, h_fd, v_fd, ω_fd: its desired motion (from `desired_motion`);
     limits: the agent's row [ε, k_track, v_max, ω_max]; obstacles, active, n_active, field: see `avoid`.
     """
+    return control_h(qx, qy, d.cos(psi), d.sin(psi), q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obstacles,
+                     active, n_active, field)  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def control_h(qx, qy, c, s, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obstacles, active, n_active, field):
+    """`control` with the agent's heading given as (cos ψ, sin ψ) = (c, s); duals."""
     eps = limits[EPS]
     k = limits[K_TRACK]
-    c = d.cos(psi)
-    s = d.sin(psi)
     # desired ε-point and its velocity (eqs. 6–7)
     q_dex = d.add(q_fdx, d.scale(h_fdx, eps))
     q_dey = d.add(q_fdy, d.scale(h_fdy, eps))
@@ -60,6 +65,23 @@ def control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obs
 
 
 @njit(cache=True, inline="always")
+def follower_step(qx, qy, c, s, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l, dt, tau, limits, obstacles, active,
+                  n_active, field):  # fmt: skip
+    """One step dt [s] of one agent's closed loop given the leader's state: (qx, qy, c, s, turn, v, ω), duals.
+
+    Agent pose (qx, qy) with heading (c, s) = h(ψ); leader position q_l, h(ψ_l) = (cl, sl) and
+    h(ψ_l + Ψ) = (ca, sa); γ, v_l, ω_l duals (θ); tau (2,). Returns the pose after dt (heading as h(ψ + turn)),
+    the turn ω dt, and the inputs held over the step. The plant and the MPC rollout both step through here.
+    """
+    q_fdx, q_fdy, h_fdx, h_fdy, v_fd = desired_motion_h(tau[0], tau[1], q_lx, q_ly, cl, sl, ca, sa, gamma, v_l,
+                                                        omega_l)  # fmt: skip
+    v, w = control_h(qx, qy, c, s, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_l, limits, obstacles, active, n_active,
+                     field)  # fmt: skip
+    qx1, qy1, c1, s1, turn = arc_h(qx, qy, c, s, v, w, dt)
+    return qx1, qy1, c1, s1, turn, v, w
+
+
+@njit(cache=True, inline="always")
 def closed_loop_step(
     qx, qy, psi, leader0, Psi, gamma, v_l, omega_l, s, dt, tau, limits, obstacles, active, n_active, field
 ):
@@ -69,10 +91,12 @@ def closed_loop_step(
     The leader pose at s is the exact arc from leader0 (no accumulated error); the input is held for dt.
     """
     q_lx, q_ly, psi_l = arc(d.const(leader0[0]), d.const(leader0[1]), d.const(leader0[2]), v_l, omega_l, s)
-    q_fdx, q_fdy, h_fdx, h_fdy, v_fd = desired_motion(tau[0], tau[1], q_lx, q_ly, psi_l, Psi, gamma, v_l, omega_l)
-    v, w = control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_l, limits, obstacles, active, n_active, field)
-    qx1, qy1, psi1 = arc(qx, qy, psi, v, w, dt)
-    return qx1, qy1, psi1, v, w
+    a = d.add(psi_l, Psi)
+    qx1, qy1, _, _, turn, v, w = follower_step(
+        qx, qy, d.cos(psi), d.sin(psi), q_lx, q_ly, d.cos(psi_l), d.sin(psi_l), d.cos(a), d.sin(a), gamma, v_l,
+        omega_l, dt, tau, limits, obstacles, active, n_active, field,
+    )  # fmt: skip
+    return qx1, qy1, d.add(psi, turn), v, w
 
 
 @njit(cache=True, parallel=True)

@@ -30,14 +30,19 @@ def desired_motion(tau_x, tau_y, q_lx, q_ly, psi_l, Psi, gamma, v_l, omega_l):
     ω_fd = ω_l and is not returned.
     """
     a = d.add(psi_l, Psi)
-    ca = d.cos(a)
-    sa = d.sin(a)
+    return desired_motion_h(tau_x, tau_y, q_lx, q_ly, d.cos(psi_l), d.sin(psi_l), d.cos(a), d.sin(a), gamma, v_l,
+                            omega_l)  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def desired_motion_h(tau_x, tau_y, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l):
+    """`desired_motion` from h(ψ_l) = (cl, sl) and h(ψ_l + Ψ) = (ca, sa) instead of the angles; duals."""
     gx = d.scale(gamma, tau_x)
     gy = d.scale(gamma, tau_y)
     rx = d.sub(d.mul(ca, gx), d.mul(sa, gy))  # r = R(ψ_l + Ψ) γ τ = q_fd − q_l
     ry = d.add(d.mul(sa, gx), d.mul(ca, gy))
-    vx = d.sub(d.mul(v_l, d.cos(psi_l)), d.mul(omega_l, ry))  # v_l h(ψ_l) + ω_l J r
-    vy = d.add(d.mul(v_l, d.sin(psi_l)), d.mul(omega_l, rx))
+    vx = d.sub(d.mul(v_l, cl), d.mul(omega_l, ry))  # v_l h(ψ_l) + ω_l J r
+    vy = d.add(d.mul(v_l, sl), d.mul(omega_l, rx))
     v_fd = d.sqrt(d.addc(d.add(d.mul(vx, vx), d.mul(vy, vy)), V_FD_DELTA * V_FD_DELTA))
     return d.add(q_lx, rx), d.add(q_ly, ry), d.div(vx, v_fd), d.div(vy, v_fd), v_fd
 

@@ -28,6 +28,7 @@ of at most `gradient_clip` — it keeps the direction and is the identity below 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -36,9 +37,8 @@ from numba import njit, prange
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
-from formation_mpc.follower import EPS, V_MAX, closed_loop_step
+from formation_mpc.follower import EPS, V_MAX, follower_step
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
-from formation_mpc.unicycle import arc
 
 #: Names of the components of θ, in order.
 THETA_NAMES = ("Psi", "gamma", "v_l", "omega_l")
@@ -74,10 +74,22 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
     gamma = d.seed(theta[1], 1)
     v_l = d.seed(theta[2], 2)
     omega_l = d.seed(theta[3], 3)
+    c_Psi = d.cos(Psi)
+    s_Psi = d.sin(Psi)
+    dt = cost.dt
+    # the leader runs a constant arc: one step of it is a fixed advance and a fixed rotation by ω_l dt, so its
+    # pose is propagated by rotation instead of re-evaluating the closed form (and its trigonometry) each step
+    S_l, C_l, st_l, ct_l = d.arc_terms_trig(d.scale(omega_l, dt))
+    step_l = d.scale(v_l, dt)
+    q_lx = d.const(leader0[0])
+    q_ly = d.const(leader0[1])
+    cl = d.const(math.cos(leader0[2]))
+    sl = d.const(math.sin(leader0[2]))
     qx = d.const(x0[0])
     qy = d.const(x0[1])
-    psi = d.const(x0[2])
-    dt = cost.dt
+    c = d.const(math.cos(x0[2]))
+    s = d.const(math.sin(x0[2]))
+    psi = x0[2]
     record = traj.shape[0] == cost.steps + 1
     if record:
         traj[0, 0] = x0[0]
@@ -85,24 +97,15 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
         traj[0, 2] = x0[2]
     j_obs = d.const(0.0)
     for k in range(cost.steps):
-        qx, qy, psi, v, w = closed_loop_step(
-            qx,
-            qy,
-            psi,
-            leader0,
-            Psi,
-            gamma,
-            v_l,
-            omega_l,
-            k * dt,
-            dt,
-            tau,
-            limits,
-            obstacles,
-            active,
-            n_active,
-            field,
-        )
+        ca, sa = d.rotate(cl, sl, c_Psi, s_Psi)  # h(ψ_l + Ψ)
+        qx, qy, c, s, turn, v, w = follower_step(
+            qx, qy, c, s, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l, dt, tau, limits, obstacles, active,
+            n_active, field,
+        )  # fmt: skip
+        q_lx = d.add(q_lx, d.mul(step_l, d.sub(d.mul(S_l, cl), d.mul(C_l, sl))))
+        q_ly = d.add(q_ly, d.mul(step_l, d.add(d.mul(S_l, sl), d.mul(C_l, cl))))
+        cl, sl = d.rotate(cl, sl, ct_l, st_l)
+        psi += turn[0]
         if cost.rho_obstacle != 0.0 and n_active > 0:
             j_obs = d.add(j_obs, proximity_cost(qx, qy, obstacles, active, n_active, field))
         if record:
@@ -110,13 +113,9 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
             traj[k, 4] = w[0]
             traj[k + 1, 0] = qx[0]
             traj[k + 1, 1] = qy[0]
-            traj[k + 1, 2] = psi[0]
-    # terminal terms at T = H dt
-    T = cost.steps * dt
-    q_lx, q_ly, psi_l = arc(d.const(leader0[0]), d.const(leader0[1]), d.const(leader0[2]), v_l, omega_l, T)
-    a = d.add(psi_l, Psi)
-    ca = d.cos(a)
-    sa = d.sin(a)
+            traj[k + 1, 2] = psi
+    # terminal terms at T = H dt, with the leader where the recurrence took it
+    ca, sa = d.rotate(cl, sl, c_Psi, s_Psi)
     gx = d.scale(gamma, tau[0])
     gy = d.scale(gamma, tau[1])
     ex = d.sub(qx, d.add(q_lx, d.sub(d.mul(ca, gx), d.mul(sa, gy))))  # q(T) − q_fd(T), eq. (1)
@@ -127,7 +126,7 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
     to_gx = d.sub(d.const(goal[0]), q_lx)
     to_gy = d.sub(d.const(goal[1]), q_ly)
     dist2 = d.add(d.mul(to_gx, to_gx), d.mul(to_gy, to_gy))
-    along = d.add(d.mul(d.cos(psi_l), to_gx), d.mul(d.sin(psi_l), to_gy))
+    along = d.add(d.mul(cl, to_gx), d.mul(sl, to_gy))
     j_head = d.addc(d.neg(d.div(along, d.sqrt(d.addc(dist2, _GOAL_DELTA2)))), 1.0)
     j_goal = d.scale(dist2, 0.5)
     total = d.scale(j_obs, cost.rho_obstacle)

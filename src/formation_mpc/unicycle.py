@@ -31,6 +31,22 @@ def arc(qx, qy, psi, v, omega, s):
     return qx1, qy1, d.add(psi, turn)
 
 
+@njit(cache=True, inline="always")
+def arc_h(qx, qy, c, sn, v, omega, s):
+    """`arc` with the heading given and returned as (cos ψ, sin ψ): (qx, qy, cos ψ(s), sin ψ(s), ω s), duals.
+
+    No trigonometry of ψ: the new heading is the old one rotated by the turn ω s, whose sine and cosine the arc
+    coefficients need anyway.
+    """
+    turn = d.scale(omega, s)
+    S, C, st, ct = d.arc_terms_trig(turn)
+    ds = d.scale(v, s)
+    qx1 = d.add(qx, d.mul(ds, d.sub(d.mul(S, c), d.mul(C, sn))))
+    qy1 = d.add(qy, d.mul(ds, d.add(d.mul(S, sn), d.mul(C, c))))
+    c1, s1 = d.rotate(c, sn, ct, st)
+    return qx1, qy1, c1, s1, turn
+
+
 @njit(cache=True)
 def _arc_values(poses, v, omega, s, out):
     for k in range(poses.shape[0]):
