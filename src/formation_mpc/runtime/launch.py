@@ -327,6 +327,7 @@ def launch_zenoh(
     team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
                        n_agents=setup.n_agents)  # fmt: skip
     nodes = list(range(setup.n_agents))
+    warm_up(setup)
     try:
         team.spawn_recorder({"transport": "zenoh", "lockstep": lockstep, "drop_p": drop_p})
         for i in nodes:
@@ -380,6 +381,23 @@ def read_launch(out: Path, events: dict[int, list[dict]] | None = None) -> Launc
     heard = np.array([[c == "1" for c in row] for row in rec.get("heard", [])], dtype=bool)
     heard = heard.reshape(-1, int(arrays["poses"].shape[1]))
     return LaunchResult(RunResult(**kw), summary, out, events or {}, dict(rec.get("drops", {})), heard)
+
+
+def warm_up(setup: TeamSetup, i: int = 0, robot: SimulatedRobot | None = None) -> None:
+    """Run a node's kernels once (plant step, rollout value and gradient, a round) so they are compiled/loaded.
+
+    `launch_zenoh` calls it before spawning the nodes: numba then compiles once and writes its cache, and the N
+    node processes load it instead of compiling N times side by side on 2 cores (minutes after a code change).
+    """
+    import numpy as np
+
+    from formation_mpc.mpc import AgentMPC
+
+    robot = robot or SimulatedRobot(setup, i)
+    warm = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
+    warm.begin_cycle(robot.predict(warm.leader_exec, warm.theta_exec, 0.0, 2), setup.mpc.delta_execute,
+                     setup.tau[i], setup.limits[i], setup.waypoints[0], setup.obstacles)  # fmt: skip
+    warm.round(np.zeros((0, 4)), np.zeros((0, 3)), 0)
 
 
 # --------------------------------------------------------------------------------------------- recorder
@@ -445,7 +463,6 @@ def node_main(args: Any) -> int:
 
     import numpy as np
 
-    from formation_mpc.mpc import AgentMPC
     from formation_mpc.runtime.keys import load_team_key
     from formation_mpc.runtime.transport import FaultyTransport
     from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
@@ -477,11 +494,7 @@ def node_main(args: Any) -> int:
             robot = SimulatedRobot(setup, args.id, np.array(args.initial_pose, dtype=float))
         node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every, log=log,
                     wait_s=args.wait, robot=robot, log_poses=True)  # fmt: skip
-        # load the compiled kernels before the clock starts
-        warm = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
-        warm.begin_cycle(node.robot.predict(warm.leader_exec, warm.theta_exec, 0.0, 2), 0.4, setup.tau[args.id],
-                         setup.limits[args.id], setup.waypoints[0], setup.obstacles)  # fmt: skip
-        warm.round(np.zeros((0, 4)), np.zeros((0, 3)), 0)
+        warm_up(setup, args.id, node.robot)  # load the compiled kernels before the clock starts
         if not args.rejoin:
             end = time.monotonic() + args.wait
             while len(node.alive()) < setup.n_agents - 1:
@@ -499,8 +512,9 @@ def node_main(args: Any) -> int:
             node.start_time = float(args.start_at)
         if args.rejoin:
             node.rejoin()
-        log({"event": "start", "wall": time.time(), "start_time": node.start_time})
+        log({"event": "start", "wall": time.time(), "start_time": node.start_time, "cpu_s": time.process_time()})
         node.run()
+        log({"event": "cpu", "cpu_s": time.process_time(), "wall": time.time()})  # this process, Zenoh included
         return 0
     except KeyboardInterrupt:
         return 130
