@@ -62,12 +62,14 @@ RECEIVER = textwrap.dedent(
     got = {}
     print("READY", flush=True)
     end = time.monotonic() + 60.0  # never outlive the benchmark
-    while len(got) < n and time.monotonic() < end:
+    last = time.monotonic() + 20.0  # until the first message; then stop 2 s after the last one (some may be lost)
+    while len(got) < n and time.monotonic() < min(end, last + 2.0):
         tr.wait(0.01)
         for data in tr.receive():
             msg = dec.decode(data, 0.0)
             if isinstance(msg, RoundMessage):
                 got[msg.round_index + 65536 * msg.cycle] = time.monotonic_ns()
+                last = time.monotonic()
     tr.close()
     print(json.dumps(got), flush=True)
     """
