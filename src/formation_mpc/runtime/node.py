@@ -422,7 +422,9 @@ class Node:
             pose = self.robot.pose()
             self.u = self.robot.execute(a.leader_exec, a.theta_exec, tk - a.t_switch, su.plant_dt)
             if (k0 + k) % self.pose_every == 0:
-                self._publish_pose(self.now(tk) if not self.lockstep else tk, pose, self.u)
+                # stamped with the plant time of the sample (the team clock it belongs to), not the send time:
+                # every robot's k-th sample then lands in the same recorder row
+                self._publish_pose(tk, pose, self.u)
         return max(step, to)
 
     def _sleep_until(self, t_team: float) -> None:
@@ -445,7 +447,7 @@ class Node:
         while self.run_cycle():
             pass
         t = self.cycle * self.setup.mpc.delta_execute
-        self._publish_pose(self.now(t) if not self.lockstep else t, self.robot.pose(), np.zeros(2))
+        self._publish_pose(t, self.robot.pose(), np.zeros(2))
         self.log({"event": "done", "cycle": self.cycle, "drops": {str(k): v for k, v in self.decoder.drops.items()},
                   "missing": self.stats.missing, "rounds": self.stats.rounds, "wall": self.clock()})  # fmt: skip
 
