@@ -94,3 +94,17 @@ def test_team_mpc_and_agent_mpc_start_equal() -> None:
     team = TeamMPC(setup.mpc, setup.theta0, setup.leader0, setup.n_agents)
     a = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
     np.testing.assert_array_equal(team.leader_at(1.3)[3], a.leader_at(1.3))
+
+
+def test_agents_reproduce_team_mpc_under_rate_limits() -> None:
+    """With mpc.speed_feasible the cycle's box narrows around θ̄ (TeamMPC.cycle_bounds): AgentMPC uses the same box."""
+    # 12 cycles: the line shrinks toward gate A faster than the γ limit allows
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["world.duration=4.8", "mpc.speed_feasible=true"]))
+    assert np.isfinite(setup.mpc.rate_limit).any()
+    ref = simulate(setup)
+    theta, leader, _, _ = _agents_run(setup, ref.cycle_time.shape[0])
+    np.testing.assert_allclose(theta, ref.theta, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(leader, ref.leader, rtol=0, atol=1e-9)
+    # the limits bind: some component moved by exactly its rate limit in one cycle
+    step = np.abs(np.diff(np.concatenate([np.broadcast_to(setup.theta0, (1, 7, 4)), ref.theta]), axis=0))
+    assert np.any(np.isclose(step, setup.mpc.rate_limit, rtol=0, atol=1e-9))

@@ -254,10 +254,19 @@ class AgentMPC:
             j, g = self.problem.evaluate(self.theta[None, :], self.leader_est[None, :])
             self.cost = float(j[0])
             g = bound_gradient(g, st.gradient_clip)[0]
-            self.theta, self.z = pi_step(self.theta, self.z, g, nbrs, st.gains, st.free, st.bounds)
+            self.theta, self.z = pi_step(self.theta, self.z, g, nbrs, st.gains, st.free, self.cycle_bounds())
         else:
             self.theta = np.where(st.free, average_step(self.theta, nbrs), self.theta)
         self.leader_est = leader_consensus_step(self.leader_est, leader_nbrs, st.consensus_gain)
+
+    def cycle_bounds(self) -> NDArray[np.float64]:
+        """This cycle's box for θ (4, 2): the bounds narrowed around θ̄ by the rate limits (a row of `TeamMPC`'s)."""
+        st = self.settings
+        if np.all(np.isinf(st.rate_limit)):
+            return st.bounds
+        lo = np.maximum(st.bounds[:, 0], self.theta_exec - st.rate_limit)
+        hi = np.minimum(st.bounds[:, 1], self.theta_exec + st.rate_limit)
+        return np.stack([lo, np.maximum(lo, hi)], axis=-1)
 
     def switch(self, t0: float) -> None:
         """Step 5: execute the negotiated θ and leader estimate from t0 on."""
