@@ -39,6 +39,8 @@ def test_every_builtin_runs_a_few_cycles_with_finite_values(name: str) -> None:
     for k, v in r.arrays().items():
         if v.dtype.kind == "f" and k not in ("inputs", "min_clearance"):
             assert np.all(np.isfinite(v)), k
+    assert r.min_clearance.shape == r.time.shape
+    assert r.min_separation.shape == r.time.shape
     if setup.obstacles.shape[0]:
         assert np.all(np.isfinite(r.min_clearance))
     else:

@@ -237,7 +237,7 @@ def test_nearest_obstacles_by_surface_distance_with_far_empty_slots():
 
 @pytest.mark.slow
 def test_ipopt_baseline_moves_the_team_through_paper_line():
-    pytest.importorskip("casadi")  # the `bench` extra; CI installs only `.[test]`, so CI skips this one
+    pytest.importorskip("casadi")  # in the test extra; a plain install without it skips only this
     from formation_mpc.scenario import load_scenario
     from formation_mpc.sim import TeamSetup
 
@@ -250,7 +250,7 @@ def test_ipopt_baseline_moves_the_team_through_paper_line():
 
 
 def test_casadi_builds_the_same_nlp_that_numpy_evaluates():
-    ca = pytest.importorskip("casadi")  # the `bench` extra; the NumPy tests above check the formulation itself
+    ca = pytest.importorskip("casadi")  # in the test extra; the NumPy tests above check the formulation itself
     lay = tm.Layout(2, steps=4)
     tau = TAU[:2]
     rng = np.random.default_rng(5)

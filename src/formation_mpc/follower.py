@@ -99,27 +99,22 @@ def closed_loop_step(
     return qx1, qy1, d.add(psi, turn), v, w
 
 
+@njit(cache=True)
+def _control_one(pose, q_fd, h_fd, v_fd, omega_fd, limits, obstacles, active, count, field, out):
+    # not inlined into the prange loop: numba's parfor analysis cannot see through the inlined tuple code
+    v, w = control(
+        d.const(pose[0]), d.const(pose[1]), d.const(pose[2]), d.const(q_fd[0]), d.const(q_fd[1]),
+        d.const(h_fd[0]), d.const(h_fd[1]), d.const(v_fd), d.const(omega_fd), limits, obstacles, active, count, field,
+    )  # fmt: skip
+    out[0] = v[0]
+    out[1] = w[0]
+
+
 @njit(cache=True, parallel=True)
 def _control_batch(poses, q_fd, h_fd, v_fd, omega_fd, limits, obstacles, active, count, field, out):
     for i in prange(poses.shape[0]):
-        v, w = control(
-            d.const(poses[i, 0]),
-            d.const(poses[i, 1]),
-            d.const(poses[i, 2]),
-            d.const(q_fd[i, 0]),
-            d.const(q_fd[i, 1]),
-            d.const(h_fd[i, 0]),
-            d.const(h_fd[i, 1]),
-            d.const(v_fd[i]),
-            d.const(omega_fd[i]),
-            limits[i],
-            obstacles,
-            active[i],
-            count[i],
-            field,
-        )
-        out[i, 0] = v[0]
-        out[i, 1] = w[0]
+        _control_one(poses[i], q_fd[i], h_fd[i], v_fd[i], omega_fd[i], limits[i], obstacles, active[i], count[i],
+                     field, out[i])  # fmt: skip
 
 
 def follower_control(

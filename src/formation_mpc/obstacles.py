@@ -49,6 +49,23 @@ _TINY = 1e-12
 
 
 @njit(cache=True, inline="always")
+def _beyond(px, py, obstacles, o, margin, band):
+    """Whether point p (duals) is at least `band` clear of obstacle o's inflated surface, in plain floats (cheap)."""
+    ex = px[0] - obstacles[o, 0]
+    ey = py[0] - obstacles[o, 1]
+    return math.sqrt(ex * ex + ey * ey + _TINY) - (obstacles[o, 2] + margin) >= band
+
+
+@njit(cache=True, inline="always")
+def _clearance(px, py, obstacles, o, margin):
+    """(p − p_o (two duals), ‖p − p_o‖, clearance to the margin-inflated surface), duals."""
+    dx = d.addc(px, -obstacles[o, 0])
+    dy = d.addc(py, -obstacles[o, 1])
+    dist = d.sqrt(d.addc(d.add(d.mul(dx, dx), d.mul(dy, dy)), _TINY))
+    return dx, dy, dist, d.addc(dist, -(obstacles[o, 2] + margin))
+
+
+@njit(cache=True, inline="always")
 def avoid(px, py, ux, uy, obstacles, active, n_active, field):
     """Command (u'_x, u'_y) [m/s] of the ε-point after the obstacle field; all duals.
 
@@ -64,14 +81,9 @@ def avoid(px, py, ux, uy, obstacles, active, n_active, field):
     inv_band = 1.0 / field.d_inf
     for k in range(n_active):
         o = active[k]
-        ex = px[0] - obstacles[o, 0]
-        ey = py[0] - obstacles[o, 1]
-        if math.sqrt(ex * ex + ey * ey + _TINY) - (obstacles[o, 2] + field.margin) >= field.d_inf:
-            continue  # outside the band: weight and its derivatives are exactly zero (tested in plain floats)
-        dx = d.addc(px, -obstacles[o, 0])
-        dy = d.addc(py, -obstacles[o, 1])
-        dist = d.sqrt(d.addc(d.add(d.mul(dx, dx), d.mul(dy, dy)), _TINY))
-        clear = d.addc(dist, -(obstacles[o, 2] + field.margin))
+        if _beyond(px, py, obstacles, o, field.margin, field.d_inf):
+            continue  # outside the band: weight and its derivatives are exactly zero
+        dx, dy, dist, clear = _clearance(px, py, obstacles, o, field.margin)
         w = d.addc(d.neg(d.smoothstep(d.scale(clear, inv_band))), 1.0)
         nx = d.div(dx, dist)
         ny = d.div(dy, dist)
@@ -96,14 +108,9 @@ def proximity_cost(qx, qy, obstacles, active, n_active, field):
     inv_band = 1.0 / field.d_cost
     for k in range(n_active):
         o = active[k]
-        ex = qx[0] - obstacles[o, 0]
-        ey = qy[0] - obstacles[o, 1]
-        if math.sqrt(ex * ex + ey * ey + _TINY) - (obstacles[o, 2] + field.margin) >= field.d_cost:
+        if _beyond(qx, qy, obstacles, o, field.margin, field.d_cost):
             continue  # outside the cost band: the hinge and its slope are exactly zero
-        dx = d.addc(qx, -obstacles[o, 0])
-        dy = d.addc(qy, -obstacles[o, 1])
-        dist = d.sqrt(d.addc(d.add(d.mul(dx, dx), d.mul(dy, dy)), _TINY))
-        clear = d.addc(dist, -(obstacles[o, 2] + field.margin))
+        _, _, _, clear = _clearance(qx, qy, obstacles, o, field.margin)
         total = d.add(total, d.hinge_sq(d.addc(d.neg(d.scale(clear, inv_band)), 1.0)))
     return total
 

@@ -243,7 +243,7 @@ def simulate(setup: TeamSetup, progress: Callable[[float, float], None] | None =
         leader_spread=np.array([lg.leader_spread for lg in logs]), team_cost=np.array([lg.cost for lg in logs]),
         goal=np.array(goals), waypoint_index=np.array(wp_idx, dtype=np.int64), tau=setup.tau,
         obstacles=setup.obstacles, waypoints=setup.waypoints, reached=reached,
-        min_clearance=clearance(poses_log[:, :, :2], setup.obstacles),
+        min_clearance=clearance(poses_log[:, :, :2], setup.obstacles).min(axis=1),
         min_separation=min_separation(poses_log[:, :, :2]),
         wall_time=_time.perf_counter() - wall0,
     )  # fmt: skip

@@ -159,7 +159,7 @@ class Recorder:
             goal=su.waypoints[np.minimum(wp, len(su.waypoints) - 1)].reshape(-1, 2), waypoint_index=wp, tau=su.tau,
             obstacles=su.obstacles, waypoints=su.waypoints, reached=reached, wall_time=wall_time,
             # as `simulate` computes them, from the (carried-forward) logged poses
-            min_clearance=clearance(poses[:, :, :2], su.obstacles),
+            min_clearance=clearance(poses[:, :, :2], su.obstacles).min(axis=1),
             min_separation=min_separation(poses[:, :, :2]) if n >= 2 else np.full(len(steps), np.inf),
         )  # fmt: skip
 
