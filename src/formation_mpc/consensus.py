@@ -25,9 +25,11 @@ the single-agent form (tested), so the per-robot runtime and the simulator share
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc.graph import laplacian_apply_masked
@@ -106,16 +108,30 @@ def leader_consensus_batch(
     poses: NDArray[np.float64], nbr: NDArray[np.int64], heard: NDArray[np.bool_], gain: float = 1.0
 ) -> NDArray[np.float64]:
     """`leader_consensus_step` for N agents: poses (N, 3), nbr (N, K) padded −1, heard (N, K) bool."""
-    idx = np.where(heard, nbr, 0)
-    others = poses[idx]  # (N, K, 3)
-    cnt = heard.sum(axis=1)
-    w = (gain / (1.0 + cnt))[:, None]
-    dq = np.where(heard[:, :, None], others[:, :, :2] - poses[:, None, :2], 0.0).sum(axis=1)
-    dpsi = np.where(heard, np.sin(others[:, :, 2] - poses[:, None, 2]), 0.0).sum(axis=1)
-    out = poses.copy()
-    out[:, :2] += w * dq
-    out[:, 2] += w[:, 0] * dpsi
+    out = np.empty_like(poses)
+    _leader_consensus_kernel(np.ascontiguousarray(poses), nbr, heard, float(gain), out)
     return out
+
+
+@njit(cache=True)
+def _leader_consensus_kernel(poses, nbr, heard, gain, out):
+    # one pass per agent over the neighbours it heard, in slot order (the per-agent function's order)
+    for i in range(poses.shape[0]):
+        cnt = 0
+        dx = 0.0
+        dy = 0.0
+        dpsi = 0.0
+        for k in range(nbr.shape[1]):
+            if heard[i, k]:
+                j = nbr[i, k]
+                dx += poses[j, 0] - poses[i, 0]
+                dy += poses[j, 1] - poses[i, 1]
+                dpsi += math.sin(poses[j, 2] - poses[i, 2])
+                cnt += 1
+        w = gain / (1.0 + cnt)
+        out[i, 0] = poses[i, 0] + w * dx
+        out[i, 1] = poses[i, 1] + w * dy
+        out[i, 2] = poses[i, 2] + w * dpsi
 
 
 def average_step(values: ArrayLike, values_nbrs: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
@@ -129,9 +145,27 @@ def average_batch(
     values: NDArray[np.float64], nbr: NDArray[np.int64], heard: NDArray[np.bool_], gain: float = 1.0
 ) -> NDArray[np.float64]:
     """`average_step` for N agents: values (N, d)."""
-    idx = np.where(heard, nbr, 0)
-    diff = np.where(heard[:, :, None], values[idx] - values[:, None, :], 0.0).sum(axis=1)
-    return values + (gain / (1.0 + heard.sum(axis=1)))[:, None] * diff
+    out = np.empty_like(values)
+    _average_kernel(np.ascontiguousarray(values), nbr, heard, float(gain), out)
+    return out
+
+
+@njit(cache=True)
+def _average_kernel(values, nbr, heard, gain, out):
+    n, dim = values.shape
+    acc = np.empty(dim)
+    for i in range(n):
+        acc[:] = 0.0
+        cnt = 0
+        for k in range(nbr.shape[1]):
+            if heard[i, k]:
+                j = nbr[i, k]
+                for c in range(dim):
+                    acc[c] += values[j, c] - values[i, c]
+                cnt += 1
+        w = gain / (1.0 + cnt)
+        for c in range(dim):
+            out[i, c] = values[i, c] + w * acc[c]
 
 
 def flood_step(
