@@ -59,7 +59,7 @@ def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
         assert (tmp_path / name).exists()
 
 
-# Real time: the sim reaches these two waypoints (past obstacle gate A) in ~10 s instead of the full ~50 s path.
+# Faults in real time: the sim reaches these two waypoints (past obstacle gate A) in ~10 s instead of ~50 s.
 RT = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=20.0"]
 
 
@@ -72,10 +72,11 @@ def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_p
     """7 processes in wall-clock time reach the last waypoint; mean formation error within ε/2 = 0.05 m of the
     simulator's: on 2 shared cores some neighbour messages miss their round deadline (counted), which widens
     the disagreement at the switches a little; the formation measure is about ε-tracking, hence ε/2."""
-    res = launch_zenoh("paper-line", RT, tmp_path, ready_timeout_s=90, timeout_s=90)
+    # the whole paper-line path (~50 s of wall time), every robot its own process
+    res = launch_zenoh("paper-line", [], tmp_path, ready_timeout_s=90, timeout_s=180)
     from formation_mpc.io import summarize
 
-    ref = summarize(_ref(*RT))
+    ref = summarize(_ref())
     s = res.summary
     assert s["final_waypoint_reached"]
     assert ref["final_waypoint_reached"]

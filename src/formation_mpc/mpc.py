@@ -68,6 +68,18 @@ class MPCSettings:
     rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
 
 
+def trust_region(settings: MPCSettings, theta_exec: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The box for θ this cycle: settings.bounds (4, 2), narrowed to θ̄ ± rate_limit when rate limits are set.
+
+    theta_exec: (4,) one agent's executed θ̄ → (4, 2); or (N, 4) → (N, 4, 2).
+    """
+    if np.all(np.isinf(settings.rate_limit)):
+        return settings.bounds
+    lo = np.maximum(settings.bounds[:, 0], theta_exec - settings.rate_limit)
+    hi = np.minimum(settings.bounds[:, 1], theta_exec + settings.rate_limit)
+    return np.stack([lo, np.maximum(lo, hi)], axis=-1)
+
+
 @dataclass
 class CycleLog:
     """What one cycle's switch records: θ per agent, leader estimates, disagreement, team cost."""
@@ -156,12 +168,7 @@ class TeamMPC:
 
     def cycle_bounds(self) -> NDArray[np.float64]:
         """This cycle's box for θ: the settings' bounds, or (N, 4, 2) around the executed θ̄ under rate limits."""
-        st = self.settings
-        if np.all(np.isinf(st.rate_limit)):
-            return st.bounds
-        lo = np.maximum(st.bounds[:, 0], self.theta_exec - st.rate_limit)
-        hi = np.minimum(st.bounds[:, 1], self.theta_exec + st.rate_limit)
-        return np.stack([lo, np.maximum(lo, hi)], axis=-1)
+        return trust_region(self.settings, self.theta_exec)
 
     def switch(self, t0: float, alive: NDArray[np.bool_] | None = None, cost: float = float("nan")) -> CycleLog:
         """Step 5: execute the negotiated values from t0 on; returns the cycle's log."""
@@ -261,12 +268,7 @@ class AgentMPC:
 
     def cycle_bounds(self) -> NDArray[np.float64]:
         """This cycle's box for θ (4, 2): the bounds narrowed around θ̄ by the rate limits (a row of `TeamMPC`'s)."""
-        st = self.settings
-        if np.all(np.isinf(st.rate_limit)):
-            return st.bounds
-        lo = np.maximum(st.bounds[:, 0], self.theta_exec - st.rate_limit)
-        hi = np.minimum(st.bounds[:, 1], self.theta_exec + st.rate_limit)
-        return np.stack([lo, np.maximum(lo, hi)], axis=-1)
+        return trust_region(self.settings, self.theta_exec)
 
     def switch(self, t0: float) -> None:
         """Step 5: execute the negotiated θ and leader estimate from t0 on."""
