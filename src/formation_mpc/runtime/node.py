@@ -312,7 +312,7 @@ class Node:
         a neighbour is in range. Its SWITCH report then repeats the adopted one. Returns as `run_cycle`.
         """
         su, st, a = self.setup, self.setup.mpc, self.agent
-        t0 = t + st.delta_execute
+        t0 = (c + 1) * st.delta_execute  # as the simulator forms it (not t + δ: they differ in the last bit)
         for k in range(step, self.spc, self.pose_every):
             self._sleep_until(t + k * su.plant_dt)
             step = self._advance(t, step, min(k + self.pose_every, self.spc))
@@ -357,7 +357,7 @@ class Node:
         """One cycle of Algorithm 1; returns False when the run is over (last waypoint reached or duration)."""
         su, st, a, c = self.setup, self.setup.mpc, self.agent, self.cycle
         t = c * st.delta_execute
-        t0 = t + st.delta_execute
+        t0 = (c + 1) * st.delta_execute  # as the simulator forms it (not t + δ: they differ in the last bit)
         if not self.lockstep:
             self._sleep_until(t)
             if self.joining:
