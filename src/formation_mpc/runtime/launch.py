@@ -395,7 +395,7 @@ def warm_up(setup: TeamSetup, i: int = 0, robot: SimulatedRobot | None = None) -
 
     robot = robot or SimulatedRobot(setup, i)
     warm = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
-    warm.begin_cycle(robot.predict(warm.leader_exec, warm.theta_exec, 0.0, 2), setup.mpc.delta_execute,
+    warm.begin_cycle(robot.predict(warm.leader_exec, warm.theta_exec, 0.0, 0.0, 2), setup.mpc.delta_execute,
                      setup.tau[i], setup.limits[i], setup.waypoints[0], setup.obstacles)  # fmt: skip
     warm.round(np.zeros((0, 4)), np.zeros((0, 3)), 0)
 

@@ -96,11 +96,15 @@ class SimulatedRobot:
     def pose(self) -> NDArray[np.float64]:
         return self._pose[0].copy()
 
-    def predict(self, leader_exec, theta_exec, s0: float, steps: int) -> NDArray[np.float64]:
-        """The pose (3,) after `steps` plant steps from now under the executed values (the robot's own model)."""
+    def predict(self, leader_exec, theta_exec, t: float, t_switch: float, steps: int) -> NDArray[np.float64]:
+        """The pose (3,) after `steps` plant steps from time t under the executed values (the robot's own model).
+
+        The time since the switch is formed as (t + k dt) − t_switch, in the simulator's order of operations, so
+        that lock-step nodes and `simulate` round alike.
+        """
         x = self._pose
         for k in range(steps):
-            x, _ = self._step(x, leader_exec, theta_exec, s0 + k * self.setup.plant_dt)
+            x, _ = self._step(x, leader_exec, theta_exec, (t + k * self.setup.plant_dt) - t_switch)
         return np.asarray(x[0], dtype=float)
 
     def _step(self, x, leader_exec, theta_exec, s):
@@ -363,7 +367,7 @@ class Node:
             if self.joining:
                 self._adopt_fresh(c, t)
         self.robot.cull()
-        x0 = self.robot.predict(a.leader_exec, a.theta_exec, t - a.t_switch, self.spc)
+        x0 = self.robot.predict(a.leader_exec, a.theta_exec, t, a.t_switch, self.spc)
         step = 0
         step = self._advance(t, step, 1)  # the pose at t is published (with its input) before the rounds
         nbrs = self.neighbours(t)
