@@ -43,7 +43,7 @@ import re
 import struct
 import time
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 MAGIC = b"FMPC"
 VERSION = 1
@@ -144,6 +144,15 @@ def _uint(name: str, value: object, hi: int) -> int:
     return value
 
 
+def _check_header(msg: Any) -> None:
+    """Validate and normalize the header fields every message kind shares (team, sender, sequence, time)."""
+    _set = object.__setattr__
+    _set(msg, "team_id", _uint("team_id", msg.team_id, _U32))
+    _set(msg, "sender", _uint("sender", msg.sender, _U32))
+    _set(msg, "seq", _uint("seq", msg.seq, _U64))
+    _set(msg, "time", _floats("time", (msg.time,), 1)[0])
+
+
 @dataclass(frozen=True, slots=True)
 class RoundMessage:
     """One communication round of one agent (Algorithm 1, step 2).
@@ -170,11 +179,8 @@ class RoundMessage:
     kind: ClassVar[Kind] = Kind.ROUND
 
     def __post_init__(self) -> None:
+        _check_header(self)
         _set = object.__setattr__
-        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
-        _set(self, "sender", _uint("sender", self.sender, _U32))
-        _set(self, "seq", _uint("seq", self.seq, _U64))
-        _set(self, "time", _floats("time", (self.time,), 1)[0])
         _set(self, "theta", _floats("theta", self.theta, 4))
         _set(self, "leader_pose", _floats("leader_pose", self.leader_pose, 3))
         _set(self, "x0", _floats("x0", self.x0, 3))
@@ -199,11 +205,8 @@ class PoseMessage:
     kind: ClassVar[Kind] = Kind.POSE
 
     def __post_init__(self) -> None:
+        _check_header(self)
         _set = object.__setattr__
-        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
-        _set(self, "sender", _uint("sender", self.sender, _U32))
-        _set(self, "seq", _uint("seq", self.seq, _U64))
-        _set(self, "time", _floats("time", (self.time,), 1)[0])
         _set(self, "pose", _floats("pose", self.pose, 3))
         _set(self, "inputs", _floats("inputs", self.inputs, 2))
 
@@ -229,11 +232,8 @@ class SwitchMessage:
     kind: ClassVar[Kind] = Kind.SWITCH
 
     def __post_init__(self) -> None:
+        _check_header(self)
         _set = object.__setattr__
-        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
-        _set(self, "sender", _uint("sender", self.sender, _U32))
-        _set(self, "seq", _uint("seq", self.seq, _U64))
-        _set(self, "time", _floats("time", (self.time,), 1)[0])
         _set(self, "theta", _floats("theta", self.theta, 4))
         _set(self, "leader_pose", _floats("leader_pose", self.leader_pose, 3))
         _set(self, "cost", _floats("cost", (self.cost,), 1)[0])
@@ -258,11 +258,8 @@ class GoalMessage:
     kind: ClassVar[Kind] = Kind.GOAL
 
     def __post_init__(self) -> None:
+        _check_header(self)
         _set = object.__setattr__
-        _set(self, "team_id", _uint("team_id", self.team_id, _U32))
-        _set(self, "sender", _uint("sender", self.sender, _U32))
-        _set(self, "seq", _uint("seq", self.seq, _U64))
-        _set(self, "time", _floats("time", (self.time,), 1)[0])
         _set(self, "cycle", _uint("cycle", self.cycle, _U32))
         _set(self, "waypoint", _uint("waypoint", self.waypoint, _U32))
         if not isinstance(self.reached, bool):
