@@ -156,6 +156,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 # --- scenarios and run ----------------------------------------------------------------------------------
 
 
+def _add_overrides(p: argparse.ArgumentParser) -> None:
+    """The `--set KEY=VALUE` option every subcommand that loads a scenario takes (into args.overrides)."""
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario value, e.g. --set mpc.weights.goal=1 (repeatable)")  # fmt: skip
+
+
 def _add_scenarios(sub: Any) -> None:
     p = sub.add_parser("scenarios", help="list the built-in scenarios", description="List the built-in scenarios.")
     p.add_argument("--show", metavar="NAME", help="print one built-in scenario's YAML")
@@ -181,8 +187,7 @@ def _add_run(sub: Any) -> None:
         description="Simulate a built-in scenario or a YAML file; writes run.npz, run.json and summary.json.",
     )
     p.add_argument("scenario", metavar="SCENARIO_OR_FILE", help="a built-in name (see `scenarios`) or a .yaml path")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario value, e.g. --set mpc.weights.goal=1 (repeatable)")  # fmt: skip
+    _add_overrides(p)
     p.add_argument("--out", type=Path, default=None, help="output directory (default results/<scenario name>)")
     p.add_argument("--seed", type=int, default=None, help="seed (overrides the scenario's)")
     p.add_argument("--optimizer", choices=["pi", "centralized"], default=None,
@@ -362,7 +367,7 @@ def _add_node(sub: Any) -> None:
     p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
     p.add_argument("--id", type=int, required=True, help="this robot's agent id (0..N-1)")
     p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    _add_overrides(p)
     p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
     p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
     p.add_argument("--connect-ports", default="", help="comma-separated loopback ports of the other peers")
@@ -395,7 +400,7 @@ def _add_record(sub: Any) -> None:
         "'STOP' line on stdin. `formation-mpc launch` starts it.",
     )
     p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    _add_overrides(p)
     p.add_argument("--out", type=Path, required=True, help="output directory of the run files")
     p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
     p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
@@ -423,7 +428,7 @@ def _add_launch(sub: Any) -> None:
     )
     p.add_argument("scenario", metavar="SCENARIO_OR_FILE")
     p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    _add_overrides(p)
     p.add_argument("--out", type=Path, default=None, help="output directory (default results/<name>-launch)")
     p.add_argument("--duration", type=positive_float, default=None, help="cut the run to this many seconds")
     p.add_argument("--lockstep", action="store_true", help="lock-step mode (reproduces `run` exactly)")
