@@ -22,18 +22,30 @@ def _ref(*overrides: str):
 
 
 def test_inproc_lockstep_nodes_reproduce_simulate(tmp_path: Path) -> None:
-    """7 nodes (threads, one AgentMPC and one 1-agent plant each) on the in-process bus == `simulate` to 1e-9."""
-    ov = ["world.duration=2.0"]
-    got = run_inproc("paper-line", ov, tmp_path, lockstep=True, pose_every=1, timeout_s=120).result
-    ref = _ref(*ov)
-    assert got.poses.shape == ref.poses.shape == (201, 7, 3)
-    assert got.theta.shape == ref.theta.shape == (5, 7, 4)
+    """7 nodes (threads, one AgentMPC and one 1-agent plant each) on the in-process bus == `simulate` to 1e-9.
+
+    12 s through gate A and on to the second waypoint: 30 cycles, a waypoint switch, and communication links
+    that appear and vanish as the line bends (a neighbour test at the wrong instant diverged here at 7.6 s).
+    """
+    ov = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=12.0"]
+    res = run_inproc("paper-line", ov, tmp_path, lockstep=True, pose_every=1, timeout_s=300)
+    got, ref = res.result, _ref(*ov)
+    assert got.poses.shape == ref.poses.shape
+    assert got.theta.shape == ref.theta.shape
+    assert got.theta.shape[0] >= 20
     np.testing.assert_allclose(got.time, ref.time, atol=1e-12)
     np.testing.assert_allclose(got.poses, ref.poses, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.inputs[:-1], ref.inputs[:-1], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.theta, ref.theta, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.leader, ref.leader, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.desired, ref.desired, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.team_cost, ref.team_cost, rtol=1e-9)
+    assert got.reached == ref.reached
+    np.testing.assert_array_equal(got.waypoint_index, ref.waypoint_index)
+    assert ref.waypoint_index.max() == 1
+    # the run exercises a changing graph: each node's neighbour sets (logged per cycle) are not all the same
+    nbr_sets = {tuple(e["nbrs"]) for e in res.events[5] if e["event"] == "cycle"}
+    assert len(nbr_sets) > 1
     assert (tmp_path / "run.npz").exists()
     assert (tmp_path / "summary.json").exists()
 

@@ -337,8 +337,12 @@ class Node:
 
     # -- one cycle ---------------------------------------------------------------------------------------------
 
-    def neighbours(self, t: float) -> list[int]:
-        """Ascending ids of the alive peers within communication range of this robot's pose at t."""
+    def neighbours(self, t: float, me: NDArray[np.float64] | None = None) -> list[int]:
+        """Ascending ids of the alive peers within communication range of this robot's pose `me` (3,) at t.
+
+        `me` defaults to the robot's current pose; `run_cycle` passes the pose at t, sampled before the cycle's
+        first plant step, so the test compares the same instant as the simulator's graph.
+        """
         peers = self.alive()
         poses = self.poses
         if self.lockstep:
@@ -348,7 +352,7 @@ class Node:
             poses = {j: self.cycle_poses.pop((j, k)) for j in peers}
         if self.setup.graph.kind == "complete":
             return sorted(peers)
-        me = self.robot.pose()[:2]
+        me = (self.robot.pose() if me is None else me)[:2]
         r = self.setup.graph.range
         out = []
         for j in sorted(peers):
@@ -369,8 +373,9 @@ class Node:
         self.robot.cull()
         x0 = self.robot.predict(a.leader_exec, a.theta_exec, t, a.t_switch, self.spc)
         step = 0
+        pose_t = self.robot.pose()
         step = self._advance(t, step, 1)  # the pose at t is published (with its input) before the rounds
-        nbrs = self.neighbours(t)
+        nbrs = self.neighbours(t, pose_t)
         self.log({"event": "cycle", "cycle": c, "nbrs": nbrs, "wall": self.clock(), "joining": self.joining})
         if self.joining:
             if not nbrs:
