@@ -54,19 +54,22 @@ def test_inproc_lockstep_nodes_reproduce_simulate(tmp_path: Path) -> None:
 def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
     """3 node processes over Zenoh (loopback) in lock-step == `simulate` of the same 3-robot line to 1e-9."""
     ov = ["agents.count=3", "formation.count=3", "world.duration=1.2"]
+    # a node log of an earlier launch into the same directory must not mix into this one
+    (tmp_path / "nodes").mkdir()
+    (tmp_path / "nodes" / "node-0.jsonl").write_text('{"event": "done", "cycle": 99}\n')
     res = launch_zenoh("paper-line", ov, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=90, timeout_s=120)
     got, ref = res.result, _ref(*ov)
+    assert [e["cycle"] for e in res.events[0] if e["event"] == "done"] == [3]
     assert got.poses.shape == ref.poses.shape == (121, 3, 3)
-    # Zenoh's DROP congestion control may lose a POSE of a burst on a loaded host: compare what arrived
-    assert res.heard.mean() > 0.5  # most samples compared (0.895 seen on a busy host; only arrivals count)
-    np.testing.assert_allclose(got.poses[res.heard], ref.poses[res.heard], rtol=0, atol=1e-9)
+    # lock-step publishers use Zenoh's BLOCK congestion control: every POSE sample arrives (DROP lost ~10 %)
+    assert res.heard.all()
+    np.testing.assert_allclose(got.poses, ref.poses, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.inputs[:-1], ref.inputs[:-1], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.theta, ref.theta, rtol=0, atol=1e-9)
     assert sum(res.recorder_drops.values()) == 0
-    # the recorder process wrote the files of `run`, closest distances included (rows where every pose arrived)
-    rows = res.heard.all(axis=1)
-    assert rows.sum() > 0.5 * rows.size
-    np.testing.assert_allclose(got.min_separation[rows], ref.min_separation[rows], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(got.min_clearance[rows], ref.min_clearance[rows], rtol=0, atol=1e-9)
+    # the recorder process wrote the files of `run`, closest distances included
+    np.testing.assert_allclose(got.min_separation, ref.min_separation, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.min_clearance, ref.min_clearance, rtol=0, atol=1e-9)
     for name in ("run.npz", "run.json", "summary.json"):
         assert (tmp_path / name).exists()
 

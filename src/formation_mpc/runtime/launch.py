@@ -186,6 +186,7 @@ class ProcessTeam:
     def spawn(self, i: int, start_at: str = "stdin", restart: int = 0, initial_pose: Any = None) -> subprocess.Popen:
         log = self.out / "nodes" / f"node-{i}{'-r' + str(restart) if restart else ''}.jsonl"
         log.parent.mkdir(parents=True, exist_ok=True)
+        log.unlink(missing_ok=True)  # the node appends: a previous launch into the same --out must not mix in
         self.logs[i] = log
         cmd = _node_cmd(self.scenario, self.overrides, i, self.key_file, self.ports, lockstep=self.lockstep,
                         drop_p=self.drop_p, seed=self.seed + 1000 * restart, pose_every=self.pose_every,
@@ -425,7 +426,8 @@ def record_main(args: Any) -> int:
 
     signal.signal(signal.SIGTERM, _term)
     connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
-    tr = ZenohTransport(TEAM, BROADCASTER_ID, loopback_endpoint(args.listen_port), connect, announce=False)
+    tr = ZenohTransport(TEAM, BROADCASTER_ID, loopback_endpoint(args.listen_port), connect, announce=False,
+                        block=args.lockstep)  # fmt: skip
     try:
         print("READY", flush=True)
         ready, _, _ = select.select([sys.stdin], [], [], args.wait)
@@ -485,7 +487,9 @@ def node_main(args: Any) -> int:
 
     signal.signal(signal.SIGTERM, _term)
     connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
-    tr: Any = ZenohTransport(TEAM, args.id, loopback_endpoint(args.listen_port), connect, lease_ms=args.lease_ms)
+    # lock-step: every message is a tick of the barrier, so a full send queue blocks instead of dropping
+    tr: Any = ZenohTransport(TEAM, args.id, loopback_endpoint(args.listen_port), connect, lease_ms=args.lease_ms,
+                             block=args.lockstep)  # fmt: skip
     try:
         if args.drop > 0:
             tr = FaultyTransport(tr, args.drop, 0.0, random.Random(f"{args.seed}/{args.id}"))

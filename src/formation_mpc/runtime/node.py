@@ -376,7 +376,8 @@ class Node:
         pose_t = self.robot.pose()
         step = self._advance(t, step, 1)  # the pose at t is published (with its input) before the rounds
         nbrs = self.neighbours(t, pose_t)
-        self.log({"event": "cycle", "cycle": c, "nbrs": nbrs, "wall": self.clock(), "joining": self.joining})
+        self.log({"event": "cycle", "cycle": c, "nbrs": nbrs, "wall": self.clock(), "joining": self.joining,
+                  "missing": self.stats.missing})  # fmt: skip
         if self.joining:
             if not nbrs:
                 return self._joining_cycle(c, t, step)

@@ -111,7 +111,10 @@ class ZenohTransport:
     see `zenoh_config` (the lease announced by this node bounds how long peers take to notice it hang, default
     DEFAULT_LEASE_MS); announce: declare this node's liveliness token (False for a passive listener such as
     a recorder, which then is not anyone's peer); max_queue: messages buffered between `receive()` calls
-    (oldest dropped when full, counted in `overflowed`).
+    (oldest dropped when full, counted in `overflowed`); block: publish with Zenoh's BLOCK congestion control
+    (a full send queue waits instead of dropping the sample: lock-step runs, where every message is a tick of
+    the barrier and a lost POSE is a hole in the record) instead of DROP (real time: a late θ is worth less
+    than the next one).
 
     Subscriber callbacks run on Zenoh threads and only append to a locked queue. Own messages are ignored.
     Raises TransportError if the session cannot be opened (e.g. the listen port is taken).
@@ -128,6 +131,7 @@ class ZenohTransport:
         announce: bool = True,
         lease_ms: int | None = DEFAULT_LEASE_MS,
         max_queue: int = DEFAULT_MAX_QUEUE,
+        block: bool = False,
     ) -> None:
         self.team = check_team_name(team)
         self._agent_id = check_agent_id(agent_id)
@@ -147,15 +151,16 @@ class ZenohTransport:
                 f"(is the port in use? pick free ones with free_loopback_ports)"
             ) from None
         self._entities: list[Any] = []
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         try:
             self._pub_round = self._session.declare_publisher(
                 round_key(team, agent_id),
                 express=True,  # one small message per round: send at once rather than batch
-                congestion_control=zenoh.CongestionControl.DROP,  # a late θ is worth less than the next
+                congestion_control=congestion,
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
             )
             self._pub_pose = self._session.declare_publisher(
-                pose_key(team, agent_id), express=True, congestion_control=zenoh.CongestionControl.DROP
+                pose_key(team, agent_id), express=True, congestion_control=congestion
             )
             self._entities += [self._pub_round, self._pub_pose]
             for key in (round_key(team, "*"), pose_key(team, "*")):
