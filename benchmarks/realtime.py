@@ -44,6 +44,7 @@ def synthetic(n: int, cycles: int, seed: int = 0) -> TeamSetup:
         obstacles=[{"center": [x, y], "radius": 0.4} for x, y in zip(xs, ys, strict=True)],
         waypoints={"points": [[front + 50.0, 0.0]], "radius": 1.0},
         world={**raw["world"], "duration": 0.4 * cycles},
+        graph={**raw["graph"], "range": 1.2},  # m: the 20 grid neighbours within 2.4 spacings, whatever paper-line uses
     )
     return TeamSetup.from_scenario(scenario_from_dict(raw), log_every=10)
 

@@ -23,10 +23,13 @@ from formation_mpc.runtime.launch import launch_zenoh, read_events
 from formation_mpc.scenario import load_scenario
 from formation_mpc.sim import TeamSetup, simulate
 
-# 8 robots abreast, 0.5 m apart, range 1.2 m: killing the non-adjacent robots 2 and 5 leaves the range graph
-# connected (1-3 and 4-6 are 1.0 m apart). The sim reaches the last of these waypoints after 18.4 s.
+# 8 robots abreast, 0.5 m apart, range 2.0 m: killing the non-adjacent robots 2 and 5 leaves the range graph
+# connected (1-3 and 4-6 are 1.0 m apart). No obstacles: what is tested is how the team copes with the faults,
+# and with the obstacles of gate B beside the last waypoint the largest formation error is a matter of timing
+# on 2 shared cores (0.13-1.67 m measured over runs, the simulator 0.15 m). The sim reaches the last of these
+# waypoints after 18.8 s with a formation error of mean 0.0006 m, max 0.085 m.
 OV8 = ["formation.count=8", "agents.count=8", "waypoints.points=[[3.5,0.0],[6.0,0.5],[8.0,0.5],[10.0,1.0]]",
-       "world.duration=30.0"]  # fmt: skip
+       "world.duration=30.0", "obstacles=[]"]  # fmt: skip
 KILLED = (2, 5)
 RESTARTED = 2
 SURVIVORS = [0, 1, 3, 4, 6, 7]
@@ -47,11 +50,9 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
     - the team still reaches the last waypoint;
     - the survivors keep formation: their formation error after the kill (the similarity fit of the 6
       survivors to their own τ), from the kill until the last cycle, has a mean within ε/2 = 0.05 m of the
-      simulator's 8-robot run, and no survivor is ever more than 1 m (10 ε) from its place in the fitted
-      formation. The max is the number a loaded machine moves:
-      rounds that miss their deadline on 2 shared cores widen the disagreement at the switches, which shows most
-      in obstacle gate A where the obstacles push the robots hardest (measured maxima 0.07–0.78 m against the
-      simulator's 0.145 m over the same 6 robots); the mean is the formation-keeping criterion;
+      simulator's 8-robot run, and no survivor is ever more than 0.5 m (5 ε) from its place in the fitted
+      formation (rounds that miss their deadline on 2 shared cores widen the disagreement at the switches; the
+      simulator's max over the same 6 robots is 0.085 m);
     - the restarted robot rejoins: it adopts a survivor's SWITCH (θ and leader estimate) before its first
       cycle, its neighbours log its join and count it in their neighbour sets again, and at every later
       switch its θ is within the survivors' own disagreement (+ 0.01) of every survivor's, with a median
@@ -96,6 +97,7 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
     # (its last cycle excluded: there the robots stop, each at its own step)
     t_end = (min(_first(res.events[i], event="done")["cycle"] for i in SURVIVORS) - 1) * 0.4  # type: ignore[index]
     after = (r.time >= KILL_AT_S + 0.5) & (r.time <= t_end)
+    assert np.ptp(r.time[after]) > 10.0  # most of the run is compared (2.5 s .. ~18 s)
     sim = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV8)))
     sim_max = formation_error(sim.poses[:, SURVIVORS, :2], sim.tau[SURVIVORS]).max_distance.max()
     fe = formation_error(r.poses[after][:, SURVIVORS, :2], r.tau[SURVIVORS], times=r.time[after]).summary()
@@ -103,8 +105,8 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
           f"{fe['max_distance']:.4f} m (sim: mean {ref['formation_mean_distance_m']:.4f} m, survivors' max "
           f"{sim_max:.4f} m)")  # fmt: skip
     assert fe["mean_distance"] < ref["formation_mean_distance_m"] + 0.05
-    assert fe["max_distance"] < 10 * 0.1  # 10 ε: no survivor leaves the formation (see the docstring)
-    assert sim_max < 0.2
+    assert fe["max_distance"] < 5 * 0.1  # 5 ε: no survivor leaves the formation (see the docstring)
+    assert sim_max < 0.1
 
     # the dead robot 5 stays where it stopped (carried forward), the restarted one resumes where it stopped
     last5 = [e for e in read_events(tmp_path / "nodes" / "node-5.jsonl") if e["event"] == "pose"][-1]

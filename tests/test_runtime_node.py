@@ -74,7 +74,7 @@ def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
         assert (tmp_path / name).exists()
 
 
-# Real time: the sim reaches these two waypoints (past obstacle gate A) in ~10 s instead of the full ~50 s path.
+# The 20 % drop test takes a short path: the sim reaches these two waypoints (past obstacle gate A) in ~10 s.
 RT = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=20.0"]
 
 
@@ -84,22 +84,23 @@ def _done(res, i: int) -> dict:
 
 @pytest.mark.network
 def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_path: Path) -> None:
-    """7 processes in wall-clock time reach the last waypoint; mean formation error within ε/2 = 0.05 m of the
-    simulator's: on 2 shared cores some neighbour messages miss their round deadline (counted), which widens
-    the disagreement at the switches a little; the formation measure is about ε-tracking, hence ε/2."""
-    # a short path (through obstacle gate A, ~10 s): 7 real-time processes are more than this 2-core machine
-    # sustains at 100 rounds/s (benchmarks/runtime_zenoh: 4), so over the whole ~50 s path late rounds
-    # sometimes pile up (θ disagreement 0.66 seen once, 0.015 in other runs)
-    res = launch_zenoh("paper-line", RT, tmp_path, ready_timeout_s=90, timeout_s=90)
+    """`paper-line` as built in, the whole ~50 s path, 7 processes in wall-clock time: the last waypoint is
+    reached; the mean formation error is within ε/2 = 0.05 m of the simulator's, and the θ disagreement at
+    every switch below 0.05. Why not equal: on 2 shared cores some neighbour messages miss their round deadline
+    (~10 % counted as missing), so each cycle's rounds differ a little from the simulator's; the formation
+    measure is about ε-tracking, hence ε/2 (measured: 0.0035 m against the simulator's 0.0019 m, max
+    disagreement 5e-9)."""
+    res = launch_zenoh("paper-line", [], tmp_path, ready_timeout_s=90, timeout_s=150)
     from formation_mpc.io import summarize
 
-    ref = summarize(_ref(*RT))
+    ref = summarize(_ref())
     s = res.summary
     assert s["final_waypoint_reached"]
     assert ref["final_waypoint_reached"]
+    assert s["waypoints_reached"] == ref["waypoints_reached"] == 4
     assert abs(s["formation_mean_distance_m"] - ref["formation_mean_distance_m"]) < 0.05
-    # bounded, not small: late rounds on 2 shared cores set it (measured 0.015 on the full path, 0.1 seen under load)
-    assert max(s["max_disagreement_theta"]) < 0.2
+    assert max(s["max_disagreement_theta"]) < 0.05
+    assert s["min_obstacle_clearance_m"] > 0.0
     assert all(_done(res, i)["rounds"] > 0 for i in range(7))
 
 

@@ -46,7 +46,7 @@ mpc:
   delta_execute: 0.4
   weights: {obstacle: 1.0, scale: 1.0, formation: 1.0, heading: 1.0, goal: 0.0}
   free: [Psi, gamma, omega_l]
-  # gamma <= 1.5: at gamma = 2 the range graph of the GT (range 1.2 m) falls apart into two parts
+  # gamma <= 1.5: at gamma = 2 the range graph of the GT fell apart into two parts (with a 1.2 m range)
   bounds: {Psi: [-3.14159, 3.14159], gamma: [0.3, 1.5], v_l: [0.0, 1.0], omega_l: [-1.0, 1.0]}
   gradient_clip: 1.0     # bound on each agent's gradient norm: small enough that the PI rounds stay close to agreement
                           # (GT: disagreement at the switch 2e-3 instead of 0.11 with 10), large enough to steer
@@ -62,7 +62,8 @@ optimizer:
   consensus_gain: 1.0
 graph:
   kind: range
-  range: 1.2              # m; the nominal GT's range graph is connected (every agent has >= 4 neighbours)
+  range: 2.0              # m: as paper-line, more than the widest gap an obstacle opens between two agents
+                          # passing it on either side, 2 (0.7 + 0.15 + 0.1) = 1.9 m
   k: 6
   file: null
   drop_probability: 0.0

@@ -71,7 +71,10 @@ optimizer:
   consensus_gain: 1.0
 graph:
   kind: range
-  range: 1.2              # m, about twice the spacing: each agent hears 2 neighbours each side
+  range: 2.0              # m: more than the widest gap an obstacle opens between two agents passing it on
+                          # either side, 2 (r_max + margin + eps) = 2 (0.7 + 0.15 + 0.1) = 1.9 m. At 1.2 m a
+                          # real-time run split around gate C (agents 2 and 3 1.49 m apart): two teams then
+                          # negotiate apart (theta disagreement 0.36, formation error 0.66 m)
   k: 6
   file: null
   drop_probability: 0.0
