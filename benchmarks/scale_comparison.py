@@ -15,11 +15,12 @@ v_l = 0.5 m/s towards a waypoint 50 m ahead, 20 obstacles of r 0.4 m in its path
   and gets its δ_execute of inputs down, while the central computer handles N times that;
 * real-time factor (simulated s / wall s of the whole `simulate`, plants included) and per-agent cost for
   N = 10 … 10,000, the log-log slope of wall time per cycle against N (least squares over those N);
-* arithmetic rate: PERFORMANCE.md's count of about 1,470 flop-equivalents per agent-step of value + gradient
-  (the prototype kernel with its obstacles; our kernel was not recounted, and it culls obstacles, so the rate
-  is an estimate) × N × H / (time of one `RolloutProblem.evaluate`), against an FMA loop measured here:
-  numba, `prange` over 2 threads, each running 8 independent FMA chains vectorized over an L1-resident array
-  (straight-line code, so LLVM vectorizes it; throughput-bound, not latency-bound).
+* arithmetic rate: the flops of value + gradient per agent-step, counted on our own kernel as it runs
+  (`flop_count.py`: +, −, ×, ÷, sqrt on the same task and code path; math-library calls listed apart) × N × H /
+  (time of one `RolloutProblem.evaluate`), against an FMA loop measured between the kernel timings: numba,
+  `prange` over 2 threads, each running 8 independent FMA chains vectorized over an L1-resident array
+  (straight-line code, so LLVM vectorizes it; throughput-bound, not latency-bound). NumPy's dgemm is shown as
+  a second reference: it uses 512-bit vectors, which numba's code (ours and the FMA loop's) does not.
 
 Targets (issue 7), reported, not asserted: N = 1,000 at ≥ 2× real time; slope ≤ 1.1; kernel ≥ 25 % of the FMA
 rate; ours faster per cycle than the baseline from N = 10 on, by a widening margin.
@@ -45,7 +46,6 @@ BASELINE_N = (5, 10, 20, 50)
 OURS_N = (5, 10, 20, 50, 100, 1000, 10000)
 CYCLES = {5: 10, 10: 10, 20: 10, 50: 10, 100: 10, 1000: 4, 10000: 2}
 BASELINE_CYCLES = 10
-FLOP_PER_AGENT_STEP = 1470.0  # PERFORMANCE.md, value + gradient, prototype count
 FMA_CHAINS, FMA_DEPTH = 8, 16
 
 
@@ -151,10 +151,17 @@ def baseline(n: int, cycles: int) -> dict[str, Any]:
             "variables": mpc.lay.size, "min_clearance_m": r["min_clearance"]}  # fmt: skip
 
 
-def kernel_rate(n: int, fma_gflops: float) -> dict[str, Any]:
-    """One RolloutProblem.evaluate of the synthetic team at its start: ms, estimated GFLOP/s and share of FMA."""
+def kernel_rate(n: int, blas_gflops: float) -> dict[str, Any]:
+    """One RolloutProblem.evaluate of the synthetic team at its start: ms, GFLOP/s and share of the FMA loop.
+
+    The flops are counted on the kernel itself (`flop_count.count`, the same task and code path); the FMA loop
+    is measured between the kernel timings (5 alternations, this host drifts by ±25 % over seconds), and the
+    share is the median of the 5 ratios.
+    """
+    from flop_count import count
     from realtime import synthetic
 
+    counted = count(n)
     setup = synthetic(n, 1)
     st = setup.mpc
     leader = np.tile(setup.leader0, (n, 1))
@@ -162,14 +169,22 @@ def kernel_rate(n: int, fma_gflops: float) -> dict[str, Any]:
                              st.field, st.cost, st.free)  # fmt: skip
     theta = np.tile(setup.theta0, (n, 1))
     problem.evaluate(theta)
-    times = []
-    for _ in range(7 if n <= 1000 else 3):
-        t = time.perf_counter()
-        problem.evaluate(theta)
-        times.append(time.perf_counter() - t)
-    ms = float(np.median(times)) * 1e3
-    gflops = FLOP_PER_AGENT_STEP * n * st.cost.steps / (ms * 1e-3) / 1e9
-    return {"n": n, "evaluate_ms": ms, "gflops": gflops, "fraction_of_fma": gflops / fma_gflops,
+    flop = counted["flop_per_agent_step"] * n * st.cost.steps
+    rows = []
+    for _ in range(5):
+        fma = fma_rate(2, seconds=0.1)
+        times = []
+        for _ in range(5 if n <= 1000 else 3):
+            t = time.perf_counter()
+            problem.evaluate(theta)
+            times.append(time.perf_counter() - t)
+        ms = float(np.median(times)) * 1e3
+        rows.append((ms, fma, flop / (ms * 1e-3) / 1e9))
+    ms, fma, gflops = (float(np.median([r[k] for r in rows])) for k in range(3))
+    return {"n": n, "evaluate_ms": ms, "gflops": gflops, "fma_gflops": fma,
+            "fraction_of_fma": float(np.median([r[2] / r[1] for r in rows])), "fraction_of_blas": gflops / blas_gflops,
+            "flop_per_agent_step": counted["flop_per_agent_step"],
+            "calls_per_agent_step": counted["calls_per_agent_step"],
             "kept_obstacles_mean": float(problem.count.mean())}  # fmt: skip
 
 
@@ -195,7 +210,7 @@ def run() -> dict[str, Any]:
     blas = blas_rate()
     ours_rows = [ours(n, CYCLES[n]) for n in OURS_N]
     base_rows = [baseline(n, BASELINE_CYCLES) for n in BASELINE_N]
-    kern = [kernel_rate(n, fma2) for n in (1000, 10000)]
+    kern = [kernel_rate(n, blas) for n in (1000, 10000)]
     big = [r for r in ours_rows if r["n"] >= 10]
     slope = float(np.polyfit(np.log([r["n"] for r in big]), np.log([r["wall_per_cycle_ms"] for r in big]), 1)[0])
     by_n = {r["n"]: r for r in ours_rows}
@@ -210,7 +225,7 @@ def run() -> dict[str, Any]:
                    "baseline_n": list(BASELINE_N), "cycles": CYCLES, "baseline_cycles": BASELINE_CYCLES,
                    "baseline": "trajectory_mpc.TrajectoryMPC, H=20 x 0.2 s, RK4 multiple shooting, IPOPT (MUMPS), "
                                "max_iter 100, max_cpu_time 15 s", "delta_execute_s": 0.4,
-                   "flop_per_agent_step": FLOP_PER_AGENT_STEP, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")},
+                   "flop_count": "benchmarks/flop_count.py", "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")},
         "fma_gflops_2threads": fma2, "fma_gflops_1thread": fma1, "blas_dgemm_gflops": blas,
         "ours": ours_rows, "baseline": base_rows, "ratio": ratio, "kernel": kern,
         "bytes_per_robot_per_cycle": bytes_per_cycle(ours_rows[0]["rounds"]), "slope": slope,
@@ -258,9 +273,10 @@ def print_table(result: dict[str, Any]) -> None:
     print(f"\nFMA loop: {result['fma_gflops_2threads']:.1f} GFLOP/s (2 threads), {result['fma_gflops_1thread']:.1f} "
           f"(1 thread); BLAS dgemm {result['blas_dgemm_gflops']:.1f} GFLOP/s")  # fmt: skip
     for k in result["kernel"]:
-        print(f"  kernel N={k['n']}: {k['evaluate_ms']:.2f} ms per value+gradient, ~{k['gflops']:.1f} GFLOP/s "
-              f"(1,470 flop/agent-step) = {100 * k['fraction_of_fma']:.0f}% of the FMA loop, "
-              f"{k['kept_obstacles_mean']:.1f} obstacles kept per agent")  # fmt: skip
+        print(f"  kernel N={k['n']}: {k['evaluate_ms']:.2f} ms per value+gradient, {k['gflops']:.1f} GFLOP/s "
+              f"({k['flop_per_agent_step']:.0f} flop/agent-step, counted) = {100 * k['fraction_of_fma']:.0f}% of the "
+              f"FMA loop measured in between ({k['fma_gflops']:.1f} GFLOP/s), {100 * k['fraction_of_blas']:.0f}% of "
+              f"dgemm; {k['kept_obstacles_mean']:.1f} obstacles kept per agent")  # fmt: skip
     print("\ntargets")
     for name, t in result["targets"].items():
         v = t["value"]

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from decimal import Decimal, getcontext
 
 import numpy as np
 import pytest
 
 from formation_mpc.analysis import euler_step, rk4_step
+from formation_mpc.dual import SERIES_TURN, _arc_series
 from formation_mpc.geometry import J, h
 from formation_mpc.leader import leader_pose
 from formation_mpc.unicycle import rhs, step_exact
@@ -27,13 +29,33 @@ def test_composed_exact_steps_equal_the_closed_form_arc(omega):
 
 
 def test_exact_step_agrees_with_closed_form_across_the_series_switch():
-    """The kernel switches to a series at |ω s| = 1e-2: no jump there (relative 1e-13 against np.sinc)."""
+    """The kernel switches to series at |ω s| = SERIES_TURN: no jump there (1e-14 against np.sinc's closed form)."""
     p = np.array([0.3, -0.2, 0.4])
-    for turn in (0.999e-2, 1e-2, 1.001e-2, -1e-2, 3e-3):
+    for turn in (0.999 * SERIES_TURN, SERIES_TURN, 1.001 * SERIES_TURN, -SERIES_TURN, 1e-2, 3e-3, 0.6):
         s = 2.0
         w = turn / s
         exact = step_exact(p, 1.0, w, s)
         np.testing.assert_allclose(exact, leader_pose(p[:2], p[2], 1.0, w, s), rtol=0, atol=1e-14)
+
+
+def _taylor_reference(x: float) -> list[Decimal]:
+    """S, dS/dx, C, dC/dx, sin x, cos x to 50 digits (S = sin x / x, C = (1 − cos x) / x), from 25-term series."""
+    getcontext().prec = 50
+    X = Decimal(x)
+    fac = [Decimal(math.factorial(k)) for k in range(52)]
+    sin = sum((-1) ** k * X ** (2 * k + 1) / fac[2 * k + 1] for k in range(25))
+    cos = sum((-1) ** k * X ** (2 * k) / fac[2 * k] for k in range(25))
+    return [sin / X, (X * cos - sin) / X**2, (1 - cos) / X, (X * sin - (1 - cos)) / X**2, sin, cos]
+
+
+def test_arc_series_is_correct_to_the_last_bits():
+    """The series of `dual.arc_terms_trig` (no sin/cos calls) match a 50-digit reference within 3 ulp, all six."""
+    for x in np.linspace(-SERIES_TURN, SERIES_TURN, 401):
+        if x == 0.0:
+            continue
+        got = _arc_series(float(x))
+        for g, ref in zip(got, _taylor_reference(float(x)), strict=True):
+            assert abs(float((Decimal(g) - ref) / ref)) < 6.7e-16
 
 
 def test_constant_inputs_trace_a_circle_of_radius_v_over_omega():

@@ -22,6 +22,14 @@ N_PARAMS = 4
 
 _jit = njit(cache=True, inline="always")
 
+#: LLVM fast-math flags of the compiled kernels that everything here is inlined into (the rollout, the plant
+#: step, the controller): "contract" fuses a·b + c into one FMA, "arcp" turns x / y into x · (1/y) (one division
+#: per dual quotient), "reassoc" lets sums be regrouped, "nsz" ignores the sign of zero (the only sign test here,
+#: copysign in `saturate_pair`, sees |v| > v_max > 0), "afn" allows faster math functions. Not "nnan"/"ninf":
+#: non-finite values keep their meaning. Results move by rounding only (the tests compare to 1e-12 and closer);
+#: measured 28 % less time for the rollout gradient at N = 1,000 (benchmarks/scale_comparison.py).
+KERNEL_FASTMATH = {"contract", "arcp", "nsz", "reassoc", "afn"}
+
 
 @_jit
 def const(x):
@@ -168,26 +176,45 @@ def hinge_sq(a):
 def arc_terms(a):
     """(sin a / a, (1 − cos a) / a), the two coefficients of motion along an arc of turn angle a.
 
-    Both are smooth through a = 0; a series is used for |a| < 1e-2, where the closed forms lose
-    digits to cancellation (truncation error there is below 1e-16 in value, 1e-11 relative in slope).
+    Both are smooth through a = 0; series are used for |a| ≤ SERIES_TURN, where the closed forms lose
+    digits to cancellation (truncation error there below 1e-19 relative, in value and slope).
     """
     S, C, _, _ = arc_terms_trig(a)
     return S, C
 
 
+#: Below this |turn angle| [rad] `arc_terms_trig` evaluates truncated Taylor series (no sin/cos calls, no
+#: division): at 0.25 the first omitted terms are below 1e-19 relative. Every rollout and plant step of the
+#: built-ins turns by at most ω_max dt = 4 · 0.05 = 0.2 rad.
+SERIES_TURN = 0.25
+_F = tuple(1.0 / math.factorial(k) for k in range(17))
+
+
+@_jit
+def _arc_series(x):
+    """(S, dS/dx, C, dC/dx, sin x, cos x) for |x| ≤ SERIES_TURN, by Horner in x² (S = sin x / x, C = (1 − cos x)/x)."""
+    u = x * x
+    S = 1.0 - u * (_F[3] - u * (_F[5] - u * (_F[7] - u * (_F[9] - u * (_F[11] - u * (_F[13] - u * _F[15]))))))
+    dS = -x * (2 * _F[3] - u * (4 * _F[5] - u * (6 * _F[7] - u * (8 * _F[9] - u * (10 * _F[11] - u * (
+        12 * _F[13] - u * 14 * _F[15]))))))  # fmt: skip
+    Cx = _F[2] - u * (_F[4] - u * (_F[6] - u * (_F[8] - u * (_F[10] - u * (_F[12] - u * (_F[14] - u * _F[16]))))))
+    dC = _F[2] - u * (3 * _F[4] - u * (5 * _F[6] - u * (7 * _F[8] - u * (9 * _F[10] - u * (11 * _F[12] - u * (
+        13 * _F[14] - u * 15 * _F[16]))))))  # fmt: skip
+    return S, dS, x * Cx, dC, x * S, 1.0 - u * Cx
+
+
 @_jit
 def arc_terms_trig(a):
-    """(sin a / a, (1 − cos a) / a, sin a, cos a): `arc_terms` and the rotation by a, from one sin and cos."""
+    """(sin a / a, (1 − cos a) / a, sin a, cos a): `arc_terms` and the rotation by a, from one sin and cos.
+
+    Series below SERIES_TURN (where the closed forms also lose digits to cancellation), closed forms above.
+    """
     x = a[0]
-    sx = math.sin(x)
-    cx = math.cos(x)
-    if abs(x) < 1e-2:
-        x2 = x * x
-        S = 1.0 - x2 / 6.0 + x2 * x2 / 120.0
-        dS = x * (-1.0 / 3.0 + x2 / 30.0 - x2 * x2 / 840.0)
-        C = x * (0.5 - x2 / 24.0 + x2 * x2 / 720.0)
-        dC = 0.5 - x2 / 8.0 + x2 * x2 / 144.0
+    if abs(x) <= SERIES_TURN:
+        S, dS, C, dC, sx, cx = _arc_series(x)
     else:
+        sx = math.sin(x)
+        cx = math.cos(x)
         S = sx / x
         dS = (x * cx - sx) / (x * x)
         C = (1.0 - cx) / x

@@ -99,7 +99,7 @@ def closed_loop_step(
     return qx1, qy1, d.add(psi, turn), v, w
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
 def _control_one(pose, q_fd, h_fd, v_fd, omega_fd, limits, obstacles, active, count, field, out):
     # not inlined into the prange loop: numba's parfor analysis cannot see through the inlined tuple code
     v, w = control(

@@ -15,7 +15,7 @@ from formation_mpc.follower import closed_loop_step
 from formation_mpc.obstacles import FieldParams
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
 def _step_one(pose, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_pose, out_input):
     # a separate (not inlined) function: numba's parfor analysis cannot see through the inlined tuple code
     qx, qy, psi, v, w = closed_loop_step(

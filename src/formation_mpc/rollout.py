@@ -61,7 +61,7 @@ class CostParams(NamedTuple):
     dt: float = 0.05  #: rollout step [s]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
 def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_active, field, cost, traj):
     """J_i(θ) of one agent as a dual: value and ∂J/∂(Ψ, γ, v_l, ω_l).
 
