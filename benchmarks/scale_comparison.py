@@ -42,7 +42,7 @@ from formation_mpc.mpc import TeamMPC
 from formation_mpc.rollout import RolloutProblem
 from formation_mpc.runtime.messages import HEADER_BYTES, MAC_BYTES, POSE_BYTES, ROUND_BYTES
 
-BASELINE_N = (5, 10, 20, 50)
+BASELINE_N = (5, 10, 20, 50, 100)
 OURS_N = (5, 10, 20, 50, 100, 1000, 10000)
 CYCLES = {5: 10, 10: 10, 20: 10, 50: 10, 100: 10, 1000: 4, 10000: 2}
 BASELINE_CYCLES = 10
@@ -147,6 +147,7 @@ def baseline(n: int, cycles: int) -> dict[str, Any]:
     return {"n": n, "cycles": len(r["solve_s"]), "build_s": build, "cold_ms": float(r["solve_s"][0]) * 1e3,
             "cycle_ms": float(np.median(warm)) * 1e3, "max_ms": float(warm.max()) * 1e3,
             "iterations_median": float(np.median(r["iterations"][1:])),
+            "ms_per_iteration": float(np.median(warm / np.maximum(r["iterations"][1:], 1))) * 1e3,
             "not_converged": sum(s != "Solve_Succeeded" for s in r["status"][1:]),
             "variables": mpc.lay.size, "min_clearance_m": r["min_clearance"]}  # fmt: skip
 
@@ -243,13 +244,14 @@ def print_table(result: dict[str, Any]) -> None:
     """The issue-7 table."""
     print("time per MPC cycle, ms (ours: one TeamMPC.optimize, 40 rounds; baseline: one warm IPOPT solve)")
     print(f"{'N':>6} {'ours':>9} {'baseline':>10} {'ratio':>8} {'base cold':>10} {'base max':>9} {'iters':>6} "
-          f"{'unconv':>6} {'vars':>6} {'build s':>8}")  # fmt: skip
+          f"{'ms/iter':>8} {'unconv':>6} {'vars':>6} {'build s':>8}")  # fmt: skip
     base = {b["n"]: b for b in result["baseline"]}
     for r in result["ours"]:
         b = base.get(r["n"])
         if b:
             print(f"{r['n']:6d} {r['cycle_ms']:9.2f} {b['cycle_ms']:10.1f} {b['cycle_ms'] / r['cycle_ms']:7.0f}x "
-                  f"{b['cold_ms']:10.0f} {b['max_ms']:9.0f} {b['iterations_median']:6.0f} {b['not_converged']:6d} "
+                  f"{b['cold_ms']:10.0f} {b['max_ms']:9.0f} {b['iterations_median']:6.0f} {b['ms_per_iteration']:8.1f} "
+                  f"{b['not_converged']:6d} "
                   f"{b['variables']:6d} {b['build_s']:8.1f}")  # fmt: skip
         else:
             print(f"{r['n']:6d} {r['cycle_ms']:9.2f} {'-':>10} {'-':>8}")

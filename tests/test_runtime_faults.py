@@ -27,7 +27,8 @@ from formation_mpc.sim import TeamSetup, simulate
 # connected (1-3 and 4-6 are 1.0 m apart). No obstacles: what is tested is how the team copes with the faults,
 # and with the obstacles of gate B beside the last waypoint the largest formation error is a matter of timing
 # on 2 shared cores (0.13-1.67 m measured over runs, the simulator 0.15 m). The sim reaches the last of these
-# waypoints after 18.8 s with a formation error of mean 0.0006 m, max 0.085 m.
+# waypoints after 18.8 s with the robots on their desired points (formation error max 1e-9 m); where ω_l
+# exceeds v_l / 1.75 m in a turn, the inner end robot must turn about and the error reaches ~0.09 m.
 OV8 = ["formation.count=8", "agents.count=8", "waypoints.points=[[3.5,0.0],[6.0,0.5],[8.0,0.5],[10.0,1.0]]",
        "world.duration=30.0", "obstacles=[]"]  # fmt: skip
 KILLED = (2, 5)
@@ -51,8 +52,8 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
     - the survivors keep formation: their formation error after the kill (the similarity fit of the 6
       survivors to their own τ), from the kill until the last cycle, has a mean within ε/2 = 0.05 m of the
       simulator's 8-robot run, and no survivor is ever more than 0.5 m (5 ε) from its place in the fitted
-      formation (rounds that miss their deadline on 2 shared cores widen the disagreement at the switches; the
-      simulator's max over the same 6 robots is 0.085 m);
+      formation (rounds that miss their deadline on 2 shared cores widen the disagreement at the switches and
+      can make the inner end robot turn about in a turn: ~0.09 m seen);
     - the restarted robot rejoins: it adopts a survivor's SWITCH (θ and leader estimate) before its first
       cycle, its neighbours log its join and count it in their neighbour sets again, and at every later
       switch its θ is within the survivors' own disagreement (+ 0.01) of every survivor's, with a median
