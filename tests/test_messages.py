@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import hmac
 import math
@@ -24,11 +25,13 @@ from formation_mpc.runtime.messages import (
     VERSION,
     Decoder,
     Drop,
+    GoalMessage,
     Kind,
     Limits,
     PoseMessage,
     RoundMessage,
     SequenceCounter,
+    SwitchMessage,
     encode,
     encode_pose,
     encode_round,
@@ -114,6 +117,25 @@ def test_round_trip_round_and_pose() -> None:
     assert encode(p, KEY) == bp
     assert dec.accepted == 2
     assert sum(dec.drops.values()) == 0
+
+
+def test_every_kind_decodes_to_the_validated_message_with_the_same_field_types() -> None:
+    """The decoder builds messages from wire values without re-running the checks: the result must equal the
+    message built (and validated) by its constructor, field by field and type by type, for all four kinds."""
+    dec = decoder()
+    sent = [
+        round_msg(seq=3),
+        pose_msg(seq=4),
+        SwitchMessage(TID, 2, 5, T_SEND, (0.1, 1.2, 0.5, -0.3), (1.0, -2.0, 0.25), float("nan"), 7, 1),
+        GoalMessage(TID, 0xFFFF_FF00, 6, T_SEND, 8, 2, True),
+    ]
+    for msg in sent:
+        out = dec.decode(encode(msg, KEY), T_SEND)
+        assert type(out) is type(msg)
+        for f in dataclasses.fields(msg):
+            a, b = getattr(out, f.name), getattr(msg, f.name)
+            assert type(a) is type(b), f.name
+            assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), f.name
 
 
 def test_round_trip_is_bit_exact_for_awkward_floats() -> None:

@@ -42,7 +42,7 @@ import math
 import re
 import struct
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
 MAGIC = b"FMPC"
@@ -267,10 +267,26 @@ class GoalMessage:
 
 
 Message = RoundMessage | PoseMessage | SwitchMessage | GoalMessage
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {
+    cls: tuple(f.name for f in fields(cls)) for cls in (RoundMessage, PoseMessage, SwitchMessage, GoalMessage)
+}
 
 
 def _mac(key: bytes, signed: bytes) -> bytes:
-    return hmac.new(key, signed, hashlib.sha256).digest()[:MAC_BYTES]
+    return hmac.digest(key, signed, "sha256")[:MAC_BYTES]  # the one-shot C path (no HMAC object per message)
+
+
+def _unpacked(cls: type, *values: Any) -> Any:
+    """An instance of the message class `cls` from wire values, without `__post_init__`'s checks.
+
+    For the decoder only: struct has already bounded every integer to its field's width and every float is a
+    float, and the decoder checks finiteness and ranges itself, so re-validating would only cost time (it was
+    most of a decode).
+    """
+    msg: Any = object.__new__(cls)
+    for name, value in zip(_FIELD_NAMES[cls], values, strict=True):
+        object.__setattr__(msg, name, value)
+    return msg
 
 
 def _header(kind: Kind, msg: Message) -> bytes:
@@ -476,14 +492,14 @@ class Decoder:
                 return self._drop(Drop.NON_FINITE)
             if not (_theta_in_range(theta, lim) and _pose_in_range(leader, lim) and _pose_in_range(x0, lim)):
                 return self._drop(Drop.OUT_OF_RANGE)
-            msg = RoundMessage(team, sender, seq, t, theta, leader, x0, v[10], v[11])
+            msg = _unpacked(RoundMessage, team, sender, seq, t, theta, leader, x0, v[10], v[11])
         elif kind is Kind.POSE:
             v = _POSE_BODY.unpack_from(buf, HEADER_BYTES)
             if not (math.isfinite(t) and _all_finite(v)):
                 return self._drop(Drop.NON_FINITE)
             if not (_pose_in_range(v[0:3], lim) and abs(v[3]) <= lim.v_max and abs(v[4]) <= lim.omega_max):
                 return self._drop(Drop.OUT_OF_RANGE)
-            msg = PoseMessage(team, sender, seq, t, v[0:3], v[3:5])
+            msg = _unpacked(PoseMessage, team, sender, seq, t, v[0:3], v[3:5])
         elif kind is Kind.SWITCH:
             v = _SWITCH_BODY.unpack_from(buf, HEADER_BYTES)
             # the cost may be NaN (no PI round ran) but not infinite
@@ -491,14 +507,14 @@ class Decoder:
                 return self._drop(Drop.NON_FINITE)
             if not (_theta_in_range(v[0:4], lim) and _pose_in_range(v[4:7], lim)):
                 return self._drop(Drop.OUT_OF_RANGE)
-            msg = SwitchMessage(team, sender, seq, t, v[0:4], v[4:7], v[7], v[8], v[9])
+            msg = _unpacked(SwitchMessage, team, sender, seq, t, v[0:4], v[4:7], v[7], v[8], v[9])
         else:
             v = _GOAL_BODY.unpack_from(buf, HEADER_BYTES)
             if not math.isfinite(t):
                 return self._drop(Drop.NON_FINITE)
             if v[2] > 1:
                 return self._drop(Drop.OUT_OF_RANGE)
-            msg = GoalMessage(team, sender, seq, t, v[0], v[1], bool(v[2]))
+            msg = _unpacked(GoalMessage, team, sender, seq, t, v[0], v[1], bool(v[2]))
 
         if isinstance(now, bool) or not isinstance(now, int | float):
             return self._drop(Drop.STALE)
