@@ -272,3 +272,52 @@ def test_rejoin_adopts_a_peers_switch_with_zero_integral_and_ignores_forgeries()
     assert node.cycle == 10
     assert node.goal.waypoint == 1
     assert node.joining
+
+
+def test_start_time_from_flag_scenario_or_stdin(capsys: pytest.CaptureFixture[str]) -> None:
+    """`--start-at` wins, else the scenario's world.start_time, else a START line (None); bad values: one line."""
+    from formation_mpc.cli import main
+    from formation_mpc.runtime.launch import resolve_start
+
+    assert resolve_start("1765000000.5", 17.0) == 1765000000.5
+    assert resolve_start(None, 1765000000.0) == 1765000000.0
+    assert resolve_start(None, None) is None
+    assert resolve_start("stdin", 1765000000.0) is None
+    for bad in ("soon", "nan", "-3"):
+        code = main(["node", "--scenario", "paper-line", "--id", "0", "--listen-port", "1", "--start-at", bad])
+        err = capsys.readouterr().err
+        assert code == 2
+        assert "--start-at" in err
+        assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.network
+def test_node_alone_starts_at_the_scenarios_start_time(tmp_path: Path) -> None:
+    """A node started by hand (no launcher, nothing on stdin) of a 1-robot team with world.start_time set waits
+    for that instant, runs its 3 cycles aligned to it and exits 0; its start event carries the scenario's time."""
+    import subprocess
+    import sys
+
+    from formation_mpc.runtime.keys import generate_key
+    from formation_mpc.runtime.zenoh_transport import free_loopback_ports
+
+    generate_key(tmp_path / "team.key")
+    start = round(time.time() + 8.0, 3)  # leaves the node time to import and load its kernels
+    log = tmp_path / "node-0.jsonl"
+    cmd = [sys.executable, "-m", "formation_mpc.cli", "node", "--scenario", "open-field", "--id", "0",
+           "--key-file", str(tmp_path / "team.key"), "--listen-port", str(free_loopback_ports(1)[0]),
+           "--log", str(log), "--set", "agents.count=1", "--set", "formation.count=1", "--set", "world.duration=1.2",
+           "--set", f"world.start_time={start}"]  # fmt: skip
+    proc = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 0, proc.stderr
+    events = read_events(log)
+    started = _first(events, event="start")
+    assert started is not None
+    assert started["start_time"] == start
+    assert started["wall"] >= start - 8.0
+    cycles = [e for e in events if e["event"] == "cycle"]
+    assert [e["cycle"] for e in cycles] == [0, 1, 2]
+    # each cycle began at start + c δ_execute (wall clock; a loaded host adds a few ms)
+    for e in cycles:
+        assert 0.0 <= e["wall"] - (start + 0.4 * e["cycle"]) < 0.2
+    assert _first(events, event="done") is not None

@@ -362,7 +362,8 @@ def _add_node(sub: Any) -> None:
         "node",
         help="run ONE robot of a scenario as its own process (Zenoh peer)",
         description="One robot: its simulated unicycle, its Algorithm 1 state, a Zenoh transport on loopback. "
-        "Prints READY when its peers are alive; the start time comes from --start-at or a 'START EPOCH' stdin line.",
+        "Prints READY when its peers are alive; the start time comes from --start-at, the scenario's world.start_time "
+        "or a 'START EPOCH' stdin line.",
     )
     p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
     p.add_argument("--id", type=int, required=True, help="this robot's agent id (0..N-1)")
@@ -372,7 +373,8 @@ def _add_node(sub: Any) -> None:
     p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
     p.add_argument("--connect-ports", default="", help="comma-separated loopback ports of the other peers")
     p.add_argument("--lockstep", action="store_true", help="lock-step mode (simulated time, full waits)")
-    p.add_argument("--start-at", default="stdin", help="epoch seconds of cycle 0, or 'stdin' (default)")
+    p.add_argument("--start-at", default=None,
+                   help="epoch seconds of cycle 0, or 'stdin' (default: world.start_time, else stdin)")  # fmt: skip
     p.add_argument("--drop", type=finite_float, default=0.0, help="drop probability of received messages")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
     p.add_argument("--pose-every", type=count_at_least_1, default=None, help="POSE every k plant steps")

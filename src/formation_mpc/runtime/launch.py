@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import select
 import signal
@@ -459,6 +460,22 @@ def record_main(args: Any) -> int:
 # --------------------------------------------------------------------------------------------- one node
 
 
+def resolve_start(start_at: str | None, scenario_start: float | None) -> float | None:
+    """A node's epoch time [s] of cycle 0: `--start-at` if given (epoch seconds, or "stdin"), else the scenario's
+    `world.start_time`; None means: read it from a ``START <epoch>`` line on stdin (how `launch` hands it out)."""
+    if start_at is None:
+        return scenario_start
+    if start_at == "stdin":
+        return None
+    try:
+        t = float(start_at)
+    except ValueError:
+        t = math.nan
+    if not (math.isfinite(t) and t > 0):
+        raise ValueError(f"--start-at {start_at!r} must be epoch seconds (e.g. $(date +%s) + 10) or 'stdin'")
+    return t
+
+
 def node_main(args: Any) -> int:
     """`formation-mpc node`: one robot's process over Zenoh (see the module docstring for the handshake)."""
     import random
@@ -473,6 +490,7 @@ def node_main(args: Any) -> int:
         raise ValueError("--transport inproc runs nodes as threads of one process: use `formation-mpc launch "
                          "SCENARIO --transport inproc`")  # fmt: skip
     scn = load_scenario(args.scenario, list(args.overrides))
+    start = resolve_start(args.start_at, scn.world.start_time)
     setup = TeamSetup.from_scenario(scn)
     key = load_team_key(args.key_file)
     log_f = open(args.log, "a") if args.log else None  # noqa: SIM115 - closed in finally
@@ -506,14 +524,13 @@ def node_main(args: Any) -> int:
                     raise RuntimeError(f"agent {args.id}: peers not all alive within {args.wait} s")
                 time.sleep(0.01)
         print("READY", flush=True)
-        if args.start_at == "stdin":
+        if start is None:
             ready, _, _ = select.select([sys.stdin], [], [], args.wait)
             line = sys.stdin.readline() if ready else ""
             if not line.startswith("START "):
                 raise RuntimeError(f"agent {args.id}: no START line on stdin within {args.wait} s")
-            node.start_time = float(line.split()[1])
-        else:
-            node.start_time = float(args.start_at)
+            start = float(line.split()[1])
+        node.start_time = start
         if args.rejoin:
             node.rejoin()
         log({"event": "start", "wall": time.time(), "start_time": node.start_time, "cpu_s": time.process_time()})

@@ -65,6 +65,10 @@ class World:
     plant_dt: float = 0.01  #: plant integration step [s]
     bounds: tuple[float, float, float, float] | None = None  #: arena walls (xmin, xmax, ymin, ymax) [m]
     log_every: int = 1  #: record every k-th plant step (large teams: keep run.npz small)
+    #: per-robot runtime: epoch time [s] of cycle 0, so nodes started apart (one per robot, `formation-mpc node`)
+    #: align their cycles to start_time + c δ_execute; null: given by `node --start-at` or a START line on stdin
+    #: (`launch` always hands its nodes its own)
+    start_time: float | None = None
 
 
 @dataclass(frozen=True)
@@ -603,6 +607,7 @@ def _world(raw: Any) -> World:
         plant_dt=s.number("plant_dt", gt=0.0),
         bounds=bounds,
         log_every=integer(s.get("log_every"), s.path_of("log_every"), ge=1),
+        start_time=None if s.get("start_time") is None else s.number("start_time", gt=0.0),
     )
 
 
