@@ -68,6 +68,8 @@ BAD_OVERRIDES = [
     # NaN and inf
     (["mpc.dt=.nan"], "mpc.dt = nan: must be a finite number > 0"),
     (["world.duration=.inf"], "world.duration = inf: must be a finite number > 0"),
+    (["world.start_time=-5"], "world.start_time = -5: must be a number > 0"),
+    (["world.start_time=soon"], "world.start_time = 'soon': must be a number > 0"),
     (["obstacles[0].center=[.nan, 0]"], "obstacles[0].center = [nan, 0]: must be a list [x, y] of finite numbers"),
     # unknown keys, with the nearest known key
     (["mpc.horizn=3"], "unknown key 'mpc.horizn'; did you mean 'mpc.horizon'?"),
