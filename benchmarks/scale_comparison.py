@@ -8,7 +8,7 @@ v_l = 0.5 m/s towards a waypoint 50 m ahead, 20 obstacles of r 0.4 m in its path
   steps), timed inside `simulate` itself (a timing subclass of TeamMPC), median over the run's cycles after a
   warm-up run that compiles the kernels; the baseline = one warm-started IPOPT solve of
   `trajectory_mpc.TrajectoryMPC` (median over cycles 2.., the first, cold solve reported separately);
-* data each robot sends per cycle (bytes): ours = rounds × ROUND message (132 B) + one POSE message (86 B);
+* data each robot sends per cycle (bytes): ours = rounds × ROUND message (136 B) + one POSE message (86 B);
   a distributed trajectory-sharing MPC: its planned trajectory, (H+1) states × 3 + H inputs × 2 float64,
   with the same 46 B of header and MAC per message, once per cycle (one exchange, e.g. sequential DMPC) or
   once per round if it iterates as often as ours; the centralized one: each robot sends its pose up (24 B)

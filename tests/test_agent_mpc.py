@@ -17,7 +17,7 @@ def _agents_run(setup: TeamSetup, n_cycles: int) -> tuple[np.ndarray, np.ndarray
     poses at the switches (C,N,3), costs (C,N))."""
     st = setup.mpc
     n = setup.n_agents
-    agents = [AgentMPC(st, setup.theta0, setup.leader0) for _ in range(n)]
+    agents = [AgentMPC(st, setup.theta0, setup.leader0, agent_id=i) for i in range(n)]
     poses = setup.poses0.copy()
     spc = round(st.delta_execute / setup.plant_dt)
     reach = setup.limits[:, 2] * (st.delta_execute * 2 + st.cost.steps * st.cost.dt) + setup.limits[:, 0]
@@ -44,11 +44,11 @@ def _agents_run(setup: TeamSetup, n_cycles: int) -> tuple[np.ndarray, np.ndarray
                                   setup.obstacles, active, count, st.field)  # fmt: skip
             new_poses[i] = p[0]
         for r in range(st.rounds):
-            sent = [(a.theta.copy(), a.leader_est.copy()) for a in agents]  # what each publishes this round
+            sent = [(a.theta.copy(), a.leader_est.copy(), a.owner) for a in agents]  # what each publishes this round
             for i, a in enumerate(agents):
                 th = np.array([sent[j][0] for j in nbrs[i]]).reshape(-1, 4)
                 ld = np.array([sent[j][1] for j in nbrs[i]]).reshape(-1, 3)
-                a.round(th, ld, r)
+                a.round(th, ld, r, [sent[j][2] for j in nbrs[i]])
         for a in agents:
             a.switch(t0)
         poses, t = new_poses, t0
@@ -75,6 +75,22 @@ def test_agents_reproduce_team_mpc_over_several_cycles() -> None:
     np.testing.assert_allclose(poses, ref.poses[spc::spc], rtol=0, atol=1e-12)
     np.testing.assert_allclose(costs.sum(axis=1), ref.team_cost, rtol=1e-12)
     # the run did something: θ moved away from its start and the agents disagree before the agreement rounds
+    assert np.abs(theta[-1] - setup.theta0).max() > 1e-3
+
+
+def test_agents_reproduce_team_mpc_with_flood_agreement() -> None:
+    """agreement "flood": each agent adopts the values of the lowest owner id it hears in the agreement rounds
+    (`consensus.flood_step` per agent, `flood_batch` in TeamMPC): the per-agent run == simulate, and every switch
+    agrees exactly (the 7-robot graph's diameter is below the 25 agreement rounds)."""
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["world.duration=2.0", "optimizer.agreement=flood"]))
+    ref = simulate(setup)
+    theta, leader, poses, costs = _agents_run(setup, ref.cycle_time.shape[0])
+    np.testing.assert_allclose(theta, ref.theta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(leader, ref.leader, rtol=0, atol=1e-12)
+    spc = round(setup.mpc.delta_execute / setup.plant_dt)
+    np.testing.assert_allclose(poses, ref.poses[spc::spc], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(costs.sum(axis=1), ref.team_cost, rtol=1e-12)
+    assert np.all(theta == theta[:, :1])  # everyone executes agent 0's values: exact agreement
     assert np.abs(theta[-1] - setup.theta0).max() > 1e-3
 
 

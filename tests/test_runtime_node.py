@@ -50,6 +50,17 @@ def test_inproc_lockstep_nodes_reproduce_simulate(tmp_path: Path) -> None:
     assert (tmp_path / "summary.json").exists()
 
 
+def test_inproc_lockstep_nodes_with_flood_agreement_reproduce_simulate(tmp_path: Path) -> None:
+    """agreement "flood" over the wire (ROUND carries the owner id): lock-step nodes == `simulate`, bitwise."""
+    ov = ["world.duration=2.0", "optimizer.agreement=flood"]
+    got = run_inproc("paper-line", ov, tmp_path, lockstep=True, pose_every=1, timeout_s=120).result
+    ref = _ref(*ov)
+    np.testing.assert_array_equal(got.poses, ref.poses)
+    np.testing.assert_array_equal(got.theta, ref.theta)
+    np.testing.assert_array_equal(got.leader, ref.leader)
+    assert np.all(got.theta_spread == 0.0)
+
+
 @pytest.mark.network
 def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
     """3 node processes over Zenoh (loopback) in lock-step == `simulate` of the same 3-robot line to 1e-9."""

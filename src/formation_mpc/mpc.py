@@ -29,6 +29,7 @@ from formation_mpc.consensus import (
     average_batch,
     average_step,
     flood_batch,
+    flood_step,
     leader_consensus_batch,
     leader_consensus_step,
     pi_step,
@@ -195,15 +196,18 @@ class AgentMPC:
 
     theta, z: (4,) negotiated parameters and the node-stored PI integral; leader_est: (3,) leader-pose estimate
     at the coming t_0; theta_exec (4,), leader_exec (3,): the executed values and the leader pose at the last
-    switch time t_switch [s]. One `round` is exactly one row of one round of `TeamMPC.optimize`, through the
-    single-agent forms of the same update functions (`pi_step`, `average_step`, `leader_consensus_step`).
+    switch time t_switch [s]; agent_id: this agent's id, and owner: whose values it holds (flood agreement).
+    One `round` is exactly one row of one round of `TeamMPC.optimize`, through the single-agent forms of the
+    same update functions (`pi_step`, `average_step`, `leader_consensus_step`, `flood_step`).
     """
 
-    def __init__(self, settings: MPCSettings, theta0: ArrayLike, leader0: ArrayLike, t0: float = 0.0):
-        agreement = getattr(settings, "agreement", "average")
-        if agreement != "average":
-            raise ValueError(f"optimizer.agreement {agreement!r} is not supported by the per-robot node; use 'average'")
+    def __init__(
+        self, settings: MPCSettings, theta0: ArrayLike, leader0: ArrayLike, t0: float = 0.0, agent_id: int = 0
+    ):
+        if settings.agreement not in ("average", "flood"):
+            raise ValueError(f"optimizer.agreement {settings.agreement!r} is unknown; use 'average' or 'flood'")
         self.settings = settings
+        self.agent_id = int(agent_id)
         self.theta = np.array(np.broadcast_to(np.asarray(theta0, dtype=float), (4,)))
         self.z = np.zeros(4)
         self.theta_exec = self.theta.copy()
@@ -212,6 +216,8 @@ class AgentMPC:
         self.t_switch = float(t0)
         self.problem: RolloutProblem | None = None
         self.cost = float("nan")
+        #: flooding: the id of the agent whose values this one holds (its own at the start of every cycle)
+        self.owner = self.agent_id
 
     @property
     def pi_rounds(self) -> int:
@@ -246,17 +252,30 @@ class AgentMPC:
             obstacles, st.field, st.cost, st.free,
         )  # fmt: skip
         self.cost = float("nan")
+        self.owner = self.agent_id
 
-    def round(self, theta_nbrs: ArrayLike, leader_nbrs: ArrayLike, round_index: int) -> None:
+    def round(
+        self, theta_nbrs: ArrayLike, leader_nbrs: ArrayLike, round_index: int, owners_nbrs: ArrayLike | None = None
+    ) -> None:
         """One communication round after hearing neighbours' θ^j (K, 4) and leader estimates (K, 3), K ≥ 0.
 
-        Rounds below `pi_rounds` take a PI step with this agent's bounded gradient; later ones only average θ.
-        Neighbours must be given in ascending id order (the order `TeamMPC`'s Laplacian sums them in).
+        Rounds below `pi_rounds` take a PI step with this agent's bounded gradient; later ones only agree: average
+        θ, or (agreement "flood") adopt θ and the leader estimate of the lowest owner id heard — `owners_nbrs` (K,)
+        the neighbours' `owner`s, required then. Neighbours must be given in ascending id order (the order
+        `TeamMPC`'s Laplacian sums them in).
         """
         if self.problem is None:
             raise RuntimeError("AgentMPC.round called before begin_cycle")
         st = self.settings
         nbrs = np.asarray(theta_nbrs, dtype=float).reshape(-1, 4)
+        if round_index >= self.pi_rounds and st.agreement == "flood":
+            if owners_nbrs is None:
+                raise ValueError("flood agreement rounds need the neighbours' owners (owners_nbrs)")
+            both = np.concatenate([self.theta, self.leader_est])
+            heard = np.concatenate([nbrs, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)], axis=1)
+            both, self.owner = flood_step(both, self.owner, heard, owners_nbrs)
+            self.theta, self.leader_est = both[:4].copy(), both[4:].copy()
+            return
         if round_index < self.pi_rounds:
             j, g = self.problem.evaluate(self.theta[None, :], self.leader_est[None, :])
             self.cost = float(j[0])

@@ -4,7 +4,8 @@ Two kinds of message travel between robot processes:
 
 * ROUND, once per communication round (Algorithm 1, step 2): the sender's negotiated parameters
   θ = (Ψ, γ, v_l, ω_l), its leader-pose estimate (x, y, ψ_l), its predicted state x_0 at the next switch
-  time t_0, the cycle index and the round index inside the cycle.
+  time t_0, the cycle index, the round index inside the cycle, and the id of the agent whose values it holds
+  (flood agreement; its own id otherwise).
 * POSE, at a low rate: the sender's measured pose (x, y, ψ) and its applied input (v, ω), used for the
   communication-range graph and for recording.
 * SWITCH, once per cycle right after the switch at t_0: the values the sender now executes (θ̄, the leader
@@ -16,18 +17,18 @@ Two kinds of message travel between robot processes:
 Layout (little-endian, ``struct``, no padding)::
 
     header  <4s B B I I Q d>   magic b"FMPC", version, kind, team id, sender id, sequence, time [s]   30 B
-    ROUND   <4d 3d 3d I H>     theta, leader pose, x_0, cycle index, round index                      86 B
+    ROUND   <4d 3d 3d I H I>   theta, leader pose, x_0, cycle index, round index, owner id            90 B
     POSE    <3d 2d>            pose, inputs                                                           40 B
     SWITCH  <4d 3d d I I>      executed theta, leader pose at t_0, cost (may be NaN), cycle, waypoint 72 B
     GOAL    <I I B>            from-cycle index, waypoint index, reached flag (0/1)                    9 B
     trailer 16 B               HMAC-SHA256(team key, header + body), truncated to 16 bytes
 
-A ROUND message is 132 bytes, a POSE message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes.
+A ROUND message is 136 bytes, a POSE message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes.
 
 Why a 16-byte tag: HMAC-SHA256 truncated to 128 bits is the standard HMAC-SHA-256-128 (RFC 4868; RFC 2104
 sec. 5 and NIST SP 800-107 allow truncation down to half the hash length). An online forger gets one guess
 per message it sends, so the forgery probability 2⁻¹²⁸ per message is far beyond reach, while the truncation
-saves 16 of 148 bytes on the message every robot sends every round.
+saves 16 of 152 bytes on the message every robot sends every round.
 
 `Decoder.decode` never raises: every input yields either a message or a `Drop` reason, and the decoder's
 state (the per-sender replay window) changes only for a message that is authentic and valid.
@@ -46,14 +47,14 @@ from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
 MAGIC = b"FMPC"
-VERSION = 1
+VERSION = 2  # 2: ROUND carries the owner id (flood agreement)
 #: Length of the HMAC-SHA256 tag carried in the trailer (truncated, see the module docstring).
 MAC_BYTES = 16
 #: Shortest accepted team key: 128 bits, the tag's security level.
 MIN_KEY_BYTES = 16
 
 _HEADER = struct.Struct("<4sBBIIQd")
-_ROUND_BODY = struct.Struct("<4d3d3dIH")
+_ROUND_BODY = struct.Struct("<4d3d3dIHI")
 _POSE_BODY = struct.Struct("<3d2d")
 _SWITCH_BODY = struct.Struct("<4d3ddII")
 _GOAL_BODY = struct.Struct("<IIB")
@@ -161,7 +162,8 @@ class RoundMessage:
     time: send time [s] on the team's shared clock;
     theta: (Ψ [rad], γ [-], v_l [m/s], ω_l [rad/s]); leader_pose: (x [m], y [m], ψ_l [rad]), world frame;
     x0: the sender's predicted pose (x [m], y [m], ψ [rad]) at the next switch time t_0;
-    cycle: execution-cycle index, u32; round_index: round inside the cycle, u16.
+    cycle: execution-cycle index, u32; round_index: round inside the cycle, u16; owner: id of the agent whose
+    values θ and leader_pose are (flood agreement rounds), u32; -1 (the default) stands for the sender.
 
     Sequences of numbers are stored as tuples of Python floats (so messages compare and hash by value).
     Non-finite floats are representable on purpose: a sender never crashes on encoding them, receivers drop them.
@@ -176,6 +178,7 @@ class RoundMessage:
     x0: tuple[float, float, float]
     cycle: int
     round_index: int
+    owner: int = -1  #: -1: the sender
     kind: ClassVar[Kind] = Kind.ROUND
 
     def __post_init__(self) -> None:
@@ -186,6 +189,7 @@ class RoundMessage:
         _set(self, "x0", _floats("x0", self.x0, 3))
         _set(self, "cycle", _uint("cycle", self.cycle, _U32))
         _set(self, "round_index", _uint("round_index", self.round_index, _U16))
+        _set(self, "owner", self.sender if self.owner == -1 else _uint("owner", self.owner, _U32))
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,7 +302,7 @@ def encode_round(msg: RoundMessage, key: bytes) -> bytes:
     if not isinstance(msg, RoundMessage):
         raise ValueError(f"encode_round needs a RoundMessage, got {type(msg).__name__}")
     signed = _header(Kind.ROUND, msg) + _ROUND_BODY.pack(
-        *msg.theta, *msg.leader_pose, *msg.x0, msg.cycle, msg.round_index
+        *msg.theta, *msg.leader_pose, *msg.x0, msg.cycle, msg.round_index, msg.owner
     )
     return signed + _mac(check_key(key), signed)
 
@@ -492,7 +496,7 @@ class Decoder:
                 return self._drop(Drop.NON_FINITE)
             if not (_theta_in_range(theta, lim) and _pose_in_range(leader, lim) and _pose_in_range(x0, lim)):
                 return self._drop(Drop.OUT_OF_RANGE)
-            msg = _unpacked(RoundMessage, team, sender, seq, t, theta, leader, x0, v[10], v[11])
+            msg = _unpacked(RoundMessage, team, sender, seq, t, theta, leader, x0, v[10], v[11], v[12])
         elif kind is Kind.POSE:
             v = _POSE_BODY.unpack_from(buf, HEADER_BYTES)
             if not (math.isfinite(t) and _all_finite(v)):

@@ -174,7 +174,7 @@ class Node:
         self.wait_s = wait_s
         self.clock = clock
         self.robot = robot or SimulatedRobot(setup, agent_id)
-        self.agent = AgentMPC(st, setup.theta0, setup.leader0)
+        self.agent = AgentMPC(st, setup.theta0, setup.leader0, agent_id=agent_id)
         self.n_cycles = n_cycles if n_cycles is not None else int(np.ceil(setup.duration / st.delta_execute - 1e-9))
         vmax = float(np.max(setup.limits[:, 2])) * 10 + 10
         limits = Limits(v_max=vmax, omega_max=float(np.max(setup.limits[:, 3])) * 10 + 10)
@@ -223,7 +223,8 @@ class Node:
             if isinstance(msg, Drop):
                 continue
             if isinstance(msg, RoundMessage):
-                if msg.cycle >= self.cycle and msg.sender < self.setup.n_agents:
+                n = self.setup.n_agents
+                if msg.cycle >= self.cycle and msg.sender < n and msg.owner < n:
                     self.rounds.setdefault((msg.cycle, msg.round_index), {})[msg.sender] = msg
             elif isinstance(msg, PoseMessage):
                 if msg.sender < self.setup.n_agents:
@@ -387,7 +388,7 @@ class Node:
         for r in range(st.rounds):
             t_r = t + r * st.delta_execute / st.rounds
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta), tuple(a.leader_est),
-                               tuple(x0), c, r)  # fmt: skip
+                               tuple(x0), c, r, a.owner)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
             deadline = None if self.lockstep else t + (r + 1) * ROUND_BUDGET * st.delta_execute / st.rounds
             box = self.rounds.setdefault((c, r), {})
@@ -397,7 +398,7 @@ class Node:
             self.stats.missing += len(nbrs) - len(heard)
             th = np.array([box[j].theta for j in heard]).reshape(-1, 4)
             ld = np.array([box[j].leader_pose for j in heard]).reshape(-1, 3)
-            a.round(th, ld, r)
+            a.round(th, ld, r, [box[j].owner for j in heard])
             del self.rounds[(c, r)]
             if not self.lockstep:
                 due = int((self.now(t_r) - t) / su.plant_dt)

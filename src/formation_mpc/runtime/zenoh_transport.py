@@ -28,7 +28,7 @@ import zenoh
 from formation_mpc.runtime.messages import check_team_name
 from formation_mpc.runtime.transport import DEFAULT_MAX_QUEUE, TransportError, _Inbox, check_agent_id
 
-#: Payloads longer than this are discarded in the Zenoh callback, before they are copied (messages are 132 B).
+#: Payloads longer than this are discarded in the Zenoh callback, before they are copied (messages are 136 B at most).
 MAX_PAYLOAD_BYTES = 1024
 #: Link lease of a node's session [ms]. A killed process is seen gone at once (its sockets close); a hung one,
 #: or one cut off the network, only when its lease expires: Zenoh's 10 s default is too slow for a formation.
