@@ -205,7 +205,7 @@ def _arc_series(x):
 
 @_jit
 def arc_terms_trig(a):
-    """(sin a / a, (1 − cos a) / a, sin a, cos a): `arc_terms` and the rotation by a, from one sin and cos.
+    """(sin a / a, (1 − cos a) / a, sin a, cos a): `arc_terms` and the rotation by a.
 
     Series below SERIES_TURN (where the closed forms also lose digits to cancellation), closed forms above.
     """

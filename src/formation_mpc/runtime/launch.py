@@ -472,7 +472,7 @@ def resolve_start(start_at: str | None, scenario_start: float | None) -> float |
     except ValueError:
         t = math.nan
     if not (math.isfinite(t) and t > 0):
-        raise ValueError(f"--start-at {start_at!r} must be epoch seconds (e.g. $(date +%s) + 10) or 'stdin'")
+        raise ValueError(f"--start-at {start_at!r} must be epoch seconds (e.g. 1765700000.0) or 'stdin'")
     return t
 
 
