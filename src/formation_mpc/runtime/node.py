@@ -59,6 +59,18 @@ _POLL_S = 0.0005
 _WAIT_S = 0.005  # longest block in one `Transport.wait` call (bounds the reaction to a deadline or a leave)
 
 
+def team_decoder(setup: TeamSetup, team: str, key: bytes, *, lockstep: bool, max_age_cycles: float) -> Decoder:
+    """The `Decoder` of a team member or listener: plausibility bounds from the team's limits (10× the largest
+    v_max / ω_max, plus 10), messages up to max_age_cycles δ_execute old and one δ_execute early (clock skew);
+    in lock-step mode time is simulated, so age is not checked."""
+    limits = Limits(v_max=float(np.max(setup.limits[:, 2])) * 10 + 10,
+                    omega_max=float(np.max(setup.limits[:, 3])) * 10 + 10)  # fmt: skip
+    delta = setup.mpc.delta_execute
+    if lockstep:
+        return Decoder(team, key, 1e9, limits, max_future_s=1e9)
+    return Decoder(team, key, max_age_cycles * delta, limits, max_future_s=delta)
+
+
 class NodeError(RuntimeError):
     """A node could not go on (e.g. a lock-step wait ran out of time); the message says which."""
 
@@ -176,10 +188,7 @@ class Node:
         self.robot = robot or SimulatedRobot(setup, agent_id)
         self.agent = AgentMPC(st, setup.theta0, setup.leader0, agent_id=agent_id)
         self.n_cycles = n_cycles if n_cycles is not None else int(np.ceil(setup.duration / st.delta_execute - 1e-9))
-        vmax = float(np.max(setup.limits[:, 2])) * 10 + 10
-        limits = Limits(v_max=vmax, omega_max=float(np.max(setup.limits[:, 3])) * 10 + 10)
-        age = 1e9 if lockstep else 2.0 * st.delta_execute
-        self.decoder = Decoder(team, key, age, limits, max_future_s=1e9 if lockstep else st.delta_execute)
+        self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=2.0)
         self.seq = SequenceCounter()
         self.stats = NodeStats()
         self.log = log or (lambda event: None)

@@ -23,8 +23,8 @@ from formation_mpc.consensus import angle_spread, spread
 from formation_mpc.formation import desired_points
 from formation_mpc.metrics import min_separation
 from formation_mpc.obstacles import clearance
-from formation_mpc.runtime.messages import Decoder, Drop, GoalMessage, Limits, PoseMessage, SwitchMessage
-from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster
+from formation_mpc.runtime.messages import Drop, GoalMessage, PoseMessage, SwitchMessage
+from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster, team_decoder
 from formation_mpc.runtime.transport import Transport
 from formation_mpc.sim import RunResult, TeamSetup
 from formation_mpc.unicycle import step_exact
@@ -55,10 +55,7 @@ class Recorder:
         self.start_time = start_time
         self.clock = clock
         self.grace_s = 0.1 * setup.mpc.delta_execute if grace_s is None else grace_s
-        limits = Limits(v_max=float(np.max(setup.limits[:, 2])) * 10 + 10,
-                        omega_max=float(np.max(setup.limits[:, 3])) * 10 + 10)  # fmt: skip
-        age = 1e9 if lockstep else 4.0 * setup.mpc.delta_execute
-        self.decoder = Decoder(team, key, age, limits, max_future_s=1e9 if lockstep else setup.mpc.delta_execute)
+        self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=4.0)
         self.broadcaster = GoalBroadcaster(setup, transport, key, team)
         self.expected = set(range(setup.n_agents))
         self.poses: dict[int, dict[int, tuple[tuple[float, ...], tuple[float, ...]]]] = {}  # step → agent → (p, u)
