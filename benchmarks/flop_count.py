@@ -105,7 +105,7 @@ def _count_in_this_process(n: int, sample: int) -> dict[str, Any]:
     import formation_mpc.dual as dual
     import formation_mpc.obstacles as obstacles
     import formation_mpc.rollout as rollout
-    from realtime import synthetic
+    from realtime import first_cycle_problem
 
     for mod in (dual, obstacles, rollout):
         mod.math = _CountingMath()  # type: ignore[attr-defined]
@@ -113,12 +113,8 @@ def _count_in_this_process(n: int, sample: int) -> dict[str, Any]:
     zero, one = Counted(0.0), Counted(1.0)
     dual.const = lambda x: (Counted(x), zero, zero, zero, zero)  # type: ignore[assignment]
     dual.seed = lambda x, k: (Counted(x), *(one if j == k else zero for j in range(4)))  # type: ignore[assignment]
-    setup = synthetic(n, 1)
+    setup, problem, theta = first_cycle_problem(n)
     st = setup.mpc
-    leader = np.tile(setup.leader0, (n, 1))
-    problem = rollout.RolloutProblem(setup.poses0, leader, setup.tau, setup.limits, setup.waypoints[0],
-                                     setup.obstacles, st.field, st.cost, st.free)  # fmt: skip
-    theta = np.tile(setup.theta0, (n, 1))
     agents = np.random.default_rng(0).choice(n, size=min(sample, n), replace=False)
     field = type(st.field)(*(Counted(v) for v in st.field))
     cost = rollout.CostParams(*(Counted(v) for v in st.cost[:6]), int(st.cost.steps), Counted(st.cost.dt))
@@ -156,14 +152,10 @@ def count(n: int = 1000, sample: int = 48) -> dict[str, Any]:
     res = json.loads(out.stdout.strip().splitlines()[-1])
     # the same agents through the compiled kernel: the counted run took the same path
     sys.path.insert(0, str(HERE))
-    from formation_mpc.rollout import RolloutProblem
-    from realtime import synthetic
+    from realtime import first_cycle_problem
 
-    setup = synthetic(n, 1)
-    st = setup.mpc
-    problem = RolloutProblem(setup.poses0, np.tile(setup.leader0, (n, 1)), setup.tau, setup.limits,
-                             setup.waypoints[0], setup.obstacles, st.field, st.cost, st.free)  # fmt: skip
-    j, _ = problem.evaluate(np.tile(setup.theta0, (n, 1)))
+    _, problem, theta = first_cycle_problem(n)
+    j, _ = problem.evaluate(theta)
     res["max_value_difference"] = float(np.max(np.abs(j[res["agents"]] - np.array(res["values"]))))
     if res["max_value_difference"] > 1e-9:
         raise RuntimeError(f"counted kernel disagrees with the compiled one by {res['max_value_difference']:.3g}")

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from formation_mpc.formation import grid
+from formation_mpc.rollout import RolloutProblem
 from formation_mpc.scenario import load_scenario, scenario_from_dict
 from formation_mpc.sim import TeamSetup, simulate
 
@@ -47,6 +48,16 @@ def synthetic(n: int, cycles: int, seed: int = 0) -> TeamSetup:
         graph={**raw["graph"], "range": 1.2},  # m: the 20 grid neighbours within 2.4 spacings, whatever paper-line uses
     )
     return TeamSetup.from_scenario(scenario_from_dict(raw), log_every=10)
+
+
+def first_cycle_problem(n: int) -> tuple[TeamSetup, RolloutProblem, np.ndarray]:
+    """(setup, problem, θ (n, 4)) of `synthetic(n, 1)` at its start: every agent's rollout problem of the first
+    cycle with the initial θ, the kernel call that scale_comparison times and flop_count counts."""
+    setup = synthetic(n, 1)
+    st = setup.mpc
+    problem = RolloutProblem(setup.poses0, np.tile(setup.leader0, (n, 1)), setup.tau, setup.limits,
+                             setup.waypoints[0], setup.obstacles, st.field, st.cost, st.free)  # fmt: skip
+    return setup, problem, np.tile(setup.theta0, (n, 1))
 
 
 def run() -> dict[str, Any]:

@@ -39,7 +39,6 @@ from numba import njit, prange
 
 import formation_mpc.sim as sim
 from formation_mpc.mpc import TeamMPC
-from formation_mpc.rollout import RolloutProblem
 from formation_mpc.runtime.messages import HEADER_BYTES, MAC_BYTES, POSE_BYTES, ROUND_BYTES
 
 BASELINE_N = (5, 10, 20, 50, 100)
@@ -160,15 +159,11 @@ def kernel_rate(n: int, blas_gflops: float) -> dict[str, Any]:
     share is the median of the 5 ratios.
     """
     from flop_count import count
-    from realtime import synthetic
+    from realtime import first_cycle_problem
 
     counted = count(n)
-    setup = synthetic(n, 1)
+    setup, problem, theta = first_cycle_problem(n)
     st = setup.mpc
-    leader = np.tile(setup.leader0, (n, 1))
-    problem = RolloutProblem(setup.poses0, leader, setup.tau, setup.limits, setup.waypoints[0], setup.obstacles,
-                             st.field, st.cost, st.free)  # fmt: skip
-    theta = np.tile(setup.theta0, (n, 1))
     problem.evaluate(theta)
     flop = counted["flop_per_agent_step"] * n * st.cost.steps
     rows = []
