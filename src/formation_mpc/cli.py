@@ -357,6 +357,13 @@ def pose_triple(text: str) -> tuple[float, float, float]:
     return x, y, psi
 
 
+def _add_peer(p: argparse.ArgumentParser, peers: str) -> None:
+    """The flags every Zenoh peer process of a launch takes (node, record): the team key and its loopback ports."""
+    p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
+    p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
+    p.add_argument("--connect-ports", default="", help=f"comma-separated loopback ports of {peers}")
+
+
 def _add_node(sub: Any) -> None:
     p = sub.add_parser(
         "node",
@@ -369,9 +376,7 @@ def _add_node(sub: Any) -> None:
     p.add_argument("--id", type=int, required=True, help="this robot's agent id (0..N-1)")
     p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
     _add_overrides(p)
-    p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
-    p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
-    p.add_argument("--connect-ports", default="", help="comma-separated loopback ports of the other peers")
+    _add_peer(p, "the other peers")
     p.add_argument("--lockstep", action="store_true", help="lock-step mode (simulated time, full waits)")
     p.add_argument("--start-at", default=None,
                    help="epoch seconds of cycle 0, or 'stdin' (default: world.start_time, else stdin)")  # fmt: skip
@@ -404,9 +409,7 @@ def _add_record(sub: Any) -> None:
     p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
     _add_overrides(p)
     p.add_argument("--out", type=Path, required=True, help="output directory of the run files")
-    p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
-    p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
-    p.add_argument("--connect-ports", default="", help="comma-separated loopback ports of the nodes")
+    _add_peer(p, "the nodes")
     p.add_argument("--lockstep", action="store_true", help="the nodes run in lock-step mode")
     p.add_argument("--meta", default="", help="JSON object added to run.json (how the run was launched)")
     p.add_argument("--wait", type=positive_float, default=120.0, help="bound of the wait for START [s]")

@@ -405,6 +405,21 @@ def warm_up(setup: TeamSetup, i: int = 0, robot: SimulatedRobot | None = None) -
 # --------------------------------------------------------------------------------------------- recorder
 
 
+def _peer_process(args: Any, agent_id: int, **options: Any) -> Any:
+    """A launch's peer process (node or recorder) from its CLI flags: SIGTERM stops it as Ctrl-C does, and its
+    Zenoh session listens on --listen-port and dials --connect-ports. In lock-step mode every message is a tick
+    of the barrier, so a full send queue blocks instead of dropping."""
+    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
+
+    def _term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
+    return ZenohTransport(TEAM, agent_id, loopback_endpoint(args.listen_port), connect, block=args.lockstep,
+                          **options)  # fmt: skip
+
+
 def record_main(args: Any) -> int:
     """`formation-mpc record`: the recorder process of a Zenoh launch (a passive peer; hosts the goal broadcaster).
 
@@ -413,7 +428,6 @@ def record_main(args: Any) -> int:
     and summary.json into --out with `io.write_run`, as `formation-mpc run` does. Exit 0 once written.
     """
     from formation_mpc.runtime.keys import load_team_key
-    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
 
     meta = json.loads(args.meta) if args.meta else {}
     if not isinstance(meta, dict):
@@ -422,13 +436,7 @@ def record_main(args: Any) -> int:
     setup = TeamSetup.from_scenario(scn)
     key = load_team_key(args.key_file)
 
-    def _term(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _term)
-    connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
-    tr = ZenohTransport(TEAM, BROADCASTER_ID, loopback_endpoint(args.listen_port), connect, announce=False,
-                        block=args.lockstep)  # fmt: skip
+    tr = _peer_process(args, BROADCASTER_ID, announce=False)
     try:
         print("READY", flush=True)
         ready, _, _ = select.select([sys.stdin], [], [], args.wait)
@@ -484,7 +492,6 @@ def node_main(args: Any) -> int:
 
     from formation_mpc.runtime.keys import load_team_key
     from formation_mpc.runtime.transport import FaultyTransport
-    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
 
     if args.transport != "zenoh":
         raise ValueError("--transport inproc runs nodes as threads of one process: use `formation-mpc launch "
@@ -500,14 +507,7 @@ def node_main(args: Any) -> int:
             log_f.write(json.dumps(event) + "\n")
             log_f.flush()
 
-    def _term(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _term)
-    connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
-    # lock-step: every message is a tick of the barrier, so a full send queue blocks instead of dropping
-    tr: Any = ZenohTransport(TEAM, args.id, loopback_endpoint(args.listen_port), connect, lease_ms=args.lease_ms,
-                             block=args.lockstep)  # fmt: skip
+    tr: Any = _peer_process(args, args.id, lease_ms=args.lease_ms)
     try:
         if args.drop > 0:
             tr = FaultyTransport(tr, args.drop, 0.0, random.Random(f"{args.seed}/{args.id}"))
