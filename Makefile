@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/formation-mpc reproduce --out results/demo
+	$(BIN)/formation-mpc demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -1,4 +1,4 @@
-"""`formation-mpc analyze heading` and `formation-mpc demo`."""
+"""`formation-mpc analyze heading` and the Sec. II part of `formation-mpc demo`."""
 
 from __future__ import annotations
 
@@ -101,8 +101,10 @@ def test_help_exits_0_and_missing_command_exits_2(capsys):
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
-def test_demo_writes_figures_and_summary(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
+def test_demo_section_two_writes_figures_and_summary(tmp_path):
+    from formation_mpc.demo import section_two
+
+    section_two(tmp_path)
     names = {p.name for p in tmp_path.iterdir()}
     assert {"heading_omega_fd_5.png", "heading_omega_fd_100.png", "tracking_arc.png", "summary.json"} <= names
     for png in tmp_path.glob("*.png"):
@@ -115,4 +117,3 @@ def test_demo_writes_figures_and_summary(tmp_path, capsys):
     assert track["final_position_error_m"] < 1e-6
     assert track["max_abs_v"] <= track["limits"]["v_max"]
     assert track["max_abs_omega"] <= track["limits"]["omega_max"]
-    assert str(tmp_path) in capsys.readouterr().out

@@ -53,6 +53,8 @@ def test_reproduce_short_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFi
             assert im.format == "PNG"
     printed = capsys.readouterr().out
     assert table_lines(rows)[0] in printed
+    assert max(len(line) for line in table_lines(rows)) <= 100  # fits a terminal
+    assert "1.23" in table_lines(rows)[1]  # the paper's stated max distance of the line's "leader only"
 
 
 def test_reproduce_rejects_bad_duration(tmp_path: Path) -> None:

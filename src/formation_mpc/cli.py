@@ -20,11 +20,38 @@ from formation_mpc import __version__
 Handler = Callable[[argparse.Namespace], int]
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Wraps descriptions as usual but keeps an epilog of examples line by line."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if text.startswith("examples:"):
+            return text
+        return super()._fill_text(text, width, indent)
+
+
 class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose usage errors are one line: `PROG: error: MESSAGE (see PROG --help)`."""
+    """An ArgumentParser whose usage errors are one line: `PROG: error: MESSAGE (see PROG --help)`; descriptions
+    and the examples of `epilog` keep their line breaks."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def examples(*lines: str) -> str:
+    """The epilog of a subcommand's help: its examples, one command per line."""
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+def _require_extra(module: str, extra: str, what: str) -> None:
+    """Raise a one-line ValueError naming the extra to install if module cannot be imported."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise ValueError(f"{what} needs the '{extra}' extra: pip install 'formation-mpc[{extra}]'")
 
 
 # --- argument types: each raises ArgumentTypeError, which argparse turns into a one-line error -----------
@@ -68,13 +95,19 @@ def count_at_least_2(text: str) -> int:
 
 
 def _add_analyze(sub: Any) -> None:
-    p = sub.add_parser("analyze", help="analyses of the paper's results", description="Analyses of the paper.")
+    p = sub.add_parser("analyze", help="analyses of the paper's results", description="Analyses of the paper.",
+                       epilog=examples("formation-mpc analyze heading --v-fd 0.5 --eps 0.1 --omega-fd 5"))  # fmt: skip
     which = p.add_subparsers(dest="analysis", metavar="ANALYSIS", parser_class=_Parser, required=True)
     hp = which.add_parser(
         "heading",
         help="heading-error analysis of Theorem II.3 (Fig. 2)",
         description="Heading error e = ψ_f − ψ_fd once ε-tracking holds: ė = −(v_fd/ε) sin e − ω_fd (1 − cos e), "
         "V = 1 − cos e. Prints the unstable equilibrium e*, the interval where V̇ ≤ 0 and convergence times.",
+        epilog=examples(
+            "formation-mpc analyze heading --v-fd 0.5 --eps 0.1 --omega-fd 5             # the paper's Fig. 2, left",
+            "formation-mpc analyze heading --v-fd 0.5 --eps 0.1 --omega-fd 100 --out fig2  # right panel, figures",
+            "formation-mpc analyze heading --v-fd 0.5 --eps 0.1 --omega-fd 5 --json",
+        ),
     )
     hp.add_argument("--v-fd", type=positive_float, required=True, help="desired speed v_fd [m/s], > 0")
     hp.add_argument("--eps", type=positive_float, required=True, help="ε-point distance [m], > 0")
@@ -82,6 +115,7 @@ def _add_analyze(sub: Any) -> None:
     hp.add_argument("--n-e0", type=count_at_least_2, default=361, help="initial errors on [−π, π] (default 361)")
     hp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     hp.add_argument("--out", type=Path, help="directory to write the figures and heading.json into")
+    _add_figure_format(hp)
     hp.set_defaults(func=_cmd_analyze_heading)
 
 
@@ -96,8 +130,8 @@ def _cmd_analyze_heading(args: argparse.Namespace) -> int:
 
         out: Path = args.out
         files = [
-            save_figure(lyapunov_figure(result), out / "heading_lyapunov.png"),
-            save_figure(convergence_figure(result), out / "heading_convergence.png"),
+            save_figure(lyapunov_figure(result), out / f"heading_lyapunov.{args.format}", dpi=args.dpi),
+            save_figure(convergence_figure(result), out / f"heading_convergence.{args.format}", dpi=args.dpi),
         ]
         summary["figures"] = [str(f) for f in files]
         (out / "heading.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -135,21 +169,65 @@ def _cmd_analyze_heading(args: argparse.Namespace) -> int:
 def _add_demo(sub: Any) -> None:
     p = sub.add_parser(
         "demo",
-        help="run the main job and write its figures",
-        description="For now: the heading analysis for ω_fd = 5 and 100 and one follower tracking a leader on an "
-        "arc; writes PNG figures and summary.json.",
+        help="the paper's experiment end to end: four trials, figures, table (what `make demo` runs)",
+        description="The four trials of the paper's Sec. IV-B (line and GT, 'leader only' and 'all ones') with "
+        "their Fig. 3/4 figures and table, as `reproduce` writes them, plus Sec. II (Fig. 2 and a tracking example) "
+        "in DIR/section2.",
+        epilog=examples(
+            "formation-mpc demo                       # into a new results/demo-<date>-<time>/",
+            "formation-mpc demo --duration 5 --out results/quick",
+        ),
     )
-    p.add_argument("--out", type=Path, default=Path("results/demo"), help="output directory (default results/demo)")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default results/demo-<date>-<time>)")
+    p.add_argument("--duration", type=positive_float, default=None, help="cut every trial to this many seconds")
+    _add_force(p)
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from formation_mpc.demo import run_demo
+    from formation_mpc.io import default_out_dir
 
-    summary = run_demo(args.out)
-    for line in summary["report"]:
-        print(line)
-    print(f"wrote {len(summary['files'])} files into {args.out}: " + ", ".join(Path(f).name for f in summary["files"]))
+    run_demo(args.out if args.out is not None else default_out_dir("demo"), duration=args.duration, force=args.force)
+    return 0
+
+
+def _add_force(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true", help="write into an output folder that already holds files")
+
+
+def _add_figure_format(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--format", choices=["png", "pdf", "svg"], default="png", help="figure file format (default png)")
+    p.add_argument("--dpi", type=count_at_least_1, default=150, help="resolution of PNG figures (default 150)")
+
+
+# --- warmup ---------------------------------------------------------------------------------------------
+
+
+def _add_warmup(sub: Any) -> None:
+    p = sub.add_parser(
+        "warmup",
+        help="compile the numerical kernels now (else the first run does, once)",
+        description="numba compiles the kernels the first time they run (a minute or two) and caches them; this "
+        "does it up front and says how long it took.",
+        epilog=examples("formation-mpc warmup"),
+    )
+    p.set_defaults(func=_cmd_warmup)
+
+
+def _cmd_warmup(args: argparse.Namespace) -> int:
+    from formation_mpc.warmup import compile_kernels, missing_kernels
+
+    missing = missing_kernels()
+    if not missing:
+        print("the kernels are compiled already (loaded from numba's cache)")
+        return 0
+    print(f"compiling {len(missing)} numerical kernels ...", flush=True)
+    from formation_mpc.progress import ticking
+
+    with ticking("compiling"):
+        seconds = compile_kernels()
+    print(f"compiled in {seconds:.0f} s; later runs load them from numba's cache")
     return 0
 
 
@@ -163,7 +241,12 @@ def _add_overrides(p: argparse.ArgumentParser) -> None:
 
 
 def _add_scenarios(sub: Any) -> None:
-    p = sub.add_parser("scenarios", help="list the built-in scenarios", description="List the built-in scenarios.")
+    p = sub.add_parser(
+        "scenarios",
+        help="list the built-in scenarios",
+        description="List the built-in scenarios.",
+        epilog=examples("formation-mpc scenarios", "formation-mpc scenarios --show paper-line > my.yaml  # a template"),
+    )
     p.add_argument("--show", metavar="NAME", help="print one built-in scenario's YAML")
     p.set_defaults(func=_cmd_scenarios)
 
@@ -184,15 +267,25 @@ def _add_run(sub: Any) -> None:
     p = sub.add_parser(
         "run",
         help="simulate a scenario (the team runs Algorithm 1)",
-        description="Simulate a built-in scenario or a YAML file; writes run.npz, run.json and summary.json.",
+        description="Simulate a built-in scenario or a YAML file; writes run.npz, run.json and summary.json. "
+        "Flags override the scenario only when given.",
+        epilog=examples(
+            "formation-mpc run paper-line                           # into a new results/paper-line-<date>-<time>/",
+            "formation-mpc run paper-line --out results/line --set world.duration=20",
+            "formation-mpc scenarios --show paper-line > my.yaml && formation-mpc run my.yaml --seed 3",
+            "formation-mpc run paper-gt --set mpc.weights.goal=1 --set graph.drop_probability=0.2",
+            "formation-mpc run paper-line --optimizer centralized   # the SciPy team optimum, for comparison",
+        ),
     )
     p.add_argument("scenario", metavar="SCENARIO_OR_FILE", help="a built-in name (see `scenarios`) or a .yaml path")
     _add_overrides(p)
-    p.add_argument("--out", type=Path, default=None, help="output directory (default results/<scenario name>)")
-    p.add_argument("--seed", type=int, default=None, help="seed (overrides the scenario's)")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default results/<name>-<date>-<time>)")
+    _add_force(p)
+    p.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
     p.add_argument("--optimizer", choices=["pi", "centralized"], default=None,
-                   help="distributed PI (default from the scenario) or the SciPy centralized reference")  # fmt: skip
-    p.add_argument("--log-every", type=count_at_least_1, default=1, help="record every k-th plant step (default 1)")
+                   help="distributed PI or the SciPy centralized reference (default: the scenario's)")  # fmt: skip
+    p.add_argument("--log-every", type=count_at_least_1, default=None,
+                   help="record every k-th plant step (default: the scenario's world.log_every)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_run)
 
@@ -213,14 +306,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     summary, out = run_scenario(args.scenario, overrides, args.out, optimizer=args.optimizer,
-                                log_every=args.log_every)  # fmt: skip
+                                log_every=args.log_every, force=args.force, command=_command_line())  # fmt: skip
+    _warn_close_pair(summary)
     if args.json:
         print(json.dumps(summary))
         return 0
     th = summary["max_disagreement_theta"]
     lead = summary["max_disagreement_leader"]
-    print(f"simulated {summary['simulated_time_s']:.1f} s in {summary['cycles']} cycles "
-          f"({summary['wall_time_s']:.1f} s wall, {summary['real_time_factor'] or 0:.2f}x real time)")  # fmt: skip
+    print(f"simulated {summary['simulated_time_s']:.1f} s in {summary['cycles']} cycles, {summary['ended']}")
+    print(f"control loop {summary['wall_time_s']:.1f} s wall ({summary['real_time_factor'] or 0:.2f}x real time); "
+          f"post-processing {summary['post_time_s']:.1f} s")  # fmt: skip
     print(f"final waypoint reached: {'yes' if summary['final_waypoint_reached'] else 'NO'} "
           f"({summary['waypoints_reached']} waypoints)")  # fmt: skip
     clear = summary["min_obstacle_clearance_m"]
@@ -234,6 +329,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Agents closer than this [m] get a warning after a run (the controller has no inter-agent avoidance).
+CLOSE_PAIR_M = 0.01
+
+
+def _warn_close_pair(summary: dict[str, Any]) -> None:
+    d = summary.get("min_agent_separation_m")
+    if d is not None and d < CLOSE_PAIR_M:
+        i, j = summary["closest_pair"]
+        print(f"warning: agents {i} and {j} came within {d:.4f} m of each other at t = "
+              f"{summary.get('closest_pair_time_s', float('nan')):.1f} s (the controller has no collision avoidance "
+              "between agents)", file=sys.stderr)  # fmt: skip
+
+
+_ARGV: list[str] = []
+
+
+def _command_line() -> list[str]:
+    """The command line of this invocation, as recorded in run.json."""
+    return ["formation-mpc", *_ARGV]
+
+
 # --- reproduce, plot, animate ---------------------------------------------------------------------------
 
 
@@ -243,18 +359,24 @@ def _add_reproduce(sub: Any) -> None:
         help="run the paper's four trials (Sec. IV-B) and write Fig. 3/4 and results.csv",
         description="Line and GT formations, each with 'leader only' rho = (0,0,0,1) and 'all ones' rho = (1,1,1,1): "
         "per formation the Fig. 4 row and a Fig. 3-style picture; results.csv, results.json and README.md in DIR.",
+        epilog=examples(
+            "formation-mpc reproduce                      # into a new results/reproduce-<date>-<time>/",
+            "formation-mpc reproduce --out results/paper --duration 10   # a quick check",
+        ),
     )
-    p.add_argument("--out", type=Path, default=Path("results/reproduce"), help="output directory "
-                   "(default results/reproduce)")  # fmt: skip
+    p.add_argument("--out", type=Path, default=None, help="output directory (default results/reproduce-<date>-<time>)")
+    _add_force(p)
     p.add_argument("--duration", type=positive_float, default=None,
                    help="cut every run to this many seconds (a quick check; default: the scenarios' own)")  # fmt: skip
     p.set_defaults(func=_cmd_reproduce)
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from formation_mpc.io import default_out_dir
     from formation_mpc.reproduce import reproduce
 
-    reproduce(args.out, duration=args.duration)
+    reproduce(args.out if args.out is not None else default_out_dir("reproduce"), duration=args.duration,
+              force=args.force)  # fmt: skip
     return 0
 
 
@@ -264,16 +386,20 @@ def _add_plot(sub: Any) -> None:
         help="redraw a run's figures from its files",
         description="Environment, two snapshots (1/3 and 2/3 of the run) and a Fig. 3-style picture of a run "
         "directory (written by `run`), into RUN_DIR/figures/.",
+        epilog=examples(
+            "formation-mpc plot results/line", "formation-mpc plot results/line --format pdf --out paper-figures"
+        ),
     )
     p.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a directory with run.npz and run.json")
     p.add_argument("--out", type=Path, default=None, help="figure directory (default RUN_DIR/figures)")
+    _add_figure_format(p)
     p.set_defaults(func=_cmd_plot)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from formation_mpc.viz.paper import plot_run
 
-    files = plot_run(args.run_dir, args.out)
+    files = plot_run(args.run_dir, args.out, fmt=args.format, dpi=args.dpi)
     print("wrote " + ", ".join(str(f) for f in files))
     return 0
 
@@ -283,6 +409,10 @@ def _add_animate(sub: Any) -> None:
         "animate",
         help="render a run as a GIF or MP4 (headless)",
         description="Agents, obstacles, waypoints, the leader estimate and the range graph's links per frame.",
+        epilog=examples(
+            "formation-mpc animate results/line                 # results/line/run.gif",
+            "formation-mpc animate results/line --mp4 --fps 30  # needs imageio-ffmpeg",
+        ),
     )
     p.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a directory with run.npz and run.json")
     fmt = p.add_mutually_exclusive_group()
@@ -307,19 +437,31 @@ def _cmd_animate(args: argparse.Namespace) -> int:
 
 #: Subcommands in the order `--help` lists them; later issues append here.
 SUBCOMMANDS: list[Callable[[Any], None]] = [
-    _add_analyze,
-    _add_demo,
     _add_scenarios,
     _add_run,
+    _add_demo,
     _add_reproduce,
     _add_plot,
     _add_animate,
+    _add_analyze,
+    _add_warmup,
 ]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser of `formation-mpc`."""
-    parser = _Parser(prog="formation-mpc", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = _Parser(
+        prog="formation-mpc",
+        description="Distributed virtual-leader moving formation control with behavior-based MPC (Droge): simulate "
+        "a team, reproduce the paper's experiment, draw and export runs, run one process per robot. "
+        "`formation-mpc COMMAND --help` shows each command's options and examples.",
+        epilog=examples(
+            "formation-mpc scenarios                          # the built-in scenarios",
+            "formation-mpc run paper-line --out results/line  # simulate one",
+            "formation-mpc plot results/line                  # its figures",
+            "formation-mpc demo                               # the paper's four trials, figures and table",
+        ),
+    )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser, required=True)
     for add in SUBCOMMANDS:
@@ -330,6 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `formation-mpc` console script; returns the exit code."""
     parser = build_parser()
+    _ARGV[:] = list(sys.argv[1:] if argv is None else argv)
     try:
         args = parser.parse_args(argv)
     except SystemExit as stop:  # argparse exits on --help, --version and usage errors
@@ -345,7 +488,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
 
 
-# --- distributed runtime (issue 6) ------------------------------------------------------------------------
+# --- distributed runtime --------------------------------------------------------------------------------
 
 
 def pose_triple(text: str) -> tuple[float, float, float]:
@@ -365,12 +508,15 @@ def _add_peer(p: argparse.ArgumentParser, peers: str) -> None:
 
 
 def _add_node(sub: Any) -> None:
-    p = sub.add_parser(
+    p = sub.add_parser(  # no help=: internal, not listed in `formation-mpc --help`
         "node",
-        help="run ONE robot of a scenario as its own process (Zenoh peer)",
         description="One robot: its simulated unicycle, its Algorithm 1 state, a Zenoh transport on loopback. "
         "Prints READY when its peers are alive; the start time comes from --start-at, the scenario's world.start_time "
-        "or a 'START EPOCH' stdin line.",
+        "or a 'START EPOCH' stdin line. `formation-mpc launch` starts one per robot.",
+        epilog=examples(
+            "formation-mpc node --scenario paper-line --id 0 --key-file team.key --listen-port 7447 "
+            "--connect-ports 7448,7449 --start-at 1767225600"
+        ),
     )
     p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
     p.add_argument("--id", type=int, required=True, help="this robot's agent id (0..N-1)")
@@ -395,16 +541,21 @@ def _add_node(sub: Any) -> None:
 def _cmd_node(args: argparse.Namespace) -> int:
     from formation_mpc.runtime.launch import node_main
 
+    if args.transport == "zenoh":
+        _require_extra("zenoh", "runtime", "node --transport zenoh")
     return node_main(args)
 
 
 def _add_record(sub: Any) -> None:
-    p = sub.add_parser(
+    p = sub.add_parser(  # no help=: internal, not listed in `formation-mpc --help`
         "record",
-        help="the recorder process of a Zenoh launch: subscribes to a team, writes the files of `run`",
         description="A passive Zenoh peer on loopback that hears every node, hosts the goal broadcaster and writes "
         "run.npz, run.json and summary.json into --out. Prints READY; reads 'START EPOCH', then records until a "
         "'STOP' line on stdin. `formation-mpc launch` starts it.",
+        epilog=examples(
+            "formation-mpc record --scenario paper-line --out results/rec --key-file team.key "
+            "--listen-port 7450 --connect-ports 7447,7448"
+        ),
     )
     p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
     _add_overrides(p)
@@ -420,6 +571,7 @@ def _add_record(sub: Any) -> None:
 def _cmd_record(args: argparse.Namespace) -> int:
     from formation_mpc.runtime.launch import record_main
 
+    _require_extra("zenoh", "runtime", "record")
     return record_main(args)
 
 
@@ -429,12 +581,20 @@ def _add_launch(sub: Any) -> None:
         help="run a scenario with one node per robot plus a recorder; writes the same files as `run`",
         description="zenoh: one node process per robot on loopback (multicast off) plus a recorder process "
         "(`formation-mpc record`, which hosts the goal broadcaster); inproc: nodes and recorder as threads of this "
-        "process. A team key is generated per run. Ctrl-C stops every process started.",
+        "process. A team key is generated per run. Ctrl-C stops every process started. The Zenoh transport needs "
+        "the 'runtime' extra (pip install 'formation-mpc[runtime]').",
+        epilog=examples(
+            "formation-mpc launch paper-line --duration 20          # 7 node processes in real time",
+            "formation-mpc launch paper-line --lockstep --out results/lockstep   # equals `run` exactly",
+            "formation-mpc launch paper-line --transport inproc --drop 0.1",
+        ),
     )
     p.add_argument("scenario", metavar="SCENARIO_OR_FILE")
     p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
     _add_overrides(p)
-    p.add_argument("--out", type=Path, default=None, help="output directory (default results/<name>-launch)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output directory (default results/<name>-launch-<date>-<time>)")  # fmt: skip
+    _add_force(p)
     p.add_argument("--duration", type=positive_float, default=None, help="cut the run to this many seconds")
     p.add_argument("--lockstep", action="store_true", help="lock-step mode (reproduces `run` exactly)")
     p.add_argument("--drop", type=finite_float, default=0.0, help="drop probability of received messages")
@@ -448,6 +608,14 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.drop < 1.0:
         raise ValueError(f"--drop must be in [0, 1), got {args.drop}")
+    if args.transport == "zenoh":
+        _require_extra("zenoh", "runtime", "launch --transport zenoh")
+    from formation_mpc.io import check_out_dir, default_out_dir
+    from formation_mpc.scenario import load_scenario
+
+    if args.out is None:
+        args.out = default_out_dir(f"{load_scenario(args.scenario, args.overrides).name}-launch")
+    check_out_dir(args.out, args.force)
     import signal
 
     def _term(signum: int, frame: object) -> None:

@@ -1,7 +1,8 @@
-"""`formation-mpc demo`: for now, Sec. II of the paper — the heading analysis of Theorem II.3 (Fig. 2) for
-ω_fd = 5 and 100, and one follower tracking a leader on an arc with the saturated ε-point controller.
+"""`formation-mpc demo` (and `make demo`): the paper's experiment end to end.
 
-Later issues replace this with the paper's experiment (Sec. IV-B).
+The four trials of Sec. IV-B (`formation_mpc.reproduce`: line and GT, "leader only" and "all ones") with their
+figures and table, plus Sec. II: the heading analysis of Theorem II.3 (Fig. 2) for ω_fd = 5 and 100 and one
+follower tracking a leader on an arc with the saturated ε-point controller (`section_two`).
 """
 
 from __future__ import annotations
@@ -15,8 +16,6 @@ import numpy as np
 
 from formation_mpc.analysis import analyze_heading, simulate_tracking, unstable_equilibrium
 from formation_mpc.follower import limits_array
-from formation_mpc.viz import save_figure
-from formation_mpc.viz.heading import heading_figure, tracking_figure
 
 #: The paper's Fig. 2 values: v_fd [m/s], ε [m], and the two ω_fd [rad/s].
 FIG2_V_FD, FIG2_EPS, FIG2_OMEGAS = 0.5, 0.1, (5.0, 100.0)
@@ -29,8 +28,26 @@ START = (-1.5, -0.5, math.pi / 2.0)
 LIMITS = (0.1, 1.5, 1.0, 4.0)
 
 
-def run_demo(out_dir: str | Path) -> dict[str, Any]:
-    """Run the demo, write PNGs and summary.json into out_dir; returns the summary (also with "files", "report")."""
+def run_demo(out_dir: str | Path, duration: float | None = None, force: bool = False) -> dict[str, Any]:
+    """The paper's trials (`reproduce.reproduce` into out_dir) and `section_two` into out_dir/section2;
+    returns {"rows": the trials' rows, "section2": section_two's summary}. duration [s] shortens every trial."""
+    from formation_mpc.reproduce import reproduce
+
+    out = Path(out_dir)
+    rows = reproduce(out, duration=duration, force=force)
+    sec2 = section_two(out / "section2")
+    for line in sec2["report"]:
+        print(line)
+    print(f"wrote {len(sec2['files'])} files into {out / 'section2'}")
+    return {"rows": rows, "section2": sec2}
+
+
+def section_two(out_dir: str | Path, fmt: str = "png", dpi: int = 150) -> dict[str, Any]:
+    """Sec. II of the paper: Fig. 2 for both ω_fd and the tracking example; writes the figures and summary.json
+    into out_dir; returns the summary (also with "files" and "report", lines to print)."""
+    from formation_mpc.viz import save_figure
+    from formation_mpc.viz.heading import heading_figure, tracking_figure
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
@@ -41,7 +58,7 @@ def run_demo(out_dir: str | Path) -> dict[str, Any]:
         res = analyze_heading(FIG2_V_FD, FIG2_EPS, omega_fd)
         d = res.to_dict()
         summary["heading"].append({k: v for k, v in d.items() if k != "convergence_time_s"})
-        files.append(save_figure(heading_figure(res), out / f"heading_omega_fd_{omega_fd:g}.png"))
+        files.append(save_figure(heading_figure(res), out / f"heading_omega_fd_{omega_fd:g}.{fmt}", dpi=dpi))
         t = res.convergence_time_s[np.isfinite(res.convergence_time_s)]
         lo, hi = res.vdot_nonpositive_interval
         report.append(
@@ -62,7 +79,7 @@ def run_demo(out_dir: str | Path) -> dict[str, Any]:
         ARC["dt"],
         method="exact",
     )
-    files.append(save_figure(tracking_figure(run), out / "tracking_arc.png"))
+    files.append(save_figure(tracking_figure(run), out / f"tracking_arc.{fmt}", dpi=dpi))
     pos = np.linalg.norm(run.position_error[:, 0], axis=-1)
     eps_err = np.linalg.norm(run.eps_point_error[:, 0], axis=-1)
     e = run.heading_error[:, 0]

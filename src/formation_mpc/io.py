@@ -1,13 +1,26 @@
-"""Run files a user can open: `run.npz` (arrays), `run.json` (resolved scenario, seed, version), `summary.json`.
+"""Run files a user can open: `run.npz` (arrays), `run.json` (resolved scenario, seed, versions, command line),
+`summary.json`.
 
-Load a run in one line: ``np.load("out/run.npz")``; the array names and shapes are in the README.
+Load a run in one line: ``np.load("out/run.npz")``; the array names and shapes are in the README. Files are
+written atomically (a temporary file renamed into place), and a folder that already holds files is written
+into only when asked (`check_out_dir`).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from datetime import datetime
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _dist_version
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +29,9 @@ import numpy as np
 from formation_mpc import __version__
 from formation_mpc.metrics import closest_pair, formation_error, min_clearance, min_separation, naive_error
 from formation_mpc.sim import RunResult
+
+#: Distributions whose versions can change a run's numbers (run.json "versions"; missing ones are left out).
+RESULT_DEPENDENCIES = ("numpy", "numba", "llvmlite", "scipy", "pyyaml", "eclipse-zenoh")
 
 #: agent-samples (logged steps × agents) the robust formation measure of a summary uses at most
 MAX_FIT_SAMPLES = 200_000
@@ -37,17 +53,52 @@ SUMMARY_KEYS = {
     "formation_max_sq_error_m2": "maximum of the max squared robust formation error [m²]",
     "naive_mean_distance_m": "time average of the mean distance to the commanded desired points [m]",
     "naive_max_distance_m": "maximum distance to a commanded desired point [m]",
-    "wall_time_s": "wall-clock time of the simulation [s]",
-    "real_time_factor": "simulated seconds per wall second",
+    "closest_pair_time_s": "when that closest approach happened [s]",
+    "wall_time_s": "wall-clock time of the control loop (the cycles, without the post-processing) [s]",
+    "post_time_s": "wall-clock time of the post-processing: clearances, separations, the formation measure and "
+    "writing the files [s]",
+    "real_time_factor": "simulated seconds per wall second of the control loop",
 }
 
+#: Agent-samples per chunk of the robust formation measure (one progress step).
+_FIT_CHUNK = 20_000
 
-def summarize(result: RunResult) -> dict[str, Any]:
-    """The end-of-run numbers (keys and meanings in `SUMMARY_KEYS`)."""
+
+def _robust_summary(
+    pos: np.ndarray, tau: np.ndarray, times: np.ndarray, progress: Callable[[int, int], None] | None
+) -> dict[str, float]:
+    """`formation_error(pos, tau, times).summary()`, computed in chunks of logged steps (each step's fit is
+    independent of the others) so that progress(done, total) can be reported in between."""
+    n_t = pos.shape[0]
+    step = max(1, _FIT_CHUNK // max(1, pos.shape[1]))
+    dist = []
+    for a in range(0, n_t, step):
+        dist.append(formation_error(pos[a : a + step], tau).distance)
+        if progress is not None:
+            progress(min(a + step, n_t), n_t)
+    d = np.concatenate(dist)
+    series = {"mean_distance": d.mean(axis=1), "mean_sq_error": (d**2).mean(axis=1)}
+    if n_t >= 2:
+        avg = {k: float(np.sum(0.5 * (x[1:] + x[:-1]) * np.diff(times)) / (times[-1] - times[0]))
+               for k, x in series.items()}  # fmt: skip
+    else:
+        avg = {k: float(x.mean()) for k, x in series.items()}
+    return {"mean_distance": avg["mean_distance"], "max_distance": float(d.max()),
+            "mean_sq_error": avg["mean_sq_error"], "max_sq_error": float((d**2).max())}  # fmt: skip
+
+
+def summarize(
+    result: RunResult, loop_time: float | None = None, progress: Callable[[int, int], None] | None = None
+) -> dict[str, Any]:
+    """The end-of-run numbers (keys and meanings in `SUMMARY_KEYS`).
+
+    loop_time [s]: wall time of the control loop alone (default: the result's wall_time); progress(done, total)
+    is called while the robust formation measure runs over the logged steps.
+    """
     pos = result.poses[:, :, :2]
     # the robust fit costs O(pairs × N) per logged step: for big teams use evenly spaced steps only
     stride = max(1, -(-pos.shape[0] * pos.shape[1] // MAX_FIT_SAMPLES))
-    fe = formation_error(pos[::stride], result.tau, times=result.time[::stride]).summary()
+    fe = _robust_summary(pos[::stride], result.tau, result.time[::stride], progress)
     ne = naive_error(pos, result.desired, times=result.time).summary()
     sep = result.min_separation if result.min_separation.shape == result.time.shape else min_separation(pos)
     k = int(np.argmin(sep))
@@ -55,6 +106,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
     t_end = float(result.time[-1])
     n_cycles = int(result.cycle_time.shape[0])
     wp_reached = int(result.waypoint_index[-1]) + (1 if result.reached else 0) if n_cycles else 0
+    wall = float(loop_time) if loop_time is not None else float(result.wall_time)
     out = {
         "simulated_time_s": t_end,
         "cycles": n_cycles,
@@ -63,6 +115,7 @@ def summarize(result: RunResult) -> dict[str, Any]:
         "min_obstacle_clearance_m": min_clearance(pos, result.obstacles),
         "min_agent_separation_m": float(d),
         "closest_pair": [int(i), int(j)],
+        "closest_pair_time_s": float(result.time[k]),
         "max_disagreement_theta": result.theta_spread.max(axis=0).tolist() if n_cycles else [0.0] * 4,
         "max_disagreement_leader": result.leader_spread.max(axis=0).tolist() if n_cycles else [0.0, 0.0],
         "formation_mean_distance_m": fe["mean_distance"],
@@ -71,8 +124,9 @@ def summarize(result: RunResult) -> dict[str, Any]:
         "formation_max_sq_error_m2": fe["max_sq_error"],
         "naive_mean_distance_m": ne["mean_distance"],
         "naive_max_distance_m": ne["max_distance"],
-        "wall_time_s": result.wall_time,
-        "real_time_factor": t_end / result.wall_time if result.wall_time > 0 else math.inf,
+        "wall_time_s": wall,
+        "post_time_s": None,
+        "real_time_factor": t_end / wall if wall > 0 else math.inf,
     }
     return {k: _jsonable(v) for k, v in out.items()}
 
@@ -84,22 +138,121 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-def write_run(out: Path, result: RunResult, scenario: dict[str, Any], seed: int, extra: dict | None = None) -> dict:
-    """Write run.npz, run.json and summary.json into out (created); returns the summary."""
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out / "run.npz", **result.arrays())  # type: ignore[arg-type]
-    meta = {
+def dependency_versions() -> dict[str, str]:
+    """Versions of the installed distributions that can change a run's numbers (`RESULT_DEPENDENCIES`)."""
+    out = {}
+    for name in RESULT_DEPENDENCIES:
+        try:
+            out[name] = _dist_version(name)
+        except PackageNotFoundError:
+            continue
+    return out
+
+
+def source_commit() -> dict[str, Any] | None:
+    """{"commit": hash, "dirty": bool} of the git checkout the package runs from, or None (an installed wheel,
+    no git, or files not tracked there)."""
+    here = Path(__file__).resolve().parent
+    try:
+
+        def git(*a: str) -> str:
+            return subprocess.run(["git", "-C", str(here), *a], capture_output=True, text=True, timeout=5,
+                                  check=True).stdout.strip()  # fmt: skip
+
+        git("ls-files", "--error-unmatch", "io.py")  # fails outside a checkout that tracks this file
+        return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--", "."))}
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def run_metadata(command: Sequence[str] | None = None) -> dict[str, Any]:
+    """What made a run: package version, Python, platform, dependency versions, the command line (default
+    sys.argv) and the git commit of the sources when there is one."""
+    argv = list(command) if command is not None else [Path(sys.argv[0]).name, *sys.argv[1:]]
+    return {
         "formation_mpc_version": __version__,
         "python": platform.python_version(),
+        "platform": platform.platform(),
         "numpy": np.__version__,
+        "versions": dependency_versions(),
+        "command": shlex.join(argv),
+        "git": source_commit(),
+        "created": datetime.now().astimezone().isoformat(timespec="seconds"),
+    }
+
+
+def default_out_dir(name: str, root: Path = Path("results")) -> Path:
+    """A new folder for a run: root/<name>-<YYYYmmdd-HHMMSS>, with -2, -3, ... if that exists already."""
+    base = root / f"{name}-{datetime.now():%Y%m%d-%H%M%S}"
+    path, k = base, 2
+    while path.exists():
+        path, k = base.with_name(f"{base.name}-{k}"), k + 1
+    return path
+
+
+class OutputExistsError(ValueError):
+    """The output folder already holds files and --force was not given (the CLI prints one line, exit 2)."""
+
+
+def check_out_dir(out: Path, force: bool) -> None:
+    """Raise OutputExistsError if out is a file, or a folder with anything in it and not force."""
+    if out.exists() and not out.is_dir():
+        raise OutputExistsError(f"output {str(out)!r} is a file, not a folder; choose another --out")
+    if not force and out.is_dir() and any(out.iterdir()):
+        raise OutputExistsError(f"output folder {str(out)!r} already holds files; pass --force to write into it "
+                                "(its run files are replaced) or choose another --out")  # fmt: skip
+
+
+def write_atomic(path: Path, write: Callable[[Any], None], binary: bool = False) -> None:
+    """Write path through write(file) into a temporary file next to it, then rename it into place."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; the file gets the usual mode
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write obj as indented JSON to path, atomically."""
+    write_atomic(path, lambda f: f.write(json.dumps(obj, indent=1) + "\n"))
+
+
+def write_run(
+    out: Path,
+    result: RunResult,
+    scenario: dict[str, Any],
+    seed: int,
+    extra: dict | None = None,
+    *,
+    loop_time: float | None = None,
+    loop_end: float | None = None,
+    command: Sequence[str] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Write run.npz, run.json and summary.json into out (created), each atomically; returns the summary.
+
+    loop_time [s]: wall time of the control loop (for the real-time factor; default the result's own);
+    loop_end: time.perf_counter() when the loop ended (post_time_s counts from there, else from this call);
+    command: the command line recorded in run.json (default sys.argv); progress(done, total): see `summarize`.
+    """
+    t_post = loop_end if loop_end is not None else time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "run.npz", lambda f: np.savez_compressed(f, **result.arrays()), binary=True)  # type: ignore[arg-type]
+    meta = {
+        **run_metadata(command),
         "seed": seed,
         "scenario": scenario,
         "files": {"arrays": "run.npz", "summary": "summary.json"},
         **(extra or {}),
     }
-    (out / "run.json").write_text(json.dumps(meta, indent=1) + "\n")
-    summary = summarize(result)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_json(out / "run.json", meta)
+    summary = summarize(result, loop_time=loop_time, progress=progress)
+    summary["post_time_s"] = time.perf_counter() - t_post
+    write_json(out / "summary.json", summary)
     return summary
 
 
@@ -109,3 +262,9 @@ def load_run(run_dir: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads((run_dir / "run.json").read_text())
     return arrays, meta
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask

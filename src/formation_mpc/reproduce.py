@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from formation_mpc.io import load_run
+from formation_mpc.io import check_out_dir, load_run
 from formation_mpc.runner import run_scenario
 
 #: The trials: name → cost weights ρ = (obstacle, scale, formation, heading) of Sec. III-C.
@@ -37,7 +37,24 @@ COLUMNS = {
     "min_obstacle_clearance_m": "closest approach of an agent centre to an obstacle surface [m] (< 0: penetrated)",
     "final_waypoint_reached": "the leader reached the last waypoint",
     "max_disagreement": "max over switches and over θ components of max_i θ^i − min_i θ^i",
-    "wall_time_s": "wall-clock time of the simulation [s]",
+    "wall_time_s": "wall-clock time of the control loop [s]",
+}
+
+#: The numbers the paper states for these trials: (formation, trial) → {column: value}. Its Fig. 4 gives the
+#: others only as bars; its text names the cut-off bar's value.
+PAPER_VALUES: dict[tuple[str, str], dict[str, float]] = {("paper-line", "leader-only"): {"max_distance_m": 1.23}}
+
+#: The columns of the terminal table (header → column or "paper_max"): fits 100 columns; the CSV has them all.
+TERMINAL_COLUMNS = {
+    "formation": "formation",
+    "trial": "trial",
+    "mean [m]": "mean_distance_m",
+    "max [m]": "max_distance_m",
+    "paper max": "paper_max",
+    "clear [m]": "min_obstacle_clearance_m",
+    "reached": "final_waypoint_reached",
+    "disagree": "max_disagreement",
+    "loop [s]": "wall_time_s",
 }
 
 
@@ -75,14 +92,29 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def paper_value(row: dict[str, Any], column: str) -> float | None:
+    """The paper's stated value of a column for the row's formation and trial, if it states one."""
+    return PAPER_VALUES.get((row["formation"], row["trial"]), {}).get(column)
+
+
 def table_lines(rows: Sequence[dict[str, Any]], markdown: bool = False) -> list[str]:
-    """The results as text lines: a Markdown table if markdown, else aligned columns."""
-    cols = list(COLUMNS)
-    cells = [[_fmt(r[c]) for c in cols] for r in rows]
+    """The results as text lines: a Markdown table of every column if markdown, else the `TERMINAL_COLUMNS`
+    aligned (at most 100 characters wide)."""
     if markdown:
+        cols = list(COLUMNS)
+        cells = [[_fmt(r[c]) for c in cols] for r in rows]
         return ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)] + ["| " + " | ".join(c) + " |" for c in cells]
+    cols = list(TERMINAL_COLUMNS)
+
+    def cell(r: dict[str, Any], key: str) -> str:
+        if key == "paper_max":
+            v = paper_value(r, "max_distance_m")
+            return "-" if v is None else _fmt(v)
+        return _fmt(r[key])
+
+    cells = [[cell(r, TERMINAL_COLUMNS[c]) for c in cols] for r in rows]
     width = [max(len(c), *(len(x[i]) for x in cells)) if cells else len(c) for i, c in enumerate(cols)]
-    return ["  ".join(c.ljust(w) for c, w in zip(line, width, strict=True)) for line in [cols, *cells]]
+    return ["  ".join(c.ljust(w) for c, w in zip(line, width, strict=True)).rstrip() for line in [cols, *cells]]
 
 
 def write_figures(formation_dir: Path, formation: str) -> list[Path]:
@@ -114,20 +146,29 @@ def write_figures(formation_dir: Path, formation: str) -> list[Path]:
 
 
 def reproduce(
-    out_dir: str | Path, duration: float | None = None, formations: Sequence[str] = FORMATIONS, verbose: bool = True
+    out_dir: str | Path,
+    duration: float | None = None,
+    formations: Sequence[str] = FORMATIONS,
+    verbose: bool = True,
+    force: bool = False,
 ) -> list[dict[str, Any]]:
     """Run the paper's trials and write their figures, results.csv, results.json and README.md into out_dir;
-    returns the rows (one per trial, keys `COLUMNS`). duration [s] shortens every run (for a quick check)."""
+    returns the rows (one per trial, keys `COLUMNS`). duration [s] shortens every run (for a quick check).
+    An out_dir that already holds files needs force (else OutputExistsError, before any work)."""
     out = Path(out_dir)
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
         raise ValueError(f"duration must be a finite number of seconds > 0, got {duration!r}")
+    check_out_dir(out, force)
     rows: list[dict[str, Any]] = []
     figures: dict[str, list[Path]] = {}
+    n_runs, i = len(formations) * len(TRIALS), 0
     for formation in formations:
         for trial in TRIALS:
+            i += 1
             if verbose:
-                print(f"running {formation} / {trial} ...", flush=True)
-            summary, _ = run_scenario(formation, trial_overrides(trial, duration), out / formation / trial)
+                print(f"[{i}/{n_runs}] {formation} / {trial}", flush=True)
+            summary, _ = run_scenario(formation, trial_overrides(trial, duration), out / formation / trial,
+                                      force=True, label=f"{formation} {trial} ({i}/{n_runs})")  # fmt: skip
             rows.append(_row(formation, trial, summary))
         figures[formation] = write_figures(out / formation, formation)
     _write_results(out, rows, figures, duration)

@@ -1,57 +1,63 @@
-"""`formation-mpc run`: scenario → team simulation → run files, with a progress bar on stderr."""
+"""`formation-mpc run`: scenario → team simulation → run files, with progress on stderr when it is a terminal."""
 
 from __future__ import annotations
 
-import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from formation_mpc.io import write_run
+from formation_mpc.io import check_out_dir, default_out_dir, write_run
+from formation_mpc.progress import SimProgress, bar
 from formation_mpc.scenario import load_scenario
 from formation_mpc.sim import TeamSetup, simulate
 
 
-class ProgressBar:
-    """A one-line progress bar on stderr, drawn only when stderr is a terminal (quiet in pipes and CI)."""
-
-    def __init__(self, label: str, stream: Any = None, width: int = 30) -> None:
-        self.stream = stream or sys.stderr
-        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.label = label
-        self.width = width
-        self.t0 = time.perf_counter()
-
-    def __call__(self, t: float, total: float) -> None:
-        if not self.enabled:
-            return
-        frac = min(max(t / total, 0.0), 1.0) if total > 0 else 1.0
-        fill = int(frac * self.width)
-        wall = time.perf_counter() - self.t0
-        self.stream.write(f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.1f}/{total:.0f} s sim, "
-                          f"{wall:5.1f} s wall")  # fmt: skip
-        self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 def run_scenario(
-    name_or_path: str, overrides: list[str], out: Path | None, *, optimizer: str | None = None, log_every: int = 1
+    name_or_path: str,
+    overrides: list[str],
+    out: Path | None,
+    *,
+    optimizer: str | None = None,
+    log_every: int | None = None,
+    force: bool = False,
+    command: Sequence[str] | None = None,
+    label: str | None = None,
 ) -> tuple[dict[str, Any], Path]:
     """Load, validate, simulate and write a scenario's run; returns (summary, output directory).
 
-    Raises ScenarioError (a ValueError) with a one-line message for a bad file or override, before any work.
+    optimizer and log_every override the scenario's only when given (None: the scenario's value). out None:
+    a new folder results/<name>-<timestamp>; an existing folder with files in it needs force. The summary
+    also holds "ended" (why the run stopped). Raises ScenarioError (a ValueError) with a one-line message for
+    a bad file or override, and OutputExistsError (a ValueError) for an occupied folder, before any work.
     """
+    from formation_mpc.warmup import ensure_compiled
+
     scn = load_scenario(name_or_path, overrides)
     setup = TeamSetup.from_scenario(scn, optimizer=optimizer, log_every=log_every)
-    out = out if out is not None else Path("results") / scn.name
-    bar = ProgressBar(scn.name)
+    out = out if out is not None else default_out_dir(scn.name)
+    check_out_dir(out, force)
+    ensure_compiled()
+    progress = SimProgress(label or scn.name, setup.duration)
+    t_start = time.perf_counter()
     try:
-        result = simulate(setup, progress=bar)
+        result = simulate(setup, progress=progress)
+    except BaseException:
+        progress.close()
+        raise
+    loop_end = progress.last_call if progress.last_call is not None else time.perf_counter()
+    ended = progress.finish(bool(result.reached), float(result.time[-1]))
+    post = bar(100, "post-processing", unit="%", bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]")
+
+    def _post(done: int, total: int) -> None:
+        post.update(round(100 * done / max(total, 1)) - post.n)
+
+    try:
+        summary = write_run(out, result, scn.to_dict(), scn.seed,
+                            {"optimizer": setup.optimizer, "log_every": setup.log_every},
+                            loop_time=loop_end - t_start, loop_end=loop_end, command=command,
+                            progress=_post)  # fmt: skip
     finally:
-        bar.close()
-    summary = write_run(out, result, scn.to_dict(), scn.seed, {"optimizer": setup.optimizer, "log_every": log_every})
+        post.close()
+    summary = {**summary, "ended": ended}
     return summary, out

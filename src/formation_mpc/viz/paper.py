@@ -267,17 +267,20 @@ def largest_naive_error_index(arrays: Arrays) -> int:
     return int(np.argmax(d.max(axis=1)))
 
 
-def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
-    """Redraw a run's figures from its files into out_dir (default RUN_DIR/figures): environment.png,
-    snapshot_1.png, snapshot_2.png (at 1/3 and 2/3 of the run), fit.png (Fig. 3 style, at the largest distance
-    to a commanded point); returns the paths written. Raises ValueError for a missing or malformed run."""
-    from formation_mpc.viz import save_figure
+def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, fmt: str = "png", dpi: int = 150) -> list[Path]:
+    """Redraw a run's figures from its files into out_dir (default RUN_DIR/figures): environment, snapshot_1,
+    snapshot_2 (at 1/3 and 2/3 of the run), fit (Fig. 3 style, at the largest distance to a commanded point),
+    as fmt (png, pdf or svg) at dpi; returns the paths written. Raises ValueError for a missing or malformed
+    run or an unknown format."""
+    from formation_mpc.viz import FORMATS, save_figure
 
+    if fmt not in FORMATS:
+        raise ValueError(f"figure format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     arrays, meta = read_run(run_dir)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
     r = waypoint_radius(meta)
-    files = [save_figure(environment_figure(arrays, r), out / "environment.png")]
+    files = [save_figure(environment_figure(arrays, r), out / f"environment.{fmt}", dpi)]
     for i, t in enumerate(snapshot_times(arrays), start=1):
-        files.append(save_figure(snapshot_figure(arrays, t, r), out / f"snapshot_{i}.png"))
-    files.append(save_figure(fit_figure(arrays, largest_naive_error_index(arrays)), out / "fit.png"))
+        files.append(save_figure(snapshot_figure(arrays, t, r), out / f"snapshot_{i}.{fmt}", dpi))
+    files.append(save_figure(fit_figure(arrays, largest_naive_error_index(arrays)), out / f"fit.{fmt}", dpi))
     return files

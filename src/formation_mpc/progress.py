@@ -1,0 +1,85 @@
+"""Progress on stderr: bars with rate and ETA (tqdm), drawn only when stderr is a terminal.
+
+A pipe, a log file or CI sees none of it; the commands' own result lines go to stdout as before.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any, TextIO
+
+from tqdm import tqdm
+
+#: Width of the bars' line [characters]: fits a terminal of 100 columns.
+NCOLS = 96
+
+
+def on_terminal(stream: TextIO | None = None) -> bool:
+    """Whether stream (default stderr) is a terminal, where progress is drawn."""
+    s = stream if stream is not None else sys.stderr
+    try:
+        return bool(s.isatty())
+    except (AttributeError, ValueError):  # closed or not a file
+        return False
+
+
+def bar(total: float | None, desc: str, unit: str = "it", **kw: Any) -> tqdm:
+    """A tqdm bar on stderr (rate and ETA), disabled when stderr is not a terminal."""
+    # nrows: a terminal that reports no size (0 rows) would otherwise hide the bar
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=not on_terminal(), ncols=NCOLS, nrows=50,
+                leave=True, **kw)  # fmt: skip
+
+
+class SimProgress:
+    """The bar of a simulation: simulated seconds out of the duration, rate = simulated s per wall s (the
+    real-time factor), ETA. Call it as `progress(t, duration)` once per cycle; `finish` fills the bar and says
+    why the run ended."""
+
+    def __init__(self, desc: str, total_s: float) -> None:
+        self.total = float(total_s)
+        fmt = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.0f} s sim [{elapsed}<{remaining}, {rate_fmt}]{postfix}"
+        self.bar = bar(self.total, desc, unit=" sim-s", bar_format=fmt)
+        self.last_call: float | None = None  # perf_counter of the last cycle's call: the loop's end
+
+    def __call__(self, t: float, total: float) -> None:
+        self.last_call = time.perf_counter()
+        self.bar.update(min(float(t), self.total) - self.bar.n)
+
+    def finish(self, reached: bool, t_end: float) -> str:
+        """Fill the bar, close it; returns the reason the run ended (one short phrase)."""
+        why = f"last waypoint reached at {t_end:.1f} s" if reached else f"duration of {self.total:g} s reached"
+        self.bar.update(self.total - self.bar.n)
+        self.bar.set_postfix_str(why, refresh=False)
+        self.bar.close()
+        return why
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+@contextmanager
+def ticking(desc: str) -> Iterator[None]:
+    """A bar without a total that counts the elapsed seconds while the body runs (for work with no known
+    length, e.g. compiling); nothing when stderr is not a terminal."""
+    if not on_terminal():
+        yield
+        return
+    b = bar(None, desc, bar_format="{desc}: {elapsed}")
+    stop = threading.Event()
+
+    def _tick() -> None:
+        while not stop.wait(0.5):
+            b.refresh()
+
+    th = threading.Thread(target=_tick, daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join()
+        b.close()

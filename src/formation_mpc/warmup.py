@@ -1,0 +1,73 @@
+"""Compiling the numerical kernels once, up front, and saying so.
+
+numba compiles the kernels the first time they run and caches the machine code (next to the sources, or in
+numba's user cache when that is not writable); later runs load it in about a second. `ensure_compiled`
+finds out from numba's cache index whether a run would compile, and if so compiles them on a tiny team
+with a message and the time it took; `formation-mpc warmup` does it on request.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+from typing import Any
+
+#: The kernels a simulation calls from Python, as module:function; their cache tells whether a run compiles.
+RUN_KERNELS = (
+    "formation_mpc.rollout:rollout_batch",
+    "formation_mpc.plant:_step_batch",
+    "formation_mpc.consensus:_average_kernel",
+    "formation_mpc.consensus:_leader_consensus_kernel",
+    "formation_mpc.graph:_laplacian_masked_kernel",
+)
+
+
+def _dispatchers() -> list[Any]:
+    out = []
+    for spec in RUN_KERNELS:
+        mod, name = spec.split(":")
+        fn = getattr(importlib.import_module(mod), name, None)
+        if fn is not None and hasattr(fn, "_cache"):
+            out.append(fn)
+    return out
+
+
+def missing_kernels() -> list[str]:
+    """The run kernels without compiled machine code in numba's cache (empty: a run loads, not compiles)."""
+    missing = []
+    for fn in _dispatchers():
+        try:
+            index = fn._cache._cache_file._load_index()  # {} when no file, or stale after a source edit
+        except Exception:  # numba internals moved: assume it compiles (only the message depends on it)
+            index = {}
+        if not index:
+            missing.append(fn.__name__)
+    return missing
+
+
+def compile_kernels() -> float:
+    """Compile (or load) the kernels by simulating two cycles of the built-in paper-line; returns seconds."""
+    from formation_mpc.scenario import load_scenario
+    from formation_mpc.sim import TeamSetup, simulate
+
+    t0 = time.perf_counter()
+    scn = load_scenario("paper-line", ["world.duration=0.8"])
+    simulate(TeamSetup.from_scenario(scn))
+    return time.perf_counter() - t0
+
+
+def ensure_compiled(stream: Any = None) -> float | None:
+    """Compile the kernels first if the cache lacks them, with a line before and after on stream (default
+    stderr); returns the seconds it took, or None if nothing needed compiling."""
+    from formation_mpc.progress import ticking
+
+    out = stream if stream is not None else sys.stderr
+    if not missing_kernels():
+        return None
+    print("compiling the numerical kernels (first run only; they are cached for later runs) ...", file=out,
+          flush=True)  # fmt: skip
+    with ticking("compiling"):
+        seconds = compile_kernels()
+    print(f"compiled the kernels in {seconds:.0f} s", file=out, flush=True)
+    return seconds

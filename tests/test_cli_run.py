@@ -1,0 +1,128 @@
+"""`formation-mpc run`, `reproduce`, `demo`: flags never override the scenario unless given, output folders are
+never silently reused, run.json says what made the run, and the help a user reads."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation_mpc import cli
+from formation_mpc.cli import build_parser, main
+from formation_mpc.scenario import builtin_text
+
+SHORT = ["--set", "world.duration=0.8"]
+
+
+def _scenario_file(tmp_path: Path, log_every: int) -> Path:
+    text = builtin_text("paper-line").replace("  plant_dt: 0.01", f"  plant_dt: 0.01\n  log_every: {log_every}")
+    path = tmp_path / "my.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_log_every_absent_uses_the_scenarios_value_and_given_overrides_it(tmp_path: Path) -> None:
+    yaml = _scenario_file(tmp_path, 7)
+    assert main(["run", str(yaml), *SHORT, "--out", str(tmp_path / "a")]) == 0
+    meta = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert meta["log_every"] == 7 == meta["scenario"]["world"]["log_every"]
+    n_steps = round(0.8 / 0.01)
+    assert np.load(tmp_path / "a" / "run.npz")["time"].shape == (-(-n_steps // 7) + 1,)
+    assert main(["run", str(yaml), *SHORT, "--out", str(tmp_path / "b"), "--log-every", "2"]) == 0
+    assert json.loads((tmp_path / "b" / "run.json").read_text())["log_every"] == 2
+    assert np.load(tmp_path / "b" / "run.npz")["time"].shape == (n_steps // 2 + 1,)
+
+
+def test_existing_folder_needs_force_and_is_left_untouched(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    (out / "run.json").write_text("{}")
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()}
+    for cmd in (["run", "paper-line", *SHORT, "--out", str(out)], ["reproduce", "--duration", "0.4", "--out", str(out)],
+                ["demo", "--duration", "0.4", "--out", str(out)]):  # fmt: skip
+        capsys.readouterr()
+        assert main(cmd) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1
+        assert "--force" in err
+        assert str(out) in err
+        assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.iterdir()} == before
+    assert main(["run", "paper-line", *SHORT, "--out", str(out), "--force"]) == 0
+    assert (out / "notes.txt").read_text() == "mine"
+    assert json.loads((out / "run.json").read_text())["scenario"]["name"] == "paper-line"
+
+
+def test_default_output_folders_are_new_per_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "paper-line", *SHORT]) == 0
+    assert main(["run", "paper-line", *SHORT]) == 0
+    runs = sorted((tmp_path / "results").iterdir())
+    assert len(runs) == 2
+    assert all(r.name.startswith("paper-line-") and (r / "run.npz").is_file() for r in runs)
+
+
+def test_run_json_records_versions_command_and_commit(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["run", "paper-line", *SHORT, "--out", str(tmp_path / "r"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    meta = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert meta["command"] == f"formation-mpc run paper-line --set world.duration=0.8 --out {tmp_path / 'r'} --json"
+    import numba
+    import scipy
+
+    assert meta["versions"]["numba"] == numba.__version__
+    assert meta["versions"]["numpy"] == np.__version__
+    assert meta["versions"]["scipy"] == scipy.__version__
+    src = Path(cli.__file__).parent
+    head = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:  # running from a checkout: the commit is the checkout's
+        assert meta["git"]["commit"] == head.stdout.strip()
+    # the loop and the post-processing are timed apart; the real-time factor is the loop's
+    assert summary["wall_time_s"] > 0
+    assert summary["post_time_s"] > 0
+    assert summary["real_time_factor"] == pytest.approx(summary["simulated_time_s"] / summary["wall_time_s"])
+    assert summary["ended"] == "duration of 0.8 s reached"
+    on_disk = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert on_disk["post_time_s"] == summary["post_time_s"]
+
+
+def test_close_pair_warning(capsys: pytest.CaptureFixture) -> None:
+    cli._warn_close_pair({"min_agent_separation_m": 0.0004, "closest_pair": [3, 9], "closest_pair_time_s": 12.0})
+    err = capsys.readouterr().err
+    assert err.startswith("warning: agents 3 and 9 came within 0.0004 m")
+    assert "t = 12.0 s" in err
+    cli._warn_close_pair({"min_agent_separation_m": 0.2, "closest_pair": [0, 1], "closest_pair_time_s": 1.0})
+    assert capsys.readouterr().err == ""
+
+
+def _subparsers() -> dict:
+    parser = build_parser()
+    (action,) = [a for a in parser._actions if a.dest == "command"]
+    return {"top": parser, **action.choices}
+
+
+def test_help_lists_user_commands_with_examples(capsys: pytest.CaptureFixture) -> None:
+    assert main(["--help"]) == 0
+    top = capsys.readouterr().out
+    listed = {line.split()[0] for line in top.splitlines() if line.startswith("    ") and line.split()}
+    assert {"run", "reproduce", "demo", "plot", "animate", "launch", "warmup"} <= listed
+    assert not {"node", "record"} & listed  # internal: started by launch
+    for name, p in _subparsers().items():
+        text = p.format_help()
+        assert "examples:\n  formation-mpc" in text, name
+        for word in ("issue", "for now", "/shared", "../shared"):
+            assert word not in text.lower(), (name, word)
+
+
+def test_launch_names_the_extra_it_needs(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "zenoh" else real(name, *a))
+    assert main(["launch", "paper-line", "--duration", "0.8"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "pip install 'formation-mpc[runtime]'" in err
