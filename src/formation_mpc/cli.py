@@ -364,10 +364,19 @@ def _add_reproduce(sub: Any) -> None:
             "formation-mpc reproduce --out results/paper --duration 10   # a quick check",
         ),
     )
-    p.add_argument("--out", type=Path, default=None, help="output directory (default results/reproduce-<date>-<time>)")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default results/reproduce-<date>-<time>; "
+                   "with --sensitivity results/sensitivity, so that a rerun resumes)")  # fmt: skip
     _add_force(p)
     p.add_argument("--duration", type=positive_float, default=None,
                    help="cut every run to this many seconds (a quick check; default: the scenarios' own)")  # fmt: skip
+    p.add_argument("--sensitivity", action="store_true",
+                   help="instead: test the headline claim (all ones beats leader only on max and mean error, "
+                   "both reach the last waypoint) over one-at-a-time variations of the settings; writes "
+                   "sensitivity.csv")  # fmt: skip
+    p.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="with --sensitivity: vary these instead of the built-in neighbourhood "
+                   "(repeatable)")  # fmt: skip
+    p.add_argument("--jobs", type=count_at_least_1, default=1, help="with --sensitivity: parallel processes")
     p.set_defaults(func=_cmd_reproduce)
 
 
@@ -375,8 +384,26 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from formation_mpc.io import default_out_dir
     from formation_mpc.reproduce import reproduce
 
+    if args.sensitivity:
+        return _cmd_sensitivity(args)
+    if args.vary:
+        raise ValueError("--vary goes with --sensitivity")
     reproduce(args.out if args.out is not None else default_out_dir("reproduce"), duration=args.duration,
               force=args.force)  # fmt: skip
+    return 0
+
+
+def _cmd_sensitivity(args: argparse.Namespace) -> int:
+    from formation_mpc.sensitivity import NEIGHBOURHOOD, sensitivity
+    from formation_mpc.sweep import parse_grid
+
+    neighbourhood = parse_grid(args.vary) if args.vary else NEIGHBOURHOOD
+    out = args.out if args.out is not None else Path("results/sensitivity")
+    try:
+        sensitivity(out, neighbourhood, jobs=args.jobs, duration=args.duration, force=args.force,
+                    report=lambda line: print(line, flush=True))  # fmt: skip
+    except KeyboardInterrupt:
+        return 130
     return 0
 
 
@@ -648,6 +675,53 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 
 
 SUBCOMMANDS += [_add_node, _add_record, _add_launch]
+
+
+# --- parameter sweeps -----------------------------------------------------------------------------------
+
+
+def _add_sweep(sub: Any) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="run a scenario over a grid of settings (every combination, in parallel) into one table",
+        description="Every combination of the --grid values (times --seeds) as its own run folder "
+        "DIR/runs/<index>-<key=value...>/ (the files of `run`), run in parallel local processes or on a Dask "
+        "cluster; DIR/sweep.csv has one row per run (the varied values, the seed, the numbers of summary.json) "
+        "and DIR/sweep.png the formation error against each varied value. Rerun the same command to resume an "
+        "interrupted sweep: finished runs are kept.",
+    )
+    p.add_argument("scenario", metavar="SCENARIO_OR_FILE", help="a built-in name (see `scenarios`) or a .yaml path")
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...", required=True,
+                   help="a scenario key as --set takes it and its values, e.g. --grid mpc.horizon=3.2,4,4.8 "
+                   "(repeatable: every combination runs; commas inside [...] stay in the value)")  # fmt: skip
+    _add_overrides(p)
+    p.add_argument("--seeds", type=count_at_least_1, default=None,
+                   help="run every combination with seeds 0..N-1 (default: the scenario's seed)")  # fmt: skip
+    p.add_argument("--jobs", type=count_at_least_1, default=1, help="parallel local processes (default 1)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run on the workers of this Dask distributed scheduler (they must see --out; "
+                   "needs the 'cluster' extra)")  # fmt: skip
+    p.add_argument("--optimizer", choices=["pi", "centralized"], default=None, help="as for `run`")
+    p.add_argument("--out", type=Path, required=True, help="the sweep's directory")
+    p.add_argument("--force", action="store_true", help="discard a different sweep found in --out")
+    p.set_defaults(func=_cmd_sweep)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from formation_mpc.sweep import main_report, parse_grid, run_sweep
+
+    grid = parse_grid(args.grid)
+    try:
+        result = run_sweep(args.scenario, grid, seeds=args.seeds, jobs=args.jobs, out=args.out,
+                           scheduler=args.scheduler, overrides=args.overrides, optimizer=args.optimizer,
+                           force=args.force, report=lambda line: print(line, flush=True))  # fmt: skip
+    except KeyboardInterrupt:
+        return 130
+    print("\n".join(main_report(result)))
+    return 0 if not result.failed else 1
+
+
+SUBCOMMANDS.append(_add_sweep)
 
 if __name__ == "__main__":  # `python -m formation_mpc.cli`, how `launch` starts its node processes
     sys.exit(main())
