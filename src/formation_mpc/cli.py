@@ -362,6 +362,8 @@ def _add_reproduce(sub: Any) -> None:
         epilog=examples(
             "formation-mpc reproduce                      # into a new results/reproduce-<date>-<time>/",
             "formation-mpc reproduce --out results/paper --duration 10   # a quick check",
+            "formation-mpc reproduce --sensitivity --jobs 2   # the headline claim near the built-in settings",
+            "formation-mpc reproduce --sensitivity --vary mpc.horizon=3.2,4.8 --out results/horizon",
         ),
     )
     p.add_argument("--out", type=Path, default=None, help="output directory (default results/reproduce-<date>-<time>; "
@@ -689,6 +691,12 @@ def _add_sweep(sub: Any) -> None:
         "cluster; DIR/sweep.csv has one row per run (the varied values, the seed, the numbers of summary.json) "
         "and DIR/sweep.png the formation error against each varied value. Rerun the same command to resume an "
         "interrupted sweep: finished runs are kept.",
+        epilog=examples(
+            "formation-mpc sweep paper-line --grid mpc.horizon=3.2,4,4.8 --seeds 3 --jobs 2 --out results/horizon",
+            "formation-mpc sweep paper-gt --grid graph.range=1.8,2.5 --grid optimizer.step=0.04,0.06 --out results/gt",
+            "formation-mpc sweep paper-line --grid agents.initial_noise=[0,0.1],[0.05,0.1] --seeds 5 --out results/n",
+            "formation-mpc sweep paper-line --grid mpc.horizon=3.2,4 --scheduler tcp://10.0.0.5:8786 --out /mnt/nfs/h",
+        ),
     )
     p.add_argument("scenario", metavar="SCENARIO_OR_FILE", help="a built-in name (see `scenarios`) or a .yaml path")
     p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...", required=True,
