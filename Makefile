@@ -1,23 +1,38 @@
 # The two commands of the README: `make demo` and `make test`. Both create .venv if missing.
+# `make demo` installs the package with its base dependencies only; `make test` adds the `test` extra
+# (which pulls in every other extra, so that all of the package is tested).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed-stamp
+PIP := $(BIN)/python -m pip install -q --disable-pip-version-check
+BASE_STAMP := $(VENV)/.base-stamp
+TEST_STAMP := $(VENV)/.test-stamp
+BENCH_STAMP := $(VENV)/.bench-stamp
 export MPLBACKEND := Agg
 
-.PHONY: demo test lint bench setup clean
+.PHONY: demo test lint bench setup dist clean
 
-$(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --disable-pip-version-check -e '.[test]'
-	touch $(STAMP)
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
 
-setup: $(STAMP)
+$(BASE_STAMP): pyproject.toml | $(BIN)/python
+	$(PIP) -e .
+	touch $@
 
-demo: $(STAMP)
+$(TEST_STAMP): pyproject.toml | $(BIN)/python
+	$(PIP) -e '.[test]'
+	touch $@
+
+$(BENCH_STAMP): $(TEST_STAMP)
+	$(PIP) -e '.[test,bench]'
+	touch $@
+
+setup: $(TEST_STAMP)
+
+demo: $(BASE_STAMP)
 	$(BIN)/formation-mpc demo
 
-lint: $(STAMP)
+lint: $(TEST_STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/mypy
@@ -25,14 +40,12 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest -q
 
-BENCH_STAMP := $(VENV)/.bench-stamp
-
-$(BENCH_STAMP): $(STAMP)
-	$(BIN)/python -m pip install -q --disable-pip-version-check -e '.[test,bench]'
-	touch $(BENCH_STAMP)
-
 bench: $(BENCH_STAMP)
 	$(BIN)/python benchmarks/run_all.py
 
+dist: $(TEST_STAMP)
+	$(PIP) build
+	$(BIN)/python -m build
+
 clean:
-	rm -rf $(VENV) results .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) results dist build .pytest_cache .mypy_cache .ruff_cache

@@ -642,10 +642,18 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     from formation_mpc.io import check_out_dir, default_out_dir
     from formation_mpc.scenario import load_scenario
 
+    cut = [f"world.duration={args.duration}"] if args.duration else []
+    scn = load_scenario(args.scenario, [*args.overrides, *cut])
     if args.out is None:
-        args.out = default_out_dir(f"{load_scenario(args.scenario, args.overrides).name}-launch")
+        args.out = default_out_dir(f"{scn.name}-launch")
     check_out_dir(args.out, args.force)
     import signal
+
+    from formation_mpc.progress import LaunchStatus, ticking
+    from formation_mpc.warmup import ensure_compiled
+
+    ensure_compiled()
+    status = LaunchStatus(math.ceil(scn.world.duration / scn.mpc.delta_execute - 1e-9))
 
     def _term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
@@ -653,11 +661,15 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _term)  # a terminated launcher stops its processes, as on Ctrl-C
     try:
         if args.transport == "inproc":
-            res = run_inproc(args.scenario, args.overrides, args.out, duration=args.duration, lockstep=args.lockstep,
-                             drop_p=args.drop, seed=args.seed)  # fmt: skip
+            with ticking(f"{scn.n_agents} nodes in-process"):
+                res = run_inproc(args.scenario, args.overrides, args.out, duration=args.duration,
+                                 lockstep=args.lockstep, drop_p=args.drop, seed=args.seed)  # fmt: skip
         else:
-            res = launch_zenoh(args.scenario, args.overrides, args.out, duration=args.duration,
-                               lockstep=args.lockstep, drop_p=args.drop, seed=args.seed)  # fmt: skip
+            try:
+                res = launch_zenoh(args.scenario, args.overrides, args.out, duration=args.duration,
+                                   lockstep=args.lockstep, drop_p=args.drop, seed=args.seed, during=status)  # fmt: skip
+            finally:
+                status.close()
     except KeyboardInterrupt:
         print("formation-mpc launch: interrupted; every process it started was stopped", file=sys.stderr)
         return 130

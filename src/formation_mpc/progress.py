@@ -52,8 +52,8 @@ class SimProgress:
     def finish(self, reached: bool, t_end: float) -> str:
         """Fill the bar, close it; returns the reason the run ended (one short phrase)."""
         why = f"last waypoint reached at {t_end:.1f} s" if reached else f"duration of {self.total:g} s reached"
-        self.bar.update(self.total - self.bar.n)
-        self.bar.set_postfix_str(why, refresh=False)
+        self.bar.n = self.total  # full, without counting the jump into the rate
+        self.bar.set_postfix_str(why, refresh=True)
         self.bar.close()
         return why
 
@@ -83,3 +83,60 @@ def ticking(desc: str) -> Iterator[None]:
         stop.set()
         th.join()
         b.close()
+
+
+class LaunchStatus:
+    """Live status of a Zenoh launch, as `launch_zenoh(during=...)`: a bar over the cycles (the slowest node's),
+    with the nodes running and the round messages they missed so far, read from the nodes' event logs twice a
+    second. Nothing when stderr is not a terminal."""
+
+    def __init__(self, n_cycles: int, every_s: float = 0.5) -> None:
+        self.enabled = on_terminal()
+        self.every_s = every_s
+        self.next_at = 0.0
+        self.offsets: dict[int, int] = {}
+        self.cycle: dict[int, int] = {}
+        self.missing: dict[int, int] = {}
+        self.bar = bar(n_cycles, "launch", unit=" cycles",
+                       bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} cycles [{elapsed}<{remaining}]"
+                       "{postfix}") if self.enabled else None  # fmt: skip
+
+    def _read(self, i: int, path: Any) -> None:
+        import json
+
+        try:
+            with open(path, "rb") as f:
+                f.seek(self.offsets.get(i, 0))
+                chunk = f.read()
+        except OSError:
+            return
+        end = chunk.rfind(b"\n") + 1  # whole lines only; the rest is read next time
+        self.offsets[i] = self.offsets.get(i, 0) + end
+        for line in chunk[:end].splitlines():
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                continue
+            if ev.get("event") == "cycle":
+                self.cycle[i] = int(ev.get("cycle", 0)) + 1
+                self.missing[i] = int(ev.get("missing", 0))
+
+    def __call__(self, team: Any) -> None:
+        if self.bar is None or time.monotonic() < self.next_at:
+            return
+        self.next_at = time.monotonic() + self.every_s
+        if team.start_time is None:
+            self.bar.set_postfix_str(f"{len(team.procs)} processes ready, starting", refresh=True)
+            return
+        for i, path in list(team.logs.items()):
+            if isinstance(i, int) and 0 <= i < team.n:  # robot nodes (not the recorder)
+                self._read(i, path)
+        running = len(team.running())
+        done = min(self.cycle.values()) if self.cycle else 0
+        self.bar.update(max(0, min(done, int(self.bar.total)) - self.bar.n))
+        self.bar.set_postfix_str(f"nodes running {running}/{team.n}, round messages missed "
+                                 f"{sum(self.missing.values())}", refresh=True)  # fmt: skip
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

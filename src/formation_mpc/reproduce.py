@@ -117,10 +117,11 @@ def table_lines(rows: Sequence[dict[str, Any]], markdown: bool = False) -> list[
     return ["  ".join(c.ljust(w) for c, w in zip(line, width, strict=True)).rstrip() for line in [cols, *cells]]
 
 
-def write_figures(formation_dir: Path, formation: str) -> list[Path]:
+def write_figures(formation_dir: Path, formation: str, fmt: str = "png", dpi: int = 150) -> list[Path]:
     """The figures of one formation from its trial runs in formation_dir/<trial>/: fig4_row.png and its panels
     (environment, two snapshots at 1/3 and 2/3 of the "all ones" run, bar chart) and fig3_fit.png (at the
     largest distance to a commanded point in "all ones"); returns the paths."""
+    from formation_mpc.progress import bar
     from formation_mpc.viz import paper as vp
     from formation_mpc.viz import save_figure
 
@@ -132,16 +133,21 @@ def write_figures(formation_dir: Path, formation: str) -> list[Path]:
     r = vp.waypoint_radius(meta)
     times = vp.snapshot_times(arrays)
     figs = formation_dir / "figures"
-    row = vp.fig4_row_figure(arrays, r, times, bars)
-    row.suptitle(f"{formation}: Fig. 4 row (environment and snapshots of 'all ones')")
-    files = [
-        save_figure(row, figs / "fig4_row.png"),
-        save_figure(vp.environment_figure(arrays, r), figs / "environment.png"),
-    ]
-    for i, t in enumerate(times, start=1):
-        files.append(save_figure(vp.snapshot_figure(arrays, t, r), figs / f"snapshot_{i}.png"))
-    files.append(save_figure(vp.bars_figure(bars), figs / "bars.png"))
-    files.append(save_figure(vp.fit_figure(arrays, vp.largest_naive_error_index(arrays)), figs / "fig3_fit.png"))
+
+    def row() -> Any:
+        fig = vp.fig4_row_figure(arrays, r, times, bars)
+        fig.suptitle(f"{formation}: Fig. 4 row (environment and snapshots of 'all ones')")
+        return fig
+
+    todo: list[tuple[str, Any]] = [("fig4_row", row), ("environment", lambda: vp.environment_figure(arrays, r))]
+    todo += [(f"snapshot_{i}", lambda t=t: vp.snapshot_figure(arrays, t, r)) for i, t in enumerate(times, start=1)]
+    todo += [("bars", lambda: vp.bars_figure(bars)),
+             ("fig3_fit", lambda: vp.fit_figure(arrays, vp.largest_naive_error_index(arrays)))]  # fmt: skip
+    files = []
+    with bar(len(todo), f"{formation} figures", unit=" figures") as shown:
+        for name, make in todo:
+            files.append(save_figure(make(), figs / f"{name}.{fmt}", dpi))
+            shown.update(1)
     return files
 
 

@@ -110,8 +110,11 @@ def animate_run(
 
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with writer.saving(fig, str(out), dpi):
+    from formation_mpc.progress import bar
+
+    with writer.saving(fig, str(out), dpi), bar(int(frames.shape[0]), f"animate {out.name}", unit=" frames") as shown:
         for k in frames:
+            shown.update(1)
             pos = poses[k, :, :2]
             links.set_segments(list(link_segments(pos, comm_range)))
             for a, p in zip(agents, poses[k], strict=True):
