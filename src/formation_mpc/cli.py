@@ -652,7 +652,6 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     from formation_mpc.progress import LaunchStatus, ticking
     from formation_mpc.warmup import ensure_compiled
 
-    ensure_compiled()
     status = LaunchStatus(math.ceil(scn.world.duration / scn.mpc.delta_execute - 1e-9))
 
     def _term(signum: int, frame: object) -> None:
@@ -660,6 +659,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _term)  # a terminated launcher stops its processes, as on Ctrl-C
     try:
+        ensure_compiled()
         if args.transport == "inproc":
             with ticking(f"{scn.n_agents} nodes in-process"):
                 res = run_inproc(args.scenario, args.overrides, args.out, duration=args.duration,
