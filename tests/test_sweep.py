@@ -302,6 +302,9 @@ def test_reproduce_sensitivity_on_a_small_neighbourhood(tmp_path: Path, capsys: 
     assert "\n".join(lines) in printed
     assert "paper-gt: the claim holds in 0 of 3 variations (0 %)" in printed
     assert (out / "paper-gt" / "sweep.csv").is_file()
+    for formation in ("paper-line", "paper-gt"):
+        with Image.open(out / f"sensitivity-{formation}.png") as im:
+            assert im.format == "PNG"
 
 
 def test_reproduce_sensitivity_bad_key_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

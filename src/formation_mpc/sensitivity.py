@@ -7,8 +7,8 @@ both weightings per variation as one parameter sweep per formation (`formation_m
 resumable) and writes per variation whether the claim holds, and per formation the fraction where it does.
 
 Files in the output directory: `<formation>/` (the sweep: runs/, sweep.csv, sweep.png), `sensitivity.csv` (one
-row per formation and variation, columns `COLUMNS`) and `sensitivity.json` (the rows, the fractions and the
-neighbourhood that was run).
+row per formation and variation, columns `COLUMNS`), `sensitivity.json` (the rows, the fractions and the
+neighbourhood that was run) and `sensitivity-<formation>.png` (both weightings' max error per variation).
 """
 
 from __future__ import annotations
@@ -206,10 +206,25 @@ def sensitivity(
             ao = next((done.get(i) for i, w in enumerate(which) if w == (name, "all-ones")), None)
             rows.append(_row(formation, name, lo, ao))
     _write(out, rows, names)
+    figures = write_figures(out, rows, formations)
     if report is not None:
         report("\n".join(table_lines(rows)))
-        report(f"wrote {out / 'sensitivity.csv'}, {out / 'sensitivity.json'}")
+        report(f"wrote {out / 'sensitivity.csv'}, {out / 'sensitivity.json'}, " + ", ".join(map(str, figures)))
     return rows
+
+
+def write_figures(out: Path, rows: Sequence[Mapping[str, Any]], formations: Sequence[str]) -> list[Path]:
+    """sensitivity-<formation>.png per formation (`viz.sweep.sensitivity_figure`), each written atomically."""
+    from formation_mpc.viz.sweep import sensitivity_figure
+
+    files = []
+    for formation in formations:
+        path = out / f"sensitivity-{formation}.png"
+        tmp = out / f".{path.name}.{os.getpid()}.tmp"
+        sensitivity_figure(rows, formation).savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+        files.append(path)
+    return files
 
 
 def _write(out: Path, rows: list[dict[str, Any]], names: Mapping[str, Any]) -> None:
