@@ -50,11 +50,13 @@ def _positions(order: Sequence[str]) -> tuple[dict[str, float], bool]:
 
 def _dots(ax: Axes, xs: Sequence[float], ys: Sequence[float], reached: Sequence[bool], color: str, label: str) -> None:
     """Filled where the run reached the last waypoint, hollow where it did not."""
+    labelled = False
     for flag in (True, False):
         pts = [(x, y) for x, y, r in zip(xs, ys, reached, strict=True) if r == flag]
         if pts:
             px, py = zip(*pts, strict=True)
-            ax.plot(px, py, "o", color=color, mfc=color if flag else "none", ms=5, label=label if flag else None)
+            ax.plot(px, py, "o", color=color, mfc=color if flag else "none", ms=5, label=None if labelled else label)
+            labelled = True
 
 
 def _grid(n_panels: int, rows_per_panel: int, width: float, height: float) -> tuple[Figure, list[list[Axes]]]:
