@@ -100,6 +100,11 @@ def test_sweep_runs_every_combination_and_tables_the_summaries(
         assert int(row["seed"]) == meta["seed"] == scn["seed"]
         assert scn["world"]["duration"] == 1.0
         assert scn["agents"]["count"] == 3
+        assert meta["command"] == (
+            f"formation-mpc run paper-line --set world.duration=1 --set agents.count=3 --set formation.count=3 "
+            f"--set agents.limits.k_track={row['agents.limits.k_track']} --set mpc.horizon={row['mpc.horizon']} "
+            f"--set seed={row['seed']} --out {folder}"
+        )
         summary = json.loads((folder / "summary.json").read_text())
         for key, value in summary.items():
             if isinstance(value, list):
@@ -110,6 +115,9 @@ def test_sweep_runs_every_combination_and_tables_the_summaries(
         assert im.format == "PNG"
         assert im.size[0] > 400
     manifest = json.loads((out / MANIFEST).read_text())
+    assert manifest["grid"] == {"agents.limits.k_track": ["1", "2"], "mpc.horizon": ["3.2", "4"]}
+    assert manifest["seeds"] == 2
+    assert manifest["set"] == ["world.duration=1", "agents.count=3", "formation.count=3"]
     assert [r["name"] for r in manifest["runs"]] == names
 
 

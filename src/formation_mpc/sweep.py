@@ -226,8 +226,11 @@ def run_point(
     tmp = Path(runs_dir) / f".tmp-{name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     log = io.StringIO()
+    # run.json records the `run` command that makes the same run on its own
+    command = ["formation-mpc", "run", scenario, *(x for o in overrides for x in ("--set", o)), "--out", str(final)]
+    command += ["--optimizer", optimizer] if optimizer is not None else []
     with contextlib.redirect_stderr(log):  # one progress bar per process would garble the terminal
-        summary, _ = run_scenario(scenario, overrides, tmp, optimizer=optimizer)
+        summary, _ = run_scenario(scenario, overrides, tmp, optimizer=optimizer, command=command)
     if log.getvalue().strip():
         (tmp / "stderr.txt").write_text(log.getvalue())
     try:
@@ -255,17 +258,23 @@ def _flatten(summary: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def table_rows(points: Sequence[SweepPoint], seeds: Sequence[int], runs: Path) -> list[dict[str, Any]]:
+def table_rows(
+    points: Sequence[SweepPoint], seeds: Sequence[int], runs: Path, known: dict[str, dict[str, Any]] | None = None
+) -> list[dict[str, Any]]:
     """One row per finished run (folder complete), in the points' order: index, run, the varied values (texts,
     "" where a point leaves a key at the scenario's value), seed, then summary.json's numbers (lists as
-    key[i])."""
+    key[i]). known: summaries already read, by folder name (filled in with the ones read here)."""
     keys = list(dict.fromkeys(k for p in points for k, _ in p.values if k != "seed"))
+    known = {} if known is None else known
     rows = []
     for i, (point, seed) in enumerate(zip(points, seeds, strict=True)):
         name = point.name(i)
-        summary = _complete(runs / name)
+        summary = known.get(name)
+        if summary is None:
+            summary = _complete(runs / name)
         if summary is None:
             continue
+        known[name] = summary
         values = dict(point.values)
         row: dict[str, Any] = {"index": i, "run": name, **{k: values.get(k, "") for k in keys}, "seed": seed}
         row.update(_flatten(summary))
@@ -316,12 +325,21 @@ def write_figure(path: Path, rows: Sequence[dict[str, Any]], keys: Sequence[str]
 # ------------------------------------------------------------------------------------------ the manifest
 
 
-def _manifest(scenario: str, overrides: Sequence[str], points: Sequence[SweepPoint], optimizer: str | None) -> dict:
+def _manifest(
+    scenario: str,
+    overrides: Sequence[str],
+    points: Sequence[SweepPoint],
+    optimizer: str | None,
+    grid: Mapping[str, Sequence[Any]] | None,
+    seeds: int | Sequence[int] | None,
+) -> dict:
     return {
         "version": MANIFEST_VERSION,
         "scenario": scenario,
         "set": list(overrides),
         "optimizer": optimizer,
+        "grid": {k: [_value_text(v) for v in vs] for k, vs in grid.items()} if grid is not None else None,
+        "seeds": seeds if seeds is None or isinstance(seeds, int) else [int(x) for x in seeds],
         "runs": [{"name": p.name(i), "overrides": p.overrides()} for i, p in enumerate(points)],
     }
 
@@ -422,7 +440,7 @@ def run_sweep(
     seed_of = validate_points(scenario, pts, overrides)
     client = connect(scheduler) if scheduler is not None else None
     out = Path(out)
-    manifest = _manifest(scenario, overrides, pts, optimizer)
+    manifest = _manifest(scenario, overrides, pts, optimizer, grid, seeds)
     try:
         _prepare(out, manifest, force)
     except BaseException:
@@ -439,8 +457,10 @@ def run_sweep(
     where = f"the Dask scheduler {scheduler}" if scheduler else f"{min(jobs, max(1, len(todo)))} local process(es)"
     say(f"sweep {scenario}: {len(pts)} runs, {len(result.skipped)} already done, {len(todo)} to run on {where}")
 
+    known: dict[str, dict[str, Any]] = {}  # summaries read so far: each run's file is read once
+
     def refresh(figure: bool = False) -> None:
-        result.rows = table_rows(pts, seed_of, runs)
+        result.rows = table_rows(pts, seed_of, runs, known)
         write_table(out / TABLE, result.rows)
         if figure:
             result.figure = write_figure(out / FIGURE, result.rows, keys)
