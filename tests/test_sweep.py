@@ -322,3 +322,16 @@ def test_reproduce_sensitivity_bad_key_is_one_line(tmp_path: Path, capsys: pytes
     assert err.count("\n") == 1
     assert "did you mean 'optimizer.step'?" in err
     assert not (tmp_path / "s").exists()
+
+
+def test_the_builtin_neighbourhood_validates_for_both_formations() -> None:
+    """Every run of the built-in study is a valid scenario (a renamed key fails here, not after an hour)."""
+    from formation_mpc.reproduce import FORMATIONS
+    from formation_mpc.sensitivity import NEIGHBOURHOOD, VARIATION_EXTRAS, study_points
+    from formation_mpc.sweep import validate_points
+
+    names = variations(NEIGHBOURHOOD, VARIATION_EXTRAS)
+    assert len(names) == 1 + sum(len(v) for v in NEIGHBOURHOOD.values())
+    points, _ = study_points(names)
+    for formation in FORMATIONS:
+        assert len(validate_points(formation, points)) == 2 * len(names)

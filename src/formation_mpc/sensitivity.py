@@ -82,7 +82,9 @@ def _pair(override: str) -> tuple[str, str]:
     return key.strip(), value.strip()
 
 
-def _points(names: dict[str, tuple[tuple[str, str], ...]]) -> tuple[list[SweepPoint], list[tuple[str, str]]]:
+def study_points(names: dict[str, tuple[tuple[str, str], ...]]) -> tuple[list[SweepPoint], list[tuple[str, str]]]:
+    """The sweep's runs of `variations(...)`: each variation once per trial (its weights, then the variation's
+    overrides), and (variation, trial) of each run."""
     points, which = [], []
     for name, values in names.items():
         for trial in TRIALS:
@@ -192,7 +194,7 @@ def sensitivity(
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
         raise ValueError(f"duration must be a finite number of seconds > 0, got {duration!r}")
     names = variations(neighbourhood, extras)
-    points, which = _points(names)
+    points, which = study_points(names)
     base = [f"world.duration={duration:g}"] if duration is not None else []
     for formation in formations:  # every formation's runs are checked before any runs
         validate_points(formation, points, base)
