@@ -1,8 +1,9 @@
 """Command-line interface: `formation-mpc SUBCOMMAND ...`.
 
 Each subcommand is one `_add_<name>` function that declares its parser and one `_cmd_<name>` function that
-runs it and returns the exit code. Exit codes: 0 success, 1 failure while running (e.g. cannot write),
-2 bad usage or bad input (one line on stderr, no traceback).
+runs it and returns the exit code. Exit codes: 0 success; 2 bad usage or bad input
+(`errors.UsageError`: one line on stderr, no traceback); 1 a failure while running (`errors.RunError` or an
+`OSError` such as a full disk: one line), or a bug (its traceback and a request to report it); 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -78,6 +79,52 @@ def positive_float(text: str) -> float:
     if x <= 0.0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
     return x
+
+
+def probability(text: str) -> float:
+    """A float in [0, 1)."""
+    x = _number(text)
+    if not 0.0 <= x < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1), got {text!r}")
+    return x
+
+
+def port(text: str) -> int:
+    """A TCP port number in 1..65535."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 1 <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a TCP port in 1..65535, got {text!r}")
+    return n
+
+
+def port_list(text: str) -> list[int]:
+    """Comma-separated TCP ports (may be empty)."""
+    return [port(p.strip()) for p in text.split(",") if p.strip()]
+
+
+def count_at_least_0(text: str) -> int:
+    """An integer ≥ 0."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ 0, got {text!r}")
+    return n
+
+
+def lease_ms(text: str) -> int:
+    """A Zenoh link lease in milliseconds, 100..60000."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer number of milliseconds, got {text!r}") from None
+    if not 100 <= n <= 60_000:
+        raise argparse.ArgumentTypeError(f"must be 100..60000 ms, got {text!r}")
+    return n
 
 
 def count_at_least_2(text: str) -> int:
@@ -507,14 +554,45 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as stop:  # argparse exits on --help, --version and usage errors
         return stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 2)
     handler: Handler = args.func
+    return _run_handler(handler, args)
+
+
+def _run_handler(handler: Handler, args: argparse.Namespace) -> int:
+    """Runs a subcommand: a usage error is one line and exit 2, a run or I/O failure one line and exit 1, any
+    other exception (a bug) its traceback, a request for a report and exit 1."""
+    from formation_mpc.errors import REPORT_REQUEST, FormationMPCError, UsageError
+
+    prog = f"formation-mpc {args.command}"
     try:
         return handler(args)
-    except ValueError as err:  # bad input found past argparse: one line, no traceback
-        print(f"formation-mpc {args.command}: error: {err}", file=sys.stderr)
+    except UsageError as err:  # bad input found past argparse: one line, no traceback
+        print(f"{prog}: error: {_one_line(err)}", file=sys.stderr)
         return 2
-    except OSError as err:
-        print(f"formation-mpc {args.command}: error: {err}", file=sys.stderr)
+    except (FormationMPCError, OSError) as err:  # the environment stopped the run (a port, a disk, a peer)
+        print(f"{prog}: error: {_one_line(err)}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:  # the limits refuse what is known to be too big before it starts; this is the rest
+        print(f"{prog}: error: out of memory: the run needs more than this machine has", file=sys.stderr)
+        return 1
+    except Exception:
+        import traceback
+
+        traceback.print_exc()
+        print(f"{prog}: internal error: {REPORT_REQUEST}", file=sys.stderr)
+        return 1
+
+
+def _one_line(err: BaseException, limit: int = 400) -> str:
+    """An error's message on one line, at most `limit` characters (an OSError names its file)."""
+    if isinstance(err, OSError) and err.strerror and err.filename is not None:
+        text = f"{err.filename}: {err.strerror}"
+    else:
+        text = str(err) or type(err).__name__
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # --- distributed runtime --------------------------------------------------------------------------------
@@ -532,8 +610,8 @@ def pose_triple(text: str) -> tuple[float, float, float]:
 def _add_peer(p: argparse.ArgumentParser, peers: str) -> None:
     """The flags every Zenoh peer process of a launch takes (node, record): the team key and its loopback ports."""
     p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
-    p.add_argument("--listen-port", type=int, required=True, help="TCP port on 127.0.0.1 to listen on")
-    p.add_argument("--connect-ports", default="", help=f"comma-separated loopback ports of {peers}")
+    p.add_argument("--listen-port", type=port, required=True, help="TCP port on 127.0.0.1 to listen on")
+    p.add_argument("--connect-ports", type=port_list, default=[], help=f"comma-separated loopback ports of {peers}")
 
 
 def _add_node(sub: Any) -> None:
@@ -548,18 +626,18 @@ def _add_node(sub: Any) -> None:
         ),
     )
     p.add_argument("--scenario", required=True, help="a built-in name or a .yaml path")
-    p.add_argument("--id", type=int, required=True, help="this robot's agent id (0..N-1)")
+    p.add_argument("--id", type=count_at_least_0, required=True, help="this robot's agent id (0..N-1)")
     p.add_argument("--transport", choices=["zenoh", "inproc"], default="zenoh")
     _add_overrides(p)
     _add_peer(p, "the other peers")
     p.add_argument("--lockstep", action="store_true", help="lock-step mode (simulated time, full waits)")
     p.add_argument("--start-at", default=None,
                    help="epoch seconds of cycle 0, or 'stdin' (default: world.start_time, else stdin)")  # fmt: skip
-    p.add_argument("--drop", type=finite_float, default=0.0, help="drop probability of received messages")
+    p.add_argument("--drop", type=probability, default=0.0, help="drop probability of received messages, in [0, 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
     p.add_argument("--pose-every", type=count_at_least_1, default=None, help="POSE every k plant steps")
     p.add_argument("--wait", type=positive_float, default=60.0, help="bound of every wait [s] (default 60)")
-    p.add_argument("--lease-ms", type=int, default=500, help="Zenoh link lease [ms] (default 500)")
+    p.add_argument("--lease-ms", type=lease_ms, default=500, help="Zenoh link lease [ms], 100..60000 (default 500)")
     p.add_argument("--rejoin", action="store_true", help="join a running team (adopt a neighbour's values)")
     p.add_argument("--initial-pose", type=pose_triple, default=None, metavar="X,Y,PSI",
                    help="start the simulated robot here [m, m, rad] instead of the scenario's start pose")  # fmt: skip
@@ -626,17 +704,13 @@ def _add_launch(sub: Any) -> None:
     _add_force(p)
     p.add_argument("--duration", type=positive_float, default=None, help="cut the run to this many seconds")
     p.add_argument("--lockstep", action="store_true", help="lock-step mode (reproduces `run` exactly)")
-    p.add_argument("--drop", type=finite_float, default=0.0, help="drop probability of received messages")
+    p.add_argument("--drop", type=probability, default=0.0, help="drop probability of received messages, in [0, 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_launch)
 
 
 def _cmd_launch(args: argparse.Namespace) -> int:
-    from formation_mpc.runtime.launch import launch_zenoh, run_inproc
-
-    if not 0.0 <= args.drop < 1.0:
-        raise ValueError(f"--drop must be in [0, 1), got {args.drop}")
     if args.transport == "zenoh":
         _require_extra("zenoh", "runtime", "launch --transport zenoh")
     from formation_mpc.io import check_out_dir, default_out_dir
@@ -650,6 +724,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     import signal
 
     from formation_mpc.progress import LaunchStatus, ticking
+    from formation_mpc.runtime.launch import launch_zenoh, run_inproc
     from formation_mpc.warmup import ensure_compiled
 
     status = LaunchStatus(math.ceil(scn.world.duration / scn.mpc.delta_execute - 1e-9))
@@ -673,9 +748,6 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("formation-mpc launch: interrupted; every process it started was stopped", file=sys.stderr)
         return 130
-    except (RuntimeError, TimeoutError) as err:
-        print(f"formation-mpc launch: error: {err}", file=sys.stderr)
-        return 1
     s = res.summary
     if args.json:
         print(json.dumps(s))

@@ -51,6 +51,8 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from formation_mpc.errors import UsageError
+
 KINDS = ("range", "knn", "complete", "file")
 
 IntArray = NDArray[np.int64]
@@ -288,7 +290,7 @@ def load_edge_list(path: str | os.PathLike[str], n_agents: int) -> IntArray:
     try:
         st = p.stat()
     except OSError as exc:
-        raise ValueError(
+        raise UsageError(
             f"graph.file {str(path)!r} cannot be read ({exc.strerror}); give an existing edge-list file"
         ) from None
     pairs, where = _parse_edge_file(str(p.resolve()), st.st_mtime_ns, st.st_size)
@@ -296,7 +298,7 @@ def load_edge_list(path: str | os.PathLike[str], n_agents: int) -> IntArray:
     bad = np.flatnonzero(np.any((pairs < 0) | (pairs >= n), axis=1))
     if bad.size:
         b = int(bad[0])
-        raise ValueError(
+        raise UsageError(
             f"{path}: {where[b]}: edge {pairs[b].tolist()} names an agent outside 0..{n - 1} ({n} agents); fix the id"
         )
     return pairs.copy()
@@ -314,7 +316,7 @@ def _parse_edge_file(path: str, mtime_ns: int, size: int) -> tuple[IntArray, tup
         rows, where = _text_pairs(path, text)
     for (i, j), w in zip(rows, where, strict=True):
         if i == j:
-            raise ValueError(f"{path}: {w}: edge [{i}, {j}] is a self-loop; an agent is not its own neighbour")
+            raise UsageError(f"{path}: {w}: edge [{i}, {j}] is a self-loop; an agent is not its own neighbour")
     arr = np.array(rows, dtype=np.int64).reshape(-1, 2)
     arr.setflags(write=False)
     return arr, tuple(where)
@@ -334,10 +336,10 @@ def _text_pairs(path: str, text: str) -> tuple[list[tuple[int, int]], list[str]]
         if first and len(tokens) == 2 and not any(_INT.match(t) or t.lstrip("+-").isdigit() for t in tokens):
             continue  # header such as "i,j" or "source target"
         if len(tokens) != 2:
-            raise ValueError(f"{path}: line {lineno}: expected two agent ids 'i j', got {line!r}")
+            raise UsageError(f"{path}: line {lineno}: expected two agent ids 'i j', got {line!r}")
         for t in tokens:
             if not _INT.match(t):
-                raise ValueError(f"{path}: line {lineno}: agent id {t!r} is not a non-negative integer")
+                raise UsageError(f"{path}: line {lineno}: agent id {t!r} is not a non-negative integer")
         rows.append((int(tokens[0]), int(tokens[1])))
         where.append(f"line {lineno}")
     return rows, where
@@ -348,7 +350,7 @@ def _structured_items(path: str, text: str, suffix: str) -> tuple[list[object], 
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
+            raise UsageError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
         lines: list[str] | None = None
     else:
         try:
@@ -357,18 +359,18 @@ def _structured_items(path: str, text: str, suffix: str) -> tuple[list[object], 
         except yaml.YAMLError as exc:
             mark = getattr(exc, "problem_mark", None)
             at = f"line {mark.line + 1}" if mark is not None else "parse"
-            raise ValueError(f"{path}: {at}: not valid YAML ({getattr(exc, 'problem', exc)})") from None
+            raise UsageError(f"{path}: {at}: not valid YAML ({getattr(exc, 'problem', exc)})") from None
         if isinstance(node, yaml.MappingNode):
             node = next((v for k, v in node.value if k.value == "edges"), None)
         lines = [f"line {it.start_mark.line + 1}" for it in node.value] if isinstance(node, yaml.SequenceNode) else None
     if isinstance(data, dict):
         if set(data) != {"edges"}:
-            raise ValueError(f"{path}: expected a list of [i, j] pairs or a mapping with the single key 'edges'")
+            raise UsageError(f"{path}: expected a list of [i, j] pairs or a mapping with the single key 'edges'")
         data = data["edges"]
     if data is None:
         data = []
     if not isinstance(data, list):
-        raise ValueError(f"{path}: expected a list of [i, j] pairs, got {type(data).__name__}")
+        raise UsageError(f"{path}: expected a list of [i, j] pairs, got {type(data).__name__}")
     where = lines if lines is not None and len(lines) == len(data) else [f"entry {k}" for k in range(len(data))]
     return data, where
 
@@ -380,7 +382,7 @@ def _pair_from_items(path: str, where: str, item: object) -> tuple[int, int]:
         and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in item)
     )
     if not ok:
-        raise ValueError(f"{path}: {where}: expected a pair [i, j] of non-negative integer agent ids, got {item!r}")
+        raise UsageError(f"{path}: {where}: expected a pair [i, j] of non-negative integer agent ids, got {item!r}")
     assert isinstance(item, list | tuple)
     return int(item[0]), int(item[1])
 

@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from formation_mpc.centralized import solve_centralized
 from formation_mpc.consensus import PIGains
+from formation_mpc.errors import ScenarioError
 from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges
 from formation_mpc.metrics import min_separation
 from formation_mpc.mpc import CycleLog, MPCSettings, TeamMPC
@@ -107,7 +108,7 @@ def speed_feasible_limits(
     eps, v_max, w_max = limits[:, 0], limits[:, 2], limits[:, 3]
     spare = v_max - v_l_max
     if np.any(spare <= 0.0):
-        raise ValueError(
+        raise ScenarioError(
             f"mpc.speed_feasible: v_l up to {v_l_max:g} m/s leaves agent {int(np.argmin(spare))} no speed to spare "
             f"(its v_max is {v_max.min():g} m/s); lower the leader's speed or raise agents.limits.v_max"
         )

@@ -14,6 +14,7 @@ import string
 from collections.abc import Mapping
 from pathlib import Path
 
+from formation_mpc.errors import UsageError
 from formation_mpc.runtime.messages import MIN_KEY_BYTES
 
 #: Environment variable holding the team key in hex.
@@ -24,7 +25,7 @@ GENERATED_KEY_BYTES = 32
 _HEX = frozenset(string.hexdigits)
 
 
-class TeamKeyError(ValueError):
+class TeamKeyError(UsageError):
     """A team key could not be read or is unusable; the message names the source and the fix."""
 
 

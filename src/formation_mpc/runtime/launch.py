@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation_mpc.errors import RunError, UsageError
 from formation_mpc.io import write_run
 from formation_mpc.runtime.keys import generate_key
 from formation_mpc.runtime.node import BROADCASTER_ID, Node, SimulatedRobot
@@ -114,7 +115,7 @@ def run_inproc(
     if errors:
         raise errors[0]
     if any(th.is_alive() for th in threads):
-        raise TimeoutError(f"in-process launch did not finish within {timeout_s} s")
+        raise RunError(f"in-process launch did not finish within {timeout_s} s")
     result = rec.result(wall_time=time.perf_counter() - wall0)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     summary = write_run(out, result, scn.to_dict(), scn.seed,
@@ -230,9 +231,9 @@ class ProcessTeam:
         try:
             p.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            raise RuntimeError(f"the recorder did not write its files within {timeout_s} s") from None
+            raise RunError(f"the recorder did not write its files within {timeout_s} s") from None
         if p.returncode != 0:
-            raise RuntimeError(f"the recorder failed (code {p.returncode}); see {self.logs[BROADCASTER_ID]}")
+            raise RunError(f"the recorder failed (code {p.returncode}); see {self.logs[BROADCASTER_ID]}")
 
     def wait_ready(self, ids: list[int], timeout_s: float) -> None:
         """Block until every node in ids printed READY (bounded); RuntimeError naming the missing ones."""
@@ -241,10 +242,10 @@ class ProcessTeam:
         while pending:
             left = end - time.monotonic()
             if left <= 0:
-                raise RuntimeError(f"nodes {sorted(pending.values())} not ready within {timeout_s} s")
+                raise RunError(f"nodes {sorted(pending.values())} not ready within {timeout_s} s")
             for i in pending.values():
                 if self.procs[i].poll() is not None:
-                    raise RuntimeError(f"node {i} exited with code {self.procs[i].returncode} before it was ready "
+                    raise RunError(f"node {i} exited with code {self.procs[i].returncode} before it was ready "
                                        f"(see {self.logs[i].with_suffix('.err')})")  # fmt: skip
             ready, _, _ = select.select(list(pending), [], [], min(left, 0.2))
             for f in ready:
@@ -283,7 +284,7 @@ class ProcessTeam:
         the last pose its predecessor published. The node joins the running team (it does not wait for START).
         """
         if self.start_time is None:
-            raise RuntimeError("restart(i) needs a started team (call start first)")
+            raise RunError("restart(i) needs a started team (call start first)")
         self.restarts[i] = self.restarts.get(i, 0) + 1
         return self.spawn(i, start_at=repr(self.start_time), restart=self.restarts[i], initial_pose=self.last_pose(i))
 
@@ -346,14 +347,14 @@ def launch_zenoh(
             if not team.running():
                 break
             if team.procs[BROADCASTER_ID].poll() is not None:
-                raise RuntimeError(f"the recorder exited early (code {team.procs[BROADCASTER_ID].returncode}); "
+                raise RunError(f"the recorder exited early (code {team.procs[BROADCASTER_ID].returncode}); "
                                    f"see {team.logs[BROADCASTER_ID]}")  # fmt: skip
             time.sleep(0.001)
         else:
-            raise TimeoutError(f"launch did not finish within {timeout_s} s")
+            raise RunError(f"launch did not finish within {timeout_s} s")
         failed = [i for i in nodes if team.procs[i].returncode not in (0, -signal.SIGKILL)]
         if failed:
-            raise RuntimeError(f"nodes {failed} failed; see {out / 'nodes'}")
+            raise RunError(f"nodes {failed} failed; see {out / 'nodes'}")
         team.finish_recorder(timeout_s=120.0)
         events = {i: read_events(team.logs[i]) for i in nodes}
         return read_launch(out, events)
@@ -415,7 +416,7 @@ def _peer_process(args: Any, agent_id: int, **options: Any) -> Any:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
-    connect = [loopback_endpoint(int(p)) for p in args.connect_ports.split(",") if p]
+    connect = [loopback_endpoint(int(p)) for p in args.connect_ports]
     return ZenohTransport(TEAM, agent_id, loopback_endpoint(args.listen_port), connect, block=args.lockstep,
                           **options)  # fmt: skip
 
@@ -429,9 +430,12 @@ def record_main(args: Any) -> int:
     """
     from formation_mpc.runtime.keys import load_team_key
 
-    meta = json.loads(args.meta) if args.meta else {}
+    try:
+        meta = json.loads(args.meta) if args.meta else {}
+    except (json.JSONDecodeError, RecursionError):
+        meta = None
     if not isinstance(meta, dict):
-        raise ValueError('--meta must be a JSON object, e.g. \'{"transport": "zenoh"}\'')
+        raise UsageError('--meta must be a JSON object, e.g. \'{"transport": "zenoh"}\'')
     scn = load_scenario(args.scenario, list(args.overrides))
     setup = TeamSetup.from_scenario(scn)
     key = load_team_key(args.key_file)
@@ -442,7 +446,7 @@ def record_main(args: Any) -> int:
         ready, _, _ = select.select([sys.stdin], [], [], args.wait)
         line = sys.stdin.readline() if ready else ""
         if not line.startswith("START "):
-            raise RuntimeError(f"recorder: no START line on stdin within {args.wait} s")
+            raise RunError(f"recorder: no START line on stdin within {args.wait} s")
         rec = Recorder(setup, tr, key, TEAM, lockstep=args.lockstep, start_time=float(line.split()[1]))
         wall0 = time.perf_counter()
         end = time.monotonic() + args.timeout
@@ -480,7 +484,7 @@ def resolve_start(start_at: str | None, scenario_start: float | None) -> float |
     except ValueError:
         t = math.nan
     if not (math.isfinite(t) and t > 0):
-        raise ValueError(f"--start-at {start_at!r} must be epoch seconds (e.g. 1765700000.0) or 'stdin'")
+        raise UsageError(f"--start-at {start_at!r} must be epoch seconds (e.g. 1765700000.0) or 'stdin'")
     return t
 
 
@@ -494,7 +498,7 @@ def node_main(args: Any) -> int:
     from formation_mpc.runtime.transport import FaultyTransport
 
     if args.transport != "zenoh":
-        raise ValueError("--transport inproc runs nodes as threads of one process: use `formation-mpc launch "
+        raise UsageError("--transport inproc runs nodes as threads of one process: use `formation-mpc launch "
                          "SCENARIO --transport inproc`")  # fmt: skip
     scn = load_scenario(args.scenario, list(args.overrides))
     start = resolve_start(args.start_at, scn.world.start_time)
@@ -521,14 +525,14 @@ def node_main(args: Any) -> int:
             end = time.monotonic() + args.wait
             while len(node.alive()) < setup.n_agents - 1:
                 if time.monotonic() > end:
-                    raise RuntimeError(f"agent {args.id}: peers not all alive within {args.wait} s")
+                    raise RunError(f"agent {args.id}: peers not all alive within {args.wait} s")
                 time.sleep(0.01)
         print("READY", flush=True)
         if start is None:
             ready, _, _ = select.select([sys.stdin], [], [], args.wait)
             line = sys.stdin.readline() if ready else ""
             if not line.startswith("START "):
-                raise RuntimeError(f"agent {args.id}: no START line on stdin within {args.wait} s")
+                raise RunError(f"agent {args.id}: no START line on stdin within {args.wait} s")
             start = float(line.split()[1])
         node.start_time = start
         if args.rejoin:

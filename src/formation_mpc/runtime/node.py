@@ -33,6 +33,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from formation_mpc.errors import RunError, UsageError
 from formation_mpc.mpc import AgentMPC
 from formation_mpc.obstacles import reachable
 from formation_mpc.plant import plant_step
@@ -71,7 +72,7 @@ def team_decoder(setup: TeamSetup, team: str, key: bytes, *, lockstep: bool, max
     return Decoder(team, key, max_age_cycles * delta, limits, max_future_s=delta)
 
 
-class NodeError(RuntimeError):
+class NodeError(RunError):
     """A node could not go on (e.g. a lock-step wait ran out of time); the message says which."""
 
 
@@ -168,9 +169,9 @@ class Node:
         log_poses: bool = False,
     ) -> None:
         if setup.graph.kind not in ("range", "complete"):
-            raise ValueError(f"graph.kind {setup.graph.kind!r} is not supported by nodes; use 'range' or 'complete'")
+            raise UsageError(f"graph.kind {setup.graph.kind!r} is not supported by nodes; use 'range' or 'complete'")
         if not 0 <= agent_id < setup.n_agents:
-            raise ValueError(f"--id {agent_id} is outside 0..{setup.n_agents - 1} for this scenario")
+            raise UsageError(f"--id {agent_id} is outside 0..{setup.n_agents - 1} for this scenario")
         self.setup = setup
         self.i = agent_id
         self.transport = transport
@@ -181,7 +182,7 @@ class Node:
         self.spc = round(st.delta_execute / setup.plant_dt)
         self.pose_every = pose_every or max(1, self.spc // 4)
         if self.spc % self.pose_every:
-            raise ValueError(f"pose_every {self.pose_every} must divide the {self.spc} plant steps of a cycle")
+            raise UsageError(f"--pose-every {self.pose_every} must divide the {self.spc} plant steps of a cycle")
         self.start_time = start_time
         self.wait_s = wait_s
         self.clock = clock

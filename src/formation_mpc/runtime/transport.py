@@ -17,11 +17,13 @@ from collections import deque
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
+from formation_mpc.errors import RunError
+
 #: Messages a transport buffers between two `receive()` calls before dropping the oldest.
 DEFAULT_MAX_QUEUE = 4096
 
 
-class TransportError(RuntimeError):
+class TransportError(RunError):
     """A transport could not be set up; the message names the setting and the fix."""
 
 

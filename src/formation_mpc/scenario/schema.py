@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_mpc import formation as formation_shapes
+from formation_mpc.errors import ScenarioError
 from formation_mpc.follower import limits_array
 from formation_mpc.obstacles import FieldParams
 
@@ -39,17 +40,6 @@ GRAPH_KINDS = ("range", "knn", "complete", "file")
 #: Number of agents of formation shapes whose size is fixed.
 _FIXED_SIZE = {"gt": 16}
 _FIELD_DEFAULTS = FieldParams()
-
-
-class ScenarioError(ValueError):
-    """A scenario that cannot be used; the message is one line naming the field, the value and the fix.
-
-    `path` is the dotted field path (e.g. "obstacles[2].radius") when the error concerns one field.
-    """
-
-    def __init__(self, message: str, path: str | None = None) -> None:
-        super().__init__(" ".join(message.split("\n")))
-        self.path = path
 
 
 # ----------------------------------------------------------------------------------------------- sections

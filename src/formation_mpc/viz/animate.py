@@ -15,6 +15,7 @@ from matplotlib.figure import Figure
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from formation_mpc.errors import RunFileError, UsageError
 from formation_mpc.viz.paper import (
     AGENT_SIZE,
     _world_axes,
@@ -33,7 +34,7 @@ def frame_indices(n_logged: int, max_frames: int) -> NDArray[np.int64]:
     """Logged time indices of the frames: all of them if there are at most max_frames, else max_frames equally
     spaced ones including the first and the last."""
     if n_logged < 1 or max_frames < 1:
-        raise ValueError(f"need at least one logged time and max_frames ≥ 1, got {n_logged} and {max_frames}")
+        raise RunFileError(f"need at least one logged time and max_frames ≥ 1, got {n_logged} and {max_frames}")
     return np.unique(np.linspace(0, n_logged - 1, min(n_logged, max_frames)).round().astype(np.int64))
 
 
@@ -55,7 +56,7 @@ def _mp4_writer(fps: int) -> Any:
     try:
         import imageio_ffmpeg
     except ImportError:
-        raise ValueError("MP4 output needs ffmpeg: `pip install imageio-ffmpeg`, or use --gif") from None
+        raise UsageError("MP4 output needs ffmpeg: `pip install imageio-ffmpeg`, or use --gif") from None
     import matplotlib as mpl
     from matplotlib.animation import FFMpegWriter
 
@@ -75,9 +76,9 @@ def animate_run(
     from matplotlib.animation import PillowWriter
 
     if fmt not in FORMATS:
-        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+        raise UsageError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fps < 1:
-        raise ValueError(f"fps must be ≥ 1, got {fps}")
+        raise UsageError(f"fps must be ≥ 1, got {fps}")
     arrays, meta = read_run(run_dir)
     writer = _mp4_writer(fps) if fmt == "mp4" else PillowWriter(fps=fps)
     time = np.asarray(arrays["time"], dtype=float)

@@ -18,6 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 from numpy.typing import NDArray
 
+from formation_mpc.errors import RunFileError
 from formation_mpc.metrics import formation_error
 
 Arrays = Mapping[str, NDArray[Any]]
@@ -42,19 +43,19 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, An
     path = Path(run_dir)
     hint = "(make one with `formation-mpc run SCENARIO --out DIR`)"
     if not path.is_dir():
-        raise ValueError(f"run directory {str(path)!r} does not exist {hint}")
+        raise RunFileError(f"run directory {str(path)!r} does not exist {hint}")
     for name in ("run.npz", "run.json"):
         if not (path / name).is_file():
-            raise ValueError(f"{str(path)!r} is not a run directory: no {name} {hint}")
+            raise RunFileError(f"{str(path)!r} is not a run directory: no {name} {hint}")
     try:
         arrays, meta = load_run(path)
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, json.JSONDecodeError) as err:
-        raise ValueError(f"cannot read the run in {str(path)!r}: {err} {hint}") from None
+        raise RunFileError(f"cannot read the run in {str(path)!r}: {err} {hint}") from None
     missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
     if missing:
-        raise ValueError(f"run.npz in {str(path)!r} lacks arrays {', '.join(missing)} {hint}")
+        raise RunFileError(f"run.npz in {str(path)!r} lacks arrays {', '.join(missing)} {hint}")
     if not isinstance(meta, dict) or not isinstance(meta.get("scenario"), dict):
-        raise ValueError(f"run.json in {str(path)!r} has no 'scenario' object {hint}")
+        raise RunFileError(f"run.json in {str(path)!r} has no 'scenario' object {hint}")
     return arrays, meta
 
 
