@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from formation_mpc import __version__
+from formation_mpc.errors import UsageError
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -48,11 +49,11 @@ def examples(*lines: str) -> str:
 
 
 def _require_extra(module: str, extra: str, what: str) -> None:
-    """Raise a one-line ValueError naming the extra to install if module cannot be imported."""
+    """Raise a one-line UsageError naming the extra to install if module cannot be imported."""
     import importlib.util
 
     if importlib.util.find_spec(module) is None:
-        raise ValueError(f"{what} needs the '{extra}' extra: pip install 'formation-mpc[{extra}]'")
+        raise UsageError(f"{what} needs the '{extra}' extra: pip install 'formation-mpc[{extra}]'")
 
 
 # --- argument types: each raises ArgumentTypeError, which argparse turns into a one-line error -----------
@@ -103,6 +104,14 @@ def port(text: str) -> int:
 def port_list(text: str) -> list[int]:
     """Comma-separated TCP ports (may be empty)."""
     return [port(p.strip()) for p in text.split(",") if p.strip()]
+
+
+def n_starts(text: str) -> int:
+    """An integer in 2..100000 (starts of the heading analysis: each is integrated)."""
+    n = count_at_least_2(text)
+    if n > 100_000:
+        raise argparse.ArgumentTypeError(f"must be at most 100000, got {text!r}")
+    return n
 
 
 def count_at_least_0(text: str) -> int:
@@ -159,7 +168,7 @@ def _add_analyze(sub: Any) -> None:
     hp.add_argument("--v-fd", type=positive_float, required=True, help="desired speed v_fd [m/s], > 0")
     hp.add_argument("--eps", type=positive_float, required=True, help="ε-point distance [m], > 0")
     hp.add_argument("--omega-fd", type=finite_float, required=True, help="desired turn rate ω_fd [rad/s]")
-    hp.add_argument("--n-e0", type=count_at_least_2, default=361, help="initial errors on [−π, π] (default 361)")
+    hp.add_argument("--n-e0", type=n_starts, default=361, help="initial errors on [−π, π], 2..100000 (default 361)")
     hp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     hp.add_argument("--out", type=Path, help="directory to write the figures and heading.json into")
     _add_figure_format(hp)
@@ -169,6 +178,10 @@ def _add_analyze(sub: Any) -> None:
 def _cmd_analyze_heading(args: argparse.Namespace) -> int:
     from formation_mpc.analysis import analyze_heading
 
+    if args.out is not None:
+        from formation_mpc.inputs import check_output_dir
+
+        check_output_dir(args.out)
     result = analyze_heading(args.v_fd, args.eps, args.omega_fd, n_e0=args.n_e0)
     summary = result.to_dict()
     if args.out is not None:
@@ -436,7 +449,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     if args.sensitivity:
         return _cmd_sensitivity(args)
     if args.vary:
-        raise ValueError("--vary goes with --sensitivity")
+        raise UsageError("--vary goes with --sensitivity")
     reproduce(args.out if args.out is not None else default_out_dir("reproduce"), duration=args.duration,
               force=args.force)  # fmt: skip
     return 0

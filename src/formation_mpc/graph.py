@@ -52,6 +52,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from formation_mpc.errors import UsageError
+from formation_mpc.inputs import check_yaml_limits, read_user_file
 
 KINDS = ("range", "knn", "complete", "file")
 
@@ -307,7 +308,7 @@ def load_edge_list(path: str | os.PathLike[str], n_agents: int) -> IntArray:
 @functools.lru_cache(maxsize=16)
 def _parse_edge_file(path: str, mtime_ns: int, size: int) -> tuple[IntArray, tuple[str, ...]]:
     del mtime_ns, size  # cache key only: a changed file is parsed again
-    text = Path(path).read_text(encoding="utf-8")
+    text = read_user_file(path, "graph.file")
     suffix = Path(path).suffix.lower()
     if suffix in (".json", ".yaml", ".yml"):
         items, where = _structured_items(path, text, suffix)
@@ -353,6 +354,7 @@ def _structured_items(path: str, text: str, suffix: str) -> tuple[list[object], 
             raise UsageError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from None
         lines: list[str] | None = None
     else:
+        check_yaml_limits(text, path)
         try:
             data = yaml.safe_load(text)
             node = yaml.compose(text, Loader=yaml.SafeLoader)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from formation_mpc import __version__
+from formation_mpc.errors import UsageError
 from formation_mpc.metrics import closest_pair, formation_error, min_clearance, min_separation, naive_error
 from formation_mpc.sim import RunResult
 
@@ -190,7 +191,7 @@ def default_out_dir(name: str, root: Path = Path("results")) -> Path:
     return path
 
 
-class OutputExistsError(ValueError):
+class OutputExistsError(UsageError):
     """The output folder already holds files and --force was not given (the CLI prints one line, exit 2)."""
 
 
@@ -268,3 +269,73 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+#: The arrays of run.npz by name: their shapes in the letters T (logged steps), N (agents), C (cycles),
+#: M (obstacles), W (waypoints) and fixed sizes.
+RUN_SHAPES: dict[str, tuple[str | int, ...]] = {
+    "time": ("T",),
+    "poses": ("T", "N", 3),
+    "inputs": ("T", "N", 2),
+    "desired": ("T", "N", 2),
+    "cycle_time": ("C",),
+    "theta": ("C", "N", 4),
+    "leader": ("C", "N", 3),
+    "tau": ("N", 2),
+    "obstacles": ("M", 3),
+    "waypoints": ("W", 2),
+}
+
+
+def check_run(arrays: dict[str, np.ndarray], meta: Any, where: str, required: tuple[str, ...]) -> None:
+    """RunFileError (one line, naming `where`, the array or field and what it should be) unless the `required`
+    arrays of a run are numeric with the shapes of `RUN_SHAPES`, consistent with each other (one T, N, C, ...),
+    with at least one logged step, finite times and poses, and run.json's fields that readers use have their
+    types (scenario: a mapping; scenario.waypoints.radius and scenario.graph.range: numbers > 0 if present)."""
+    from formation_mpc.errors import RunFileError
+
+    sizes: dict[str, int] = {}
+    for name in required:
+        if name not in arrays:
+            raise RunFileError(f"{where}: run.npz lacks the array {name!r}")
+        a = arrays[name]
+        spec = RUN_SHAPES.get(name)
+        if spec is None:
+            continue
+        shape = "(" + ", ".join(str(d) for d in spec) + ")"
+        if a.dtype.kind not in "fiub":
+            raise RunFileError(f"{where}: run.npz array {name!r} has dtype {a.dtype}, expected numbers {shape}")
+        if a.ndim != len(spec):
+            raise RunFileError(f"{where}: run.npz array {name!r} has shape {a.shape}, expected {shape}")
+        for dim, want in zip(a.shape, spec, strict=True):
+            if isinstance(want, int):
+                if dim != want:
+                    raise RunFileError(f"{where}: run.npz array {name!r} has shape {a.shape}, expected {shape}")
+            elif sizes.setdefault(want, dim) != dim:
+                raise RunFileError(
+                    f"{where}: run.npz array {name!r} has shape {a.shape}: its {want} = {dim} disagrees with "
+                    f"{sizes[want]} in the other arrays, expected {shape}"
+                )
+    if sizes.get("T", 1) < 1:
+        raise RunFileError(f"{where}: the run has no logged step (time is empty)")
+    if sizes.get("N", 1) < 1:
+        raise RunFileError(f"{where}: the run has no agent (poses has N = 0)")
+    for name in ("time", "poses"):
+        if name in required and not np.all(np.isfinite(arrays[name])):
+            raise RunFileError(f"{where}: run.npz array {name!r} has NaN or infinite entries")
+    if not isinstance(meta, dict) or not isinstance(meta.get("scenario"), dict):
+        raise RunFileError(f"{where}: run.json has no 'scenario' object")
+    scenario = meta["scenario"]
+    for section, key in (("waypoints", "radius"), ("graph", "range")):
+        part = scenario.get(section)
+        if part is None:
+            continue
+        if not isinstance(part, dict):
+            raise RunFileError(f"{where}: run.json field scenario.{section} is {type(part).__name__}, not a mapping")
+        value = part.get(key)
+        ok = value is None or (isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+                               and value > 0)  # fmt: skip
+        if not ok:
+            raise RunFileError(
+                f"{where}: run.json field scenario.{section}.{key} = {str(value)[:40]!r} must be a number > 0"
+            )

@@ -7,9 +7,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from formation_mpc.inputs import check_output_dir
 from formation_mpc.io import check_out_dir, default_out_dir, write_run
 from formation_mpc.progress import SimProgress, bar
-from formation_mpc.scenario import load_scenario
+from formation_mpc.scenario import check_run_plan, load_scenario
 from formation_mpc.sim import TeamSetup, simulate
 
 
@@ -34,9 +35,11 @@ def run_scenario(
     from formation_mpc.warmup import ensure_compiled
 
     scn = load_scenario(name_or_path, overrides)
+    check_run_plan(scn, log_every)
     setup = TeamSetup.from_scenario(scn, optimizer=optimizer, log_every=log_every)
     out = out if out is not None else default_out_dir(scn.name)
     check_out_dir(out, force)
+    check_output_dir(out)
     ensure_compiled()
     progress = SimProgress(label or scn.name, setup.duration)
     t_start = time.perf_counter()

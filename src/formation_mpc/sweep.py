@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation_mpc.errors import UsageError
 from formation_mpc.scenario import ScenarioError, load_scenario
 from formation_mpc.scenario.load import split_override
 
@@ -51,7 +52,7 @@ MAX_NAME = 80
 _STATUS_OK = "ok"
 
 
-class SweepError(ValueError):
+class SweepError(UsageError):
     """A sweep that cannot start (bad grid, bad value, a different sweep in the output directory): one line."""
 
 

@@ -32,12 +32,13 @@ from pathlib import Path
 from typing import Any
 
 from formation_mpc.errors import RunError, UsageError
+from formation_mpc.inputs import check_output_dir
 from formation_mpc.io import write_run
 from formation_mpc.runtime.keys import generate_key
 from formation_mpc.runtime.node import BROADCASTER_ID, Node, SimulatedRobot
 from formation_mpc.runtime.recorder import Recorder
 from formation_mpc.runtime.transport import InProcBus
-from formation_mpc.scenario import load_scenario
+from formation_mpc.scenario import check_run_plan, load_scenario
 from formation_mpc.sim import RunResult, TeamSetup
 
 TEAM = "team"
@@ -57,6 +58,7 @@ class LaunchResult:
 
 def _setup(scenario: str, overrides: list[str], duration: float | None) -> tuple[Any, TeamSetup]:
     scn = load_scenario(scenario, list(overrides) + ([f"world.duration={duration}"] if duration else []))
+    check_run_plan(scn)
     return scn, TeamSetup.from_scenario(scn)
 
 
@@ -74,6 +76,8 @@ def run_inproc(
 ) -> LaunchResult:
     """All nodes as threads on one `InProcBus`; returns the recorded run (written to `out` if given)."""
     scn, setup = _setup(scenario, list(overrides), duration)
+    out = out if out is not None else Path("results") / f"{scn.name}-launch"
+    check_output_dir(out)
     key = os.urandom(32)
     bus = InProcBus(drop_p=0.0)
     faulty = InProcBus(drop_p=drop_p, seed=seed) if drop_p > 0 else bus
@@ -117,7 +121,6 @@ def run_inproc(
     if any(th.is_alive() for th in threads):
         raise RunError(f"in-process launch did not finish within {timeout_s} s")
     result = rec.result(wall_time=time.perf_counter() - wall0)
-    out = out if out is not None else Path("results") / f"{scn.name}-launch"
     summary = write_run(out, result, scn.to_dict(), scn.seed,
                         {"transport": "inproc", "lockstep": lockstep, "recorder": rec.meta()})  # fmt: skip
     return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard)
@@ -327,6 +330,7 @@ def launch_zenoh(
     ov = list(overrides) + ([f"world.duration={duration}"] if duration else [])
     scn, setup = _setup(scenario, ov, None)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
+    check_output_dir(out)
     team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
                        n_agents=setup.n_agents)  # fmt: skip
     nodes = list(range(setup.n_agents))

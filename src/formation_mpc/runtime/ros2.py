@@ -52,6 +52,7 @@ import zenoh
 from numpy.typing import NDArray
 from rosbags.typesys import Stores, get_typestore
 
+from formation_mpc.errors import UsageError
 from formation_mpc.runtime.node import SimulatedRobot
 from formation_mpc.sim import TeamSetup
 
@@ -74,7 +75,7 @@ ADMIN_SPACE = "@ros2_lv"
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
-class RosNameError(ValueError):
+class RosNameError(UsageError):
     """A ROS 2 name (namespace, node or topic) is malformed; the message names it and the rule."""
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import copy
 import difflib
+import math
+import os
 import re
 from collections.abc import Iterable, Mapping
 from importlib import resources
@@ -18,24 +20,14 @@ from typing import Any
 
 import yaml
 
+from formation_mpc.errors import LimitError, UsageError
+from formation_mpc.inputs import check_yaml_limits, read_user_file, safe_loader_class
 from formation_mpc.scenario.schema import Scenario, ScenarioError, parse_scenario, show
 
 _SUFFIXES = (".yaml", ".yml")
 
 
-class _Loader(yaml.SafeLoader):
-    """SafeLoader with YAML 1.2 floats (`1e-3` is a number, not a string) and duplicate keys as errors."""
-
-
-# YAML 1.1 (PyYAML) needs a dot in a float, so `1e-3` would load as a string; accept exponent-only forms too.
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
-    list("-+0123456789"),
-)
-
-
-def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+def _construct_mapping(loader: Any, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
     seen: set[Any] = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
@@ -45,20 +37,53 @@ def _construct_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = Fal
     return loader.construct_mapping(node, deep=deep)
 
 
-_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+def _customized(base: type) -> type:
+    """A loader class derived from the safe loader `base` with YAML 1.2 floats (`1e-3` is a number, not a string)
+    and duplicate keys as errors."""
+    cls = type(f"_Scenario{base.__name__}", (base,), {})
+    # YAML 1.1 (PyYAML) needs a dot in a float, so `1e-3` would load as a string; accept exponent-only forms too.
+    cls.add_implicit_resolver(  # type: ignore[attr-defined]
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+        list("-+0123456789"),
+    )
+    cls.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)  # type: ignore[attr-defined]
+    return cls
+
+
+#: The loader of scenario documents (libyaml's parser where available: 5x faster) ...
+_Loader = _customized(safe_loader_class())
+#: ... and PyYAML's own, whose syntax errors say more (e.g. "found character '\t'"): used to explain a failure.
+_PyLoader = _customized(yaml.SafeLoader)
+
+
+def _load(text: str, loader: type) -> Any:
+    return yaml.load(text, Loader=loader)  # both loaders derive from a safe loader
 
 
 def parse_yaml(text: str, source: str = "<string>") -> Any:
-    """The YAML document in `text`; ScenarioError "source:line:col: invalid YAML: ..." if it does not parse."""
+    """The YAML document in `text`; ScenarioError "source:line:col: invalid YAML: ..." if it does not parse, or
+    beyond the limits of `formation_mpc.inputs` (depth, values, aliases)."""
     try:
-        return yaml.load(text, Loader=_Loader)  # _Loader derives from SafeLoader
+        check_yaml_limits(text, source)
+    except UsageError as err:
+        raise ScenarioError(str(err)) from None
+    try:
+        try:
+            return _load(text, _Loader)
+        except yaml.MarkedYAMLError:
+            if _PyLoader is _Loader:
+                raise
+            return _load(text, _PyLoader)  # within the limits: bounded; raises with the clearer message
     except yaml.MarkedYAMLError as err:
         mark = err.problem_mark or err.context_mark
         where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark is not None else source
         problem = err.problem or err.context or "not valid YAML"
         raise ScenarioError(f"{where}: invalid YAML: {problem}") from None
     except yaml.YAMLError as err:
-        raise ScenarioError(f"{source}: invalid YAML: {err}") from None
+        raise ScenarioError(f"{source}: invalid YAML: {show(str(err))}") from None
+    except (ValueError, OverflowError) as err:  # e.g. an integer of more digits than Python converts
+        raise ScenarioError(f"{source}: invalid YAML value: {show(str(err))}") from None
 
 
 # --------------------------------------------------------------------------------------------- built-ins
@@ -181,7 +206,8 @@ def _paths_touch(error_path: str, override_path: str) -> bool:
 def read_raw(name_or_path: str) -> tuple[dict[str, Any], str, Path | None]:
     """(mapping, source label, folder) of a built-in name or a YAML file; ScenarioError if unreadable."""
     path = Path(name_or_path).expanduser()
-    is_file_like = path.suffix.lower() in _SUFFIXES or path.is_file()
+    exists = os.path.lexists(path)
+    is_file_like = path.suffix.lower() in _SUFFIXES or (exists and not path.is_dir())
     folder: Path | None
     if path.is_dir():
         raise ScenarioError(f"scenario path {str(path)!r} is a folder; give a .yaml file or a built-in name")
@@ -189,12 +215,9 @@ def read_raw(name_or_path: str) -> tuple[dict[str, Any], str, Path | None]:
         text, source, folder = builtin_text(name_or_path), f"{name_or_path}.yaml", None
     else:
         try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ScenarioError(f"scenario file {str(path)!r} not found") from None
-        except (OSError, UnicodeDecodeError) as err:
-            reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-            raise ScenarioError(f"cannot read scenario file {str(path)!r}: {reason}") from None
+            text = read_user_file(path, "scenario file")
+        except UsageError as err:
+            raise ScenarioError(str(err)) from None
         source, folder = str(path), path.parent
     raw = parse_yaml(text, source)
     if raw is None:
@@ -232,3 +255,40 @@ def scenario_from_dict(raw: Mapping[str, Any], overrides: Iterable[str] = ()) ->
 def with_overrides(scenario: Scenario, overrides: Iterable[str]) -> Scenario:
     """A copy of `scenario` with "a.b=value" overrides applied and validated again."""
     return parse_scenario(apply_overrides(scenario.to_dict(), overrides))
+
+
+# ---------------------------------------------------------------------------------------------- run plans
+
+#: Largest log a run may keep in memory and write (run.npz before compression) [bytes]: 2 GiB.
+MAX_LOG_BYTES = 2 << 30
+
+
+def log_bytes(scenario: Scenario, log_every: int | None = None) -> int:
+    """Bytes of the arrays a run of `scenario` logs (poses, inputs, desired points per logged step; θ and the
+    leader estimate per cycle), logging every `log_every`-th plant step (default world.log_every)."""
+    every = log_every or scenario.world.log_every
+    n = scenario.n_agents
+    steps = math.ceil(scenario.world.duration / scenario.world.plant_dt - 1e-9)
+    rows = steps // every + 2
+    cycles = math.ceil(scenario.world.duration / scenario.mpc.delta_execute - 1e-9)
+    return 8 * (rows * (7 * n + 3) + cycles * (7 * n + 12))
+
+
+def check_run_plan(scenario: Scenario, log_every: int | None = None) -> None:
+    """Refuses (LimitError, one line) before it starts a run whose results cannot be produced: logs beyond
+    MAX_LOG_BYTES (the message names the log_every that fits), or one agent (the formation measure needs two)."""
+    if scenario.n_agents < 2:
+        raise ScenarioError(
+            "formation.count = 1: a run needs at least 2 agents (the formation error compares the team's shape "
+            "with the formation's); a single robot can run as `formation-mpc node`",
+            "formation.count",
+        )
+    size = log_bytes(scenario, log_every)
+    if size > MAX_LOG_BYTES:
+        every = log_every or scenario.world.log_every
+        fit = every * math.ceil(size / MAX_LOG_BYTES)
+        raise LimitError(
+            f"a run of {scenario.n_agents} agents over {scenario.world.duration:g} s logging every {every} plant "
+            f"step(s) keeps {size / 2**30:.1f} GiB of logs, more than the {MAX_LOG_BYTES / 2**30:g} GiB allowed: "
+            f"log less often (world.log_every or --log-every {fit}) or shorten world.duration"
+        )

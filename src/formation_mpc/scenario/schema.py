@@ -37,6 +37,9 @@ SHAPE_NAMES = (*formation_shapes.SHAPES, "offsets")
 OPTIMIZER_METHODS = ("pi", "centralized")
 GRAPH_KINDS = ("range", "knn", "complete", "file")
 
+#: Largest team a scenario may describe (the built-in scale-demo has 1,000 robots; every agent costs a rollout
+#: per round, and the logs grow with the team).
+MAX_AGENTS = 10_000
 #: Number of agents of formation shapes whose size is fixed.
 _FIXED_SIZE = {"gt": 16}
 _FIELD_DEFAULTS = FieldParams()
@@ -322,20 +325,60 @@ _MISSING: Any = object()
 
 
 def show(value: Any, limit: int = 80) -> str:
-    """A value as a short one-line YAML-like string, for error messages."""
-    if value is None:
-        text = "null"
-    elif isinstance(value, bool):
-        text = "true" if value else "false"
-    elif isinstance(value, str):
-        text = repr(value)
-    elif isinstance(value, Mapping):
-        text = "{" + ", ".join(f"{k}: {show(v, limit)}" for k, v in value.items()) + "}"
-    elif isinstance(value, list | tuple):
-        text = "[" + ", ".join(show(v, limit) for v in value) + "]"
-    else:
-        text = repr(value)
-    text = " ".join(text.split())
+    """A value as a short one-line YAML-like string, for error messages.
+
+    The cost is bounded by `limit`, whatever the value: rendering stops once the text is longer than the limit
+    (a YAML alias tree that expands to billions of values, a 10 MB string or a 5,000-digit integer renders in
+    microseconds), and nesting deeper than 20 shows as "...".
+    """
+    parts: list[str] = []
+    budget = [limit + 1]
+
+    def emit(text: str) -> None:
+        parts.append(text)
+        budget[0] -= len(text)
+
+    def walk(v: Any, depth: int) -> None:
+        if budget[0] <= 0:
+            return
+        if depth > 20:
+            emit("...")
+        elif v is None:
+            emit("null")
+        elif isinstance(v, bool):
+            emit("true" if v else "false")
+        elif isinstance(v, str):
+            emit(repr(v[: budget[0] + 2]))
+        elif isinstance(v, int) and v.bit_length() > 4000:  # str() of it is slow, and refused past 4300 digits
+            emit(f"<an integer of about {int(v.bit_length() * 0.30103) + 1} digits>")
+        elif isinstance(v, Mapping):
+            emit("{")
+            for k, (key, item) in enumerate(v.items()):
+                if budget[0] <= 0:
+                    break
+                if k:
+                    emit(", ")
+                if isinstance(key, str):
+                    emit(key[: budget[0] + 1])
+                else:
+                    walk(key, depth + 1)
+                emit(": ")
+                walk(item, depth + 1)
+            emit("}")
+        elif isinstance(v, list | tuple):
+            emit("[")
+            for k, item in enumerate(v):
+                if budget[0] <= 0:
+                    break
+                if k:
+                    emit(", ")
+                walk(item, depth + 1)
+            emit("]")
+        else:
+            emit(repr(v)[: budget[0] + 1])
+
+    walk(value, 0)
+    text = " ".join("".join(parts).split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -441,7 +484,10 @@ def number(
     allowed = f"must be a number {rule}".rstrip() if rule else "must be a number"
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _fail(path, value, allowed)
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond the float range
+        x = math.inf
     if not math.isfinite(x):
         raise _fail(path, value, f"must be a finite number{' ' + rule if rule else ''}")
     bad = (gt is not None and not x > gt) or (ge is not None and not x >= ge)
@@ -463,6 +509,8 @@ def integer(value: Any, path: str, *, ge: int | None = None) -> int:
     allowed = f"must be an integer >= {ge}" if ge is not None else "must be an integer"
     if isinstance(value, bool) or not isinstance(value, int) or (ge is not None and value < ge):
         raise _fail(path, value, allowed)
+    if abs(value) >= 2**63:
+        raise _fail(path, value, f"{allowed} and below 2^63")
     return int(value)
 
 
@@ -608,6 +656,8 @@ def _formation(raw: Any) -> Formation:
     gamma_desired = s.number("gamma_desired", gt=0.0)
     count_path = s.path_of("count")
     count = integer(s.raw["count"], count_path, ge=1) if s.has("count") else None
+    if count is not None and count > MAX_AGENTS:
+        raise _fail(count_path, count, f"is more than the {MAX_AGENTS} agents a scenario may have (schema.MAX_AGENTS)")
     offsets = None
     if shape == "offsets":
         if not s.has("offsets"):
@@ -616,6 +666,8 @@ def _formation(raw: Any) -> Formation:
             )
         path = s.path_of("offsets")
         rows = a_list(s.raw["offsets"], path, "points [x, y]")
+        if len(rows) > MAX_AGENTS:
+            raise _fail(path, rows, f"has {len(rows)} points, more than the {MAX_AGENTS} agents allowed")
         if not rows:
             raise _fail(path, rows, "must be a non-empty list of points [x, y] (an empty formation has no agents)")
         offsets = tuple(pair(r, f"{path}[{i}]") for i, r in enumerate(rows))
@@ -648,6 +700,8 @@ def _agents(raw: Any, n_offsets: int) -> Agents:
     count = n_offsets
     if s.has("count"):
         count = integer(s.raw["count"], s.path_of("count"), ge=1)
+        if count > MAX_AGENTS:
+            raise _fail(s.path_of("count"), count, f"is more than the {MAX_AGENTS} agents a scenario may have")
         if count != n_offsets:
             raise _fail(s.path_of("count"), count, f"must equal the number of formation offsets ({n_offsets})")
     path = s.path_of("initial")
@@ -835,6 +889,26 @@ def _check_obstacle_gaps(obstacles: NDArray[np.float64], margin: float) -> None:
         )
 
 
+#: Start positions closer than this [m] count as one: two robots cannot share a place.
+MIN_START_SEPARATION = 1e-3
+
+
+def _check_distinct_starts(starts: NDArray[np.float64], from_formation: bool) -> None:
+    if starts.shape[0] < 2:
+        return
+    from scipy.spatial import cKDTree
+
+    pairs = sorted(cKDTree(starts).query_pairs(MIN_START_SEPARATION))
+    if pairs:
+        i, j = pairs[0]
+        at = show(starts[i].round(4).tolist())
+        fix = "give formation distinct offsets" if from_formation else "give each agent its own start pose"
+        raise ScenarioError(
+            f"agents.initial: agents {i} and {j} both start at {at} (closer than {MIN_START_SEPARATION:g} m); {fix}",
+            "agents.initial",
+        )
+
+
 def _check_together(sc: Scenario) -> None:
     """Checks that involve several sections: free parameters within bounds, starts clear and inside the arena."""
     bounds = sc.bounds_array()
@@ -859,6 +933,16 @@ def _check_together(sc: Scenario) -> None:
                 f"agents.initial: agent {i} starts at {at}, inside obstacles[{o}]; {fix}", "agents.initial"
             )
     _check_obstacle_gaps(obstacles, sc.field.margin)
+    _check_distinct_starts(starts, from_formation)
+    if obstacles.shape[0]:
+        wp = np.asarray(sc.waypoints.points, dtype=float).reshape(-1, 2)
+        inside = np.linalg.norm(wp[:, None, :] - obstacles[None, :, :2], axis=-1) <= obstacles[None, :, 2]
+        if inside.any():
+            i, o = (int(k) for k in np.argwhere(inside)[0])
+            c, r = obstacles[o, :2].round(3).tolist(), float(obstacles[o, 2])
+            raise _fail(f"waypoints.points[{i}]", list(sc.waypoints.points[i]),
+                        f"lies inside obstacles[{o}] (center {show(c)}, radius {r:g}): the leader can never reach "
+                        "it; move the waypoint or the obstacle")  # fmt: skip
     if sc.world.bounds is not None:
         xmin, xmax, ymin, ymax = sc.world.bounds
         box = f"world.bounds = {show(list(sc.world.bounds))}"

@@ -79,7 +79,15 @@ def animate_run(
         raise UsageError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fps < 1:
         raise UsageError(f"fps must be ≥ 1, got {fps}")
+    from formation_mpc.inputs import check_output_dir
+
     arrays, meta = read_run(run_dir)
+    out = Path(out_path)
+    if out.is_dir():
+        raise UsageError(
+            f"--out {str(out)!r} is a folder; give the animation's file name, e.g. {str(out / 'run.gif')!r}"
+        )
+    check_output_dir(out.parent)
     writer = _mp4_writer(fps) if fmt == "mp4" else PillowWriter(fps=fps)
     time = np.asarray(arrays["time"], dtype=float)
     poses = np.asarray(arrays["poses"], dtype=float)
@@ -109,7 +117,6 @@ def animate_run(
     ax.legend(loc="upper right", fontsize="small")
     title = ax.set_title("")
 
-    out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     from formation_mpc.progress import bar
 

@@ -18,7 +18,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Polygon
 from numpy.typing import NDArray
 
-from formation_mpc.errors import RunFileError
+from formation_mpc.errors import RunFileError, UsageError
 from formation_mpc.metrics import formation_error
 
 Arrays = Mapping[str, NDArray[Any]]
@@ -35,10 +35,9 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, An
 
     Raises ValueError with a one-line message when the directory, a file or an array is missing or unreadable.
     """
-    import json
     import zipfile
 
-    from formation_mpc.io import load_run
+    from formation_mpc.io import check_run, load_run
 
     path = Path(run_dir)
     hint = "(make one with `formation-mpc run SCENARIO --out DIR`)"
@@ -49,13 +48,9 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, An
             raise RunFileError(f"{str(path)!r} is not a run directory: no {name} {hint}")
     try:
         arrays, meta = load_run(path)
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, json.JSONDecodeError) as err:
-        raise RunFileError(f"cannot read the run in {str(path)!r}: {err} {hint}") from None
-    missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
-    if missing:
-        raise RunFileError(f"run.npz in {str(path)!r} lacks arrays {', '.join(missing)} {hint}")
-    if not isinstance(meta, dict) or not isinstance(meta.get("scenario"), dict):
-        raise RunFileError(f"run.json in {str(path)!r} has no 'scenario' object {hint}")
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, RecursionError) as err:
+        raise RunFileError(f"cannot read the run in {str(path)!r}: {str(err)[:200]} {hint}") from None
+    check_run(arrays, meta, repr(str(path)), REQUIRED_ARRAYS)
     return arrays, meta
 
 
@@ -273,12 +268,16 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, fmt: str = 
     snapshot_2 (at 1/3 and 2/3 of the run), fit (Fig. 3 style, at the largest distance to a commanded point),
     as fmt (png, pdf or svg) at dpi; returns the paths written. Raises ValueError for a missing or malformed
     run or an unknown format."""
+    from formation_mpc.inputs import check_output_dir
     from formation_mpc.viz import FORMATS, save_figure
 
     if fmt not in FORMATS:
-        raise ValueError(f"figure format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+        raise UsageError(f"figure format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     arrays, meta = read_run(run_dir)
+    if len({tuple(p) for p in np.asarray(arrays["tau"]).tolist()}) < 2:
+        raise RunFileError(f"{str(run_dir)!r}: the fit figure needs at least 2 agents with distinct offsets (tau)")
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
+    check_output_dir(out)
     r = waypoint_radius(meta)
     files = [save_figure(environment_figure(arrays, r), out / f"environment.{fmt}", dpi)]
     for i, t in enumerate(snapshot_times(arrays), start=1):
