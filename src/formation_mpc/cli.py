@@ -745,7 +745,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     def _term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, _term)  # a terminated launcher stops its processes, as on Ctrl-C
+    previous = signal.signal(signal.SIGTERM, _term)  # a terminated launcher stops its processes, as on Ctrl-C
     try:
         ensure_compiled()
         if args.transport == "inproc":
@@ -761,6 +761,8 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("formation-mpc launch: interrupted; every process it started was stopped", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     s = res.summary
     if args.json:
         print(json.dumps(s))

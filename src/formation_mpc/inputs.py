@@ -39,7 +39,16 @@ MAX_YAML_ALIASES = 100
 
 def read_user_file(path: str | os.PathLike[str], what: str, max_bytes: int = MAX_FILE_BYTES) -> str:
     """The UTF-8 text of the regular file `path`; UsageError naming `what` (e.g. "scenario file") and the path if
-    it is missing, not a regular file, unreadable, larger than max_bytes or not UTF-8.
+    it is missing, not a regular file, unreadable, larger than max_bytes or not UTF-8."""
+    data = read_user_bytes(path, what, max_bytes)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise UsageError(f"cannot read {what} {str(path)!r}: not UTF-8 text (byte {err.start})") from None
+
+
+def read_user_bytes(path: str | os.PathLike[str], what: str, max_bytes: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of the regular file `path`; UsageError as `read_user_file` (except for the UTF-8 check).
 
     Opened non-blocking, so a FIFO put in place between the check and the open does not block either.
     """
@@ -70,10 +79,7 @@ def read_user_file(path: str | os.PathLike[str], what: str, max_bytes: int = MAX
         os.close(fd)
     if total > max_bytes:
         raise LimitError(f"{what} {name!r} grew past {max_bytes} bytes while being read")
-    try:
-        return b"".join(chunks).decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise UsageError(f"cannot read {what} {name!r}: not UTF-8 text (byte {err.start})") from None
+    return b"".join(chunks)
 
 
 def _check_regular(st: os.stat_result, what: str, name: str, max_bytes: int) -> None:
@@ -146,14 +152,17 @@ def check_yaml_limits(text: str, source: str) -> None:
                     f"{source}:{_line(event)}: more than {MAX_YAML_NODES} values in one document "
                     "(formation_mpc.inputs.MAX_YAML_NODES); a scenario needs a few hundred"
                 )
-    except yaml.YAMLError:
+    except yaml.YAMLError as err:
+        if "nesting depth" in str(getattr(err, "problem", "")):  # libyaml's own bound (1,000), met while scanning ahead
+            raise LimitError(f"{source}:{_line(err)}: nested more than {MAX_YAML_DEPTH} lists/mappings deep; "
+                             "a scenario needs 4") from None  # fmt: skip
         return  # reported with its position by the loader that builds the document
     finally:
         loader.dispose()
 
 
 def _line(event: Any) -> str:
-    mark = getattr(event, "start_mark", None)
+    mark = getattr(event, "start_mark", None) or getattr(event, "problem_mark", None)
     return f"{mark.line + 1}:{mark.column + 1}" if mark is not None else "?"
 
 
@@ -169,6 +178,7 @@ __all__ = [
     "MAX_YAML_NODES",
     "check_output_dir",
     "check_yaml_limits",
+    "read_user_bytes",
     "read_user_file",
     "safe_loader_class",
 ]

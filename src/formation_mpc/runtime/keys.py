@@ -12,7 +12,6 @@ import os
 import secrets
 import string
 from collections.abc import Mapping
-from pathlib import Path
 
 from formation_mpc.errors import UsageError
 from formation_mpc.runtime.messages import MIN_KEY_BYTES
@@ -47,10 +46,12 @@ def _parse_file(content: bytes, source: str) -> bytes:
 
 def load_key_file(path: str | os.PathLike[str]) -> bytes:
     """Returns the team key stored in the file `path` (hex or raw bytes, at least MIN_KEY_BYTES bytes)."""
+    from formation_mpc.inputs import read_user_bytes
+
     try:
-        content = Path(path).read_bytes()
-    except OSError as exc:
-        raise TeamKeyError(f"cannot read team key file {str(path)!r}: {exc.strerror or exc}") from None
+        content = read_user_bytes(path, "team key file", max_bytes=4096)
+    except UsageError as exc:  # missing, a FIFO or device (which would block or never end), too big
+        raise TeamKeyError(f"cannot read {exc}") from None
     return _parse_file(content, f"key file {str(path)!r}")
 
 

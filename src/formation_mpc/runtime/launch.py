@@ -507,6 +507,8 @@ def node_main(args: Any) -> int:
     scn = load_scenario(args.scenario, list(args.overrides))
     start = resolve_start(args.start_at, scn.world.start_time)
     setup = TeamSetup.from_scenario(scn)
+    if args.id >= setup.n_agents:
+        raise UsageError(f"--id {args.id} is outside 0..{setup.n_agents - 1} for this scenario")
     key = load_team_key(args.key_file)
     log_f = open(args.log, "a") if args.log else None  # noqa: SIM115 - closed in finally
 

@@ -84,6 +84,8 @@ def parse_yaml(text: str, source: str = "<string>") -> Any:
         raise ScenarioError(f"{source}: invalid YAML: {show(str(err))}") from None
     except (ValueError, OverflowError) as err:  # e.g. an integer of more digits than Python converts
         raise ScenarioError(f"{source}: invalid YAML value: {show(str(err))}") from None
+    except RecursionError:  # not expected within the depth limit; kept one line all the same
+        raise ScenarioError(f"{source}: nested too deeply") from None
 
 
 # --------------------------------------------------------------------------------------------- built-ins
@@ -119,7 +121,8 @@ def _parse_path(path: str, text: str) -> list[str | int]:
         m = _STEP.fullmatch(part)
         if m is None:
             raise ScenarioError(
-                f"bad override {text!r}: {path!r} is not a field path like mpc.weights.goal or obstacles[0].radius"
+                f"bad override {show(text, 60)}: {show(path, 40)} is not a field path like mpc.weights.goal or "
+                "obstacles[0].radius"
             )
         steps.append(m.group(1))
         steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
@@ -138,12 +141,12 @@ def split_override(text: str) -> tuple[str, Any]:
     path, eq, value = text.partition("=")
     path = path.strip()
     if not eq or not path:
-        raise ScenarioError(f"bad override {text!r}: expected KEY=VALUE, e.g. mpc.horizon=4.0 or obstacles=[]")
+        raise ScenarioError(f"bad override {show(text, 60)}: expected KEY=VALUE, e.g. mpc.horizon=4.0 or obstacles=[]")
     _parse_path(path, text)
     try:
         parsed = parse_yaml(value, "value")
     except ScenarioError as err:
-        raise ScenarioError(f"bad override {text!r}: the value is not a YAML value ({err})", path) from None
+        raise ScenarioError(f"bad override {show(text, 60)}: the value is not a YAML value ({err})", path) from None
     return path, parsed
 
 
@@ -243,7 +246,7 @@ def load_scenario(name_or_path: str, overrides: Iterable[str] = ()) -> Scenario:
         if err.path is not None:
             for text in reversed(overrides):
                 if _paths_touch(err.path, split_override(text)[0]):
-                    raise ScenarioError(f"{err} (from --set {text})", err.path) from None
+                    raise ScenarioError(f"{err} (from --set {show(text, 60)[1:-1]})", err.path) from None
         raise ScenarioError(f"{source}: {err}", err.path) from None
 
 
@@ -275,14 +278,19 @@ def log_bytes(scenario: Scenario, log_every: int | None = None) -> int:
 
 
 def check_run_plan(scenario: Scenario, log_every: int | None = None) -> None:
-    """Refuses (LimitError, one line) before it starts a run whose results cannot be produced: logs beyond
-    MAX_LOG_BYTES (the message names the log_every that fits), or one agent (the formation measure needs two)."""
+    """Refuses (a one-line UsageError) before it starts a run whose results cannot be produced: one agent (the
+    formation measure needs two), a malformed graph.file edge list, or logs beyond MAX_LOG_BYTES (LimitError; the
+    message names the log_every that fits)."""
     if scenario.n_agents < 2:
         raise ScenarioError(
             "formation.count = 1: a run needs at least 2 agents (the formation error compares the team's shape "
             "with the formation's); a single robot can run as `formation-mpc node`",
             "formation.count",
         )
+    if scenario.graph.kind == "file" and scenario.graph.file is not None:
+        from formation_mpc.graph import load_edge_list
+
+        load_edge_list(scenario.graph.file, scenario.n_agents)  # a bad edge list is found before the run
     size = log_bytes(scenario, log_every)
     if size > MAX_LOG_BYTES:
         every = log_every or scenario.world.log_every

@@ -849,6 +849,10 @@ def _graph(raw: Any, base_dir: str | Path | None) -> GraphSettings:
         resolved = Path(file_raw).expanduser()
         if not resolved.is_absolute() and base_dir is not None:
             resolved = Path(base_dir) / resolved
+        if resolved.exists() and not resolved.is_file():
+            raise _fail(
+                s.path_of("file"), file_raw, "is not a regular file (a folder, FIFO or device); give an edge list"
+            )
         if not resolved.is_file():
             where = f"; relative paths are read from {base_dir}" if base_dir is not None else ""
             raise _fail(s.path_of("file"), file_raw, f"file not found{where}")
