@@ -136,20 +136,32 @@ def test_result_to_dict_is_json():
 def test_heading_figure_structure():
     res = an.analyze_heading(0.5, 0.1, 5.0, n_e0=37)
     fig = heading_figure(res)
-    ax_v, ax_t = fig.axes
-    assert "e" in ax_v.get_xlabel()
+    ax_v, ax_vdot, ax_t = fig.axes  # V and V̇ on separate axes sharing e, then the convergence time
+    assert "e" in ax_vdot.get_xlabel()
+    assert ax_v.get_ylabel() == "V [-]"
+    assert ax_vdot.get_ylabel() == "V̇ [1/s]"
     assert "e_0" in ax_t.get_xlabel()
-    labels = [line.get_label() for line in ax_v.get_lines()]
-    assert "V = 1 − cos e" in labels
-    assert "V̇" in labels
-    shaded = [p for p in ax_v.patches if isinstance(p, Polygon | Rectangle)]
-    assert len(shaded) == 1
-    span = shaded[0]
-    xs = span.get_xy()[:, 0] if isinstance(span, Polygon) else [span.get_x(), span.get_x() + span.get_width()]
-    assert min(xs) == pytest.approx(-math.pi / 2)
-    assert max(xs) == pytest.approx(math.pi)
+    assert "V = 1 − cos e" in [line.get_label() for line in ax_v.get_lines()]
+    assert "V̇" in [line.get_label() for line in ax_vdot.get_lines()]
+    for ax in (ax_v, ax_vdot):
+        shaded = [p for p in ax.patches if isinstance(p, Polygon | Rectangle)]
+        assert len(shaded) == 1
+        span = shaded[0]
+        xs = span.get_xy()[:, 0] if isinstance(span, Polygon) else [span.get_x(), span.get_x() + span.get_width()]
+        assert min(xs) == pytest.approx(-math.pi / 2)
+        assert max(xs) == pytest.approx(math.pi)
+    # the paper's case: its stated end −1.79 is marked, with V̇ > 0 there
+    marks = [line for line in ax_vdot.get_lines() if line.get_gid() == "paper-point"]
+    assert len(marks) == 1
+    assert marks[0].get_xdata()[0] == -1.79
+    assert marks[0].get_ydata()[0] > 1.0
+    legend = [t.get_text() for t in ax_v.get_legend().get_texts()]
+    assert "the paper's stated end −1.79" in legend
+    assert ax_v.get_legend().get_bbox_to_anchor().y0 >= ax_v.get_window_extent().y1 - 1  # above the data
     curve = next(line for line in ax_t.get_lines() if line.get_label() == "t_conv")
     assert len(curve.get_xdata()) == 36  # the start at e* is left out
+    other = heading_figure(an.analyze_heading(0.5, 0.1, 100.0, n_e0=37))
+    assert not [line for line in other.axes[1].get_lines() if line.get_gid() == "paper-point"]  # not the paper's case
 
 
 def test_tracking_figure_structure():

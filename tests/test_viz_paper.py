@@ -105,12 +105,18 @@ def test_fit_figure_draws_actual_desired_and_fitted(run: tuple[dict, dict]) -> N
     assert len(ax.get_legend().get_texts()) == 3
 
 
-def test_fig4_row_has_four_panels(run: tuple[dict, dict]) -> None:
+def test_fig4_row_has_four_panels_and_one_legend_below(run: tuple[dict, dict]) -> None:
     arrays, meta = run
     times = vp.snapshot_times(arrays)
     assert times == pytest.approx([arrays["time"][-1] / 3, 2 * arrays["time"][-1] / 3])
     fig = vp.fig4_row_figure(arrays, vp.waypoint_radius(meta), times, [("a", 1.0, 0.5), ("b", 0.5, 0.1)])
     assert len(fig.axes) == 4
+    (legend,) = fig.legends
+    fig.canvas.draw()
+    assert legend.get_window_extent().y1 <= min(ax.get_window_extent().y0 for ax in fig.axes)  # below the data
+    assert {"obstacle", "agent", "desired point", "agent path", "active waypoint"} <= {
+        t.get_text() for t in legend.get_texts()
+    }
 
 
 def test_plot_run_writes_figures(run_dir: Path, tmp_path: Path) -> None:
@@ -178,3 +184,94 @@ def test_cli_plot_and_animate(run_dir: Path, tmp_path: Path, capsys: pytest.Capt
         err = capsys.readouterr().err
         assert err.count("\n") == 1
         assert "formation-mpc run" in err
+
+
+def _legend_outside_axes(ax) -> bool:
+    fig = ax.figure
+    fig.canvas.draw()
+    leg = ax.get_legend().get_window_extent()
+    box = ax.get_window_extent()
+    return leg.x0 >= box.x1 - 1 or leg.y0 >= box.y1 - 1  # right of the axes or above them
+
+
+def test_snapshot_shows_paths_desired_points_links_and_the_active_waypoint(run: tuple[dict, dict]) -> None:
+    arrays, meta = run
+    t = float(arrays["time"][-1])
+    fig = vp.snapshot_figure(arrays, t, vp.waypoint_radius(meta), comm_range=vp.comm_range(meta))
+    (ax,) = fig.axes
+    k = vp.time_index(arrays, t)
+    n = arrays["poses"].shape[1]
+    (trail,) = [c for c in ax.collections if c.get_gid() == "trail"]
+    paths = trail.get_segments()
+    assert len(paths) == n
+    np.testing.assert_allclose([p[-1] for p in paths], arrays["poses"][k, :, :2])  # each ends at its agent
+    assert len(paths[0]) == k + 1
+    (desired,) = [line for line in ax.get_lines() if line.get_gid() == "desired"]
+    np.testing.assert_allclose(np.asarray(desired.get_xydata()), arrays["desired"][k])
+    (links,) = [c for c in ax.collections if c.get_gid() == "links"]
+    assert len(links.get_segments()) == len(link_segments(arrays["poses"][k, :, :2], vp.comm_range(meta))) > 0
+    active = _gid(ax, "active-waypoint", Circle)
+    assert len(active) == 1
+    c = int(np.searchsorted(arrays["cycle_time"], arrays["time"][k] + 1e-9, side="right"))
+    goal = arrays["waypoints"][arrays["waypoint_index"][min(c, len(arrays["waypoint_index"]) - 1)]]
+    np.testing.assert_allclose(active[0].center, goal)
+    assert len(_gid(ax, "waypoint", Circle)) == arrays["waypoints"].shape[0] - 1
+    assert _legend_outside_axes(ax)
+
+
+def test_bar_chart_is_log_scale_with_value_labels_and_the_papers_value() -> None:
+    trials = [("leader only", 1.41, 0.0537), ("all ones", 0.057, 0.0019)]
+    fig = vp.bars_figure(trials, {"leader only": (1.23, None)})
+    (ax,) = fig.axes
+    assert ax.get_yscale() == "log"
+    texts = [t.get_text() for t in ax.texts]
+    assert {"1.41", "0.0537", "0.057", "0.0019"} <= set(texts)
+    paper = [p for p in ax.patches if p.get_gid() == "paper-value"]
+    assert len(paper) == 1
+    assert paper[0].get_height() == 1.23
+    assert paper[0].get_x() + paper[0].get_width() <= ax.patches[0].get_x() + 1e-9  # beside ours, to the left
+    assert "paper\n1.23" in texts
+    assert "the paper's value" in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert _legend_outside_axes(ax)
+
+
+def test_a_large_team_is_drawn_readably() -> None:
+    """A 20 x 20 grid of agents 0.3 m apart: one collection of small triangles, obstacles above them, no links
+    or paths, and a close-up panel with outlined triangles."""
+    g = np.stack(np.meshgrid(np.arange(20) * 0.3, np.arange(20) * 0.3), axis=-1).reshape(-1, 2)
+    t = np.array([0.0, 0.1, 0.2])
+    poses = np.concatenate([np.repeat(g[None], 3, 0), np.zeros((3, 400, 1))], axis=-1)
+    poses[:, :, 0] += t[:, None]
+    arrays = {"time": t, "poses": poses, "desired": poses[:, :, :2], "cycle_time": t[1:],
+              "leader": np.zeros((2, 400, 3)), "tau": g, "obstacles": np.array([[3.0, 3.0, 0.5]]),
+              "waypoints": np.array([[10.0, 3.0]]), "waypoint_index": np.zeros(2, dtype=np.int64)}  # fmt: skip
+    assert vp.is_large(arrays)
+    assert vp.agent_size(arrays) == pytest.approx(0.8 * 0.3)
+    fig = vp.snapshot_figure(arrays, 0.2, 0.5, comm_range=1.0)
+    main, zoom = fig.axes
+    (agents,) = [c for c in main.collections if c.get_gid() == "agents"]
+    assert len(agents.get_paths()) == 400
+    assert not [c for c in main.collections if c.get_gid() in ("links", "trail")]
+    (obstacle,) = _gid(main, "obstacle", Circle)
+    assert obstacle.get_zorder() > agents.get_zorder()
+    assert zoom.get_title().startswith("close-up:")
+    assert 0 < len([p for p in zoom.patches if isinstance(p, Polygon)]) < 400
+
+
+@pytest.mark.parametrize(("fmt", "magic"), [("pdf", b"%PDF"), ("svg", b"<?xml")])
+def test_plot_writes_the_format_asked_for(run_dir: Path, tmp_path: Path, fmt: str, magic: bytes) -> None:
+    from formation_mpc.cli import main
+
+    assert main(["plot", str(run_dir), "--format", fmt, "--out", str(tmp_path)]) == 0
+    files = sorted(tmp_path.iterdir())
+    assert [f.name for f in files] == [f"{n}.{fmt}" for n in ("environment", "fit", "snapshot_1", "snapshot_2")]
+    assert all(f.read_bytes().startswith(magic) for f in files)
+
+
+def test_dpi_sets_the_png_size(run_dir: Path, tmp_path: Path) -> None:
+    from formation_mpc.cli import main
+
+    for dpi in (50, 100):
+        assert main(["plot", str(run_dir), "--dpi", str(dpi), "--out", str(tmp_path / str(dpi))]) == 0
+    with Image.open(tmp_path / "50" / "fit.png") as a, Image.open(tmp_path / "100" / "fit.png") as b:
+        assert b.size[0] == pytest.approx(2 * a.size[0], abs=2)

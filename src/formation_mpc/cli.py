@@ -241,6 +241,7 @@ def _add_demo(sub: Any) -> None:
     p.add_argument("--out", type=Path, default=None, help="output directory (default results/demo-<date>-<time>)")
     p.add_argument("--duration", type=positive_float, default=None, help="cut every trial to this many seconds")
     _add_force(p)
+    _add_figure_format(p)
     p.set_defaults(func=_cmd_demo)
 
 
@@ -248,7 +249,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from formation_mpc.demo import run_demo
     from formation_mpc.io import default_out_dir
 
-    run_demo(args.out if args.out is not None else default_out_dir("demo"), duration=args.duration, force=args.force)
+    run_demo(args.out if args.out is not None else default_out_dir("demo"), duration=args.duration, force=args.force,
+             fmt=args.format, dpi=args.dpi)  # fmt: skip
     return 0
 
 
@@ -431,6 +433,7 @@ def _add_reproduce(sub: Any) -> None:
     _add_force(p)
     p.add_argument("--duration", type=positive_float, default=None,
                    help="cut every run to this many seconds (a quick check; default: the scenarios' own)")  # fmt: skip
+    _add_figure_format(p)
     p.add_argument("--sensitivity", action="store_true",
                    help="instead: test the headline claim (all ones beats leader only on max and mean error, "
                    "both reach the last waypoint) over one-at-a-time variations of the settings; writes "
@@ -451,7 +454,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     if args.vary:
         raise UsageError("--vary goes with --sensitivity")
     reproduce(args.out if args.out is not None else default_out_dir("reproduce"), duration=args.duration,
-              force=args.force)  # fmt: skip
+              force=args.force, fmt=args.format, dpi=args.dpi)  # fmt: skip
     return 0
 
 

@@ -28,14 +28,16 @@ START = (-1.5, -0.5, math.pi / 2.0)
 LIMITS = (0.1, 1.5, 1.0, 4.0)
 
 
-def run_demo(out_dir: str | Path, duration: float | None = None, force: bool = False) -> dict[str, Any]:
+def run_demo(
+    out_dir: str | Path, duration: float | None = None, force: bool = False, fmt: str = "png", dpi: int = 150
+) -> dict[str, Any]:
     """The paper's trials (`reproduce.reproduce` into out_dir) and `section_two` into out_dir/section2;
     returns {"rows": the trials' rows, "section2": section_two's summary}. duration [s] shortens every trial."""
     from formation_mpc.reproduce import reproduce
 
     out = Path(out_dir)
-    rows = reproduce(out, duration=duration, force=force)
-    sec2 = section_two(out / "section2")
+    rows = reproduce(out, duration=duration, force=force, fmt=fmt, dpi=dpi)
+    sec2 = section_two(out / "section2", fmt=fmt, dpi=dpi)
     for line in sec2["report"]:
         print(line)
     print(f"wrote {len(sec2['files'])} files into {out / 'section2'}")

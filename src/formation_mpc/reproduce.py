@@ -118,9 +118,10 @@ def table_lines(rows: Sequence[dict[str, Any]], markdown: bool = False) -> list[
 
 
 def write_figures(formation_dir: Path, formation: str, fmt: str = "png", dpi: int = 150) -> list[Path]:
-    """The figures of one formation from its trial runs in formation_dir/<trial>/: fig4_row.png and its panels
-    (environment, two snapshots at 1/3 and 2/3 of the "all ones" run, bar chart) and fig3_fit.png (at the
-    largest distance to a commanded point in "all ones"); returns the paths."""
+    """The figures of one formation from its trial runs in formation_dir/<trial>/, into formation_dir/figures:
+    fig4_row (environment, two snapshots at 1/3 and 2/3 of the "all ones" run, bar chart with the paper's
+    stated values), its panels (environment, snapshot_1, snapshot_2, bars), snapshots (both trials at those
+    times) and fig3_fit (at the largest distance to a commanded point in "all ones"); returns the paths."""
     from formation_mpc.progress import bar
     from formation_mpc.viz import paper as vp
     from formation_mpc.viz import save_figure
@@ -129,19 +130,25 @@ def write_figures(formation_dir: Path, formation: str, fmt: str = "png", dpi: in
     summaries = {t: json.loads((formation_dir / t / "summary.json").read_text()) for t in TRIALS}
     bars = [(TRIAL_LABELS[t], float(s["formation_max_distance_m"]), float(s["formation_mean_distance_m"]))
             for t, s in summaries.items()]  # fmt: skip
+    paper = {TRIAL_LABELS[t]: (v.get("max_distance_m"), v.get("mean_distance_m"))
+             for (f, t), v in PAPER_VALUES.items() if f == formation}  # fmt: skip
     arrays, meta = runs["all-ones"]
     r = vp.waypoint_radius(meta)
+    links = vp.comm_range(meta)
     times = vp.snapshot_times(arrays)
     figs = formation_dir / "figures"
 
     def row() -> Any:
-        fig = vp.fig4_row_figure(arrays, r, times, bars)
-        fig.suptitle(f"{formation}: Fig. 4 row (environment and snapshots of 'all ones')")
+        fig = vp.fig4_row_figure(arrays, r, times, bars, paper, comm_range=links)
+        fig.suptitle(f"{formation}: environment, snapshots of 'all ones' and the formation error of both trials")
         return fig
 
+    both = {TRIAL_LABELS[t]: runs[t][0] for t in TRIALS}
     todo: list[tuple[str, Any]] = [("fig4_row", row), ("environment", lambda: vp.environment_figure(arrays, r))]
-    todo += [(f"snapshot_{i}", lambda t=t: vp.snapshot_figure(arrays, t, r)) for i, t in enumerate(times, start=1)]
-    todo += [("bars", lambda: vp.bars_figure(bars)),
+    todo += [(f"snapshot_{i}", lambda t=t: vp.snapshot_figure(arrays, t, r, comm_range=links))
+             for i, t in enumerate(times, start=1)]  # fmt: skip
+    todo += [("snapshots", lambda: vp.snapshots_figure(both, times, r, comm_range=links)),
+             ("bars", lambda: vp.bars_figure(bars, paper)),
              ("fig3_fit", lambda: vp.fit_figure(arrays, vp.largest_naive_error_index(arrays)))]  # fmt: skip
     files = []
     with bar(len(todo), f"{formation} figures", unit=" figures") as shown:
@@ -157,10 +164,13 @@ def reproduce(
     formations: Sequence[str] = FORMATIONS,
     verbose: bool = True,
     force: bool = False,
+    fmt: str = "png",
+    dpi: int = 150,
 ) -> list[dict[str, Any]]:
     """Run the paper's trials and write their figures, results.csv, results.json and README.md into out_dir;
     returns the rows (one per trial, keys `COLUMNS`). duration [s] shortens every run (for a quick check).
-    An out_dir that already holds files needs force (else OutputExistsError, before any work)."""
+    An out_dir that already holds files needs force (else OutputExistsError, before any work). Figures are
+    written as fmt (png, pdf, svg) at dpi."""
     out = Path(out_dir)
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
         raise ValueError(f"duration must be a finite number of seconds > 0, got {duration!r}")
@@ -176,7 +186,7 @@ def reproduce(
             summary, _ = run_scenario(formation, trial_overrides(trial, duration), out / formation / trial,
                                       force=True, label=f"{formation} {trial} ({i}/{n_runs})")  # fmt: skip
             rows.append(_row(formation, trial, summary))
-        figures[formation] = write_figures(out / formation, formation)
+        figures[formation] = write_figures(out / formation, formation, fmt, dpi)
     _write_results(out, rows, figures, duration)
     if verbose:
         print("\n".join(table_lines(rows)))

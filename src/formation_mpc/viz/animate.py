@@ -16,9 +16,10 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from formation_mpc.errors import RunFileError, UsageError
+from formation_mpc.viz import paper as vp
 from formation_mpc.viz.paper import (
-    AGENT_SIZE,
     _world_axes,
+    draw_agents,
     draw_obstacles,
     draw_waypoints,
     leader_path,
@@ -46,12 +47,6 @@ def link_segments(positions: NDArray[np.float64], comm_range: float | None) -> N
     return positions[pairs] if len(pairs) else np.zeros((0, 2, 2))
 
 
-def _comm_range(meta: dict[str, Any]) -> float | None:
-    graph = meta.get("scenario", {}).get("graph") or {}
-    r = graph.get("range")
-    return float(r) if isinstance(r, int | float) and r > 0 else None
-
-
 def _mp4_writer(fps: int) -> Any:
     try:
         import imageio_ffmpeg
@@ -65,7 +60,7 @@ def _mp4_writer(fps: int) -> Any:
 
 
 def animate_run(
-    run_dir: str | Path, out_path: str | Path, fmt: str = "gif", fps: int = 20, max_frames: int = 300, dpi: int = 80
+    run_dir: str | Path, out_path: str | Path, fmt: str = "gif", fps: int = 20, max_frames: int = 300, dpi: int = 100
 ) -> tuple[Path, int]:
     """Render the run in run_dir as an animation at out_path; returns (out_path, frames written).
 
@@ -94,28 +89,44 @@ def animate_run(
     cycle_time = np.asarray(arrays["cycle_time"], dtype=float)
     path = leader_path(arrays)
     leader = np.asarray(arrays["leader"], dtype=float)
-    comm_range = _comm_range(meta)
+    comm_range = vp.comm_range(meta)
     radius = waypoint_radius(meta)
     frames = frame_indices(time.shape[0], max_frames)
 
-    fig = Figure(figsize=(9.0, 4.5), layout="constrained")
+    large = vp.is_large(arrays)
+    size = vp.agent_size(arrays)
+    desired = np.asarray(arrays["desired"], dtype=float)
+    w, h = vp._world_figsize(arrays, radius)
+    fig = Figure(figsize=(w, h), layout="constrained")
     FigureCanvasAgg(fig)  # headless: frames are rendered by Agg whatever the default backend
     ax = fig.subplots()
-    draw_obstacles(ax, arrays["obstacles"])
+    draw_obstacles(ax, arrays["obstacles"], on_top=large)
     draw_waypoints(ax, arrays["waypoints"], radius)
-    _world_axes(ax, arrays, radius)
-    links = LineCollection([], colors="0.6", linewidths=0.8, label="communication link", zorder=2)
-    ax.add_collection(links)
-    (trail,) = ax.plot([], [], "-", color="tab:red", linewidth=1.2, label="leader estimate (path)")
-    (lead,) = ax.plot([], [], "*", color="tab:red", markersize=10, zorder=4)
-    from matplotlib.patches import Polygon
+    from matplotlib.patches import Circle
 
-    agents = [Polygon(triangle(p, AGENT_SIZE), facecolor="tab:blue", edgecolor="k", linewidth=0.6, zorder=5,
-                      label="agent" if i == 0 else None) for i, p in enumerate(poses[0])]  # fmt: skip
-    for a in agents:
-        ax.add_patch(a)
-    ax.legend(loc="upper right", fontsize="small")
+    goal = Circle((np.nan, np.nan), radius, facecolor=vp.COLORS["waypoint"], alpha=0.3, edgecolor=vp.COLORS["waypoint"],
+                  linewidth=2.0, label="active waypoint", zorder=1)  # fmt: skip
+    ax.add_patch(goal)
+    _world_axes(ax, arrays, radius)
+    show_links = comm_range is not None and not large  # a large team's links would cover it all
+    links = LineCollection([], colors="0.3", linewidths=1.2, alpha=0.8, label="communication link", zorder=3.5)
+    if show_links:
+        ax.add_collection(links)
+    dt_logged = float(np.median(np.diff(time))) if time.shape[0] > 1 else 1.0
+    tail = max(1, round(2.0 / max(dt_logged, 1e-9)))  # logged steps in the last 2 s
+    trails = LineCollection([], colors=vp.COLORS["trail"], linewidths=0.8, alpha=0.5, label="last 2 s of path",
+                            zorder=3)  # fmt: skip
+    if not large:
+        ax.add_collection(trails)
+    (trail,) = ax.plot([], [], "-", color=vp.COLORS["leader"], linewidth=1.4, label="leader estimate (path)")
+    (lead,) = ax.plot([], [], "*", color=vp.COLORS["leader"], markersize=12, zorder=6)
+    (want,) = ax.plot([], [], "o", markersize=1.5 if large else 6, markerfacecolor="none", linestyle="none",
+                      markeredgecolor=vp.COLORS["desired"], label="desired point", zorder=4)  # fmt: skip
+    agents = draw_agents(ax, poses[0], size)
+    vp.legend_outside(ax)
     title = ax.set_title("")
+    wp_index = np.asarray(arrays.get("waypoint_index", np.zeros(0, dtype=np.int64)))
+    waypoints = np.asarray(arrays["waypoints"], dtype=float).reshape(-1, 2)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     from formation_mpc.progress import bar
@@ -124,11 +135,22 @@ def animate_run(
         for k in frames:
             shown.update(1)
             pos = poses[k, :, :2]
-            links.set_segments(list(link_segments(pos, comm_range)))
-            for a, p in zip(agents, poses[k], strict=True):
-                a.set_xy(triangle(p, AGENT_SIZE))
+            if show_links:
+                links.set_segments(list(link_segments(pos, comm_range)))
+            if not large:
+                trails.set_segments(list(np.swapaxes(poses[max(0, k - tail) : k + 1, :, :2], 0, 1)))
+            tris = [triangle(p, size) for p in poses[k]]
+            if isinstance(agents, list):
+                for a, tri in zip(agents, tris, strict=True):
+                    a.set_xy(tri)
+            else:
+                agents.set_verts(tris)
+            want.set_data(desired[k, :, 0], desired[k, :, 1])
             c = int(np.searchsorted(cycle_time, time[k] + 1e-9, side="right"))  # cycles switched by now
             trail.set_data(path[:c, 0], path[:c, 1])
+            if wp_index.size and waypoints.size:
+                g = waypoints[int(wp_index[min(c, wp_index.size - 1)])]
+                goal.set_center((float(g[0]), float(g[1])))
             if c > 0:
                 lead.set_data([path[c - 1, 0]], [path[c - 1, 1]])
                 psi = float(np.mean(leader[c - 1, :, 2]))
