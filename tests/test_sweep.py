@@ -173,9 +173,18 @@ def _wait_for_runs(out: Path, proc: subprocess.Popen[str], at_least: int, timeou
     raise AssertionError(f"fewer than {at_least} runs finished within {timeout} s")
 
 
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
 def test_interrupted_sweep_resumes_where_it_stopped(tmp_path: Path) -> None:
-    """SIGINT (exit 130, one line), then SIGKILL of the whole process group; each rerun runs only the runs
-    without a finished folder and leaves the finished ones untouched."""
+    """SIGINT to the process group (as Ctrl-C: exit 130, one line), then SIGKILL of the sweep process alone (its
+    pool workers end by themselves); each rerun runs only the runs without a finished folder and leaves the
+    finished ones untouched."""
     out = tmp_path / "sw"
     argv = [sys.executable, "-m", "formation_mpc.cli", "sweep", "paper-line", "--grid",
             "mpc.horizon=2.4,2.8,3.2,3.6,4,4.4,4.8,5.2", "--set", "world.duration=3", *TINY[2:],
@@ -194,11 +203,19 @@ def test_interrupted_sweep_resumes_where_it_stopped(tmp_path: Path) -> None:
                                 start_new_session=True)  # fmt: skip
         try:
             _wait_for_runs(out, proc, max(after, len(stamps) + 1), timeout=60)
-            os.killpg(proc.pid, sig)
+            if sig == signal.SIGINT:
+                os.killpg(proc.pid, sig)
+            else:
+                os.kill(proc.pid, sig)
             stdout, _ = proc.communicate(timeout=30)
+            end = time.monotonic() + 20
+            while _group_alive(proc.pid) and time.monotonic() < end:  # the workers it started end too
+                time.sleep(0.05)
+            assert not _group_alive(proc.pid), "a pool worker outlived the killed sweep"
         finally:
-            if proc.poll() is None:
+            if _group_alive(proc.pid):
                 os.killpg(proc.pid, signal.SIGKILL)
+            if proc.poll() is None:
                 proc.wait(timeout=10)
         done_before = len(stamps)
         assert f"{done_before} already done, {total - done_before} to run" in stdout

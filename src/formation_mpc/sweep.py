@@ -26,6 +26,7 @@ import multiprocessing
 import os
 import re
 import shutil
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -381,9 +382,22 @@ def _wipe(out: Path) -> None:
 # --------------------------------------------------------------------------------------------- executors
 
 
+def _exit_with_parent(parent: int, period: float = 0.5) -> None:
+    """Pool worker initializer: end this process when the sweep that started it is gone (a killed sweep's
+    workers would otherwise wait for work forever); the next sweep removes the run it left half-written."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _local_jobs(jobs: int) -> tuple[Callable[..., Future], Callable[[], None], int]:
     ctx = multiprocessing.get_context("spawn")  # numba's threads do not survive a fork
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_exit_with_parent,
+                               initargs=(os.getpid(),))  # fmt: skip
     threads = max(1, (os.cpu_count() or 1) // jobs)
 
     def close() -> None:
