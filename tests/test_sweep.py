@@ -352,3 +352,18 @@ def test_the_builtin_neighbourhood_validates_for_both_formations() -> None:
     points, _ = study_points(names)
     for formation in FORMATIONS:
         assert len(validate_points(formation, points)) == 2 * len(names)
+
+
+def test_unreachable_scheduler_is_a_run_error() -> None:
+    import socket
+
+    from formation_mpc.errors import RunError
+    from formation_mpc.sweep import connect
+
+    with socket.socket() as s:  # a loopback port that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    with pytest.raises(RunError, match=f"cannot reach the Dask scheduler at tcp://127.0.0.1:{port}"):
+        connect(f"tcp://127.0.0.1:{port}", timeout=1.0)
+    assert time.monotonic() - t0 < 15

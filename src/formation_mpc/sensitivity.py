@@ -21,6 +21,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from formation_mpc.errors import UsageError
 from formation_mpc.reproduce import FORMATIONS, TRIALS, trial_overrides
 from formation_mpc.sweep import SweepPoint, run_sweep, validate_points
 
@@ -192,7 +193,7 @@ def sensitivity(
     """
     out = Path(out_dir)
     if duration is not None and not (duration > 0 and math.isfinite(duration)):
-        raise ValueError(f"duration must be a finite number of seconds > 0, got {duration!r}")
+        raise UsageError(f"duration must be a finite number of seconds > 0, got {duration!r}")
     names = variations(neighbourhood, extras)
     points, which = study_points(names)
     base = [f"world.duration={duration:g}"] if duration is not None else []

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation_mpc.errors import UsageError
+from formation_mpc.errors import RunError, UsageError
 from formation_mpc.scenario import ScenarioError, load_scenario
 from formation_mpc.scenario.load import split_override
 
@@ -408,7 +408,7 @@ def _local_jobs(jobs: int) -> tuple[Callable[..., Future], Callable[[], None], i
 
 def connect(scheduler: str, timeout: float = 20.0) -> Any:
     """A `distributed.Client` of the Dask scheduler at tcp://HOST:PORT; SweepError when distributed is missing
-    or the address is malformed, OSError when nothing answers within timeout [s]."""
+    or the address is malformed, RunError when nothing answers within timeout [s]."""
     if not re.fullmatch(r"(tcp|tls)://[^\s/:]+:\d{1,5}", scheduler):
         raise SweepError(f"bad --scheduler {scheduler!r}: expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:8786")
     try:
@@ -418,7 +418,7 @@ def connect(scheduler: str, timeout: float = 20.0) -> Any:
     try:
         return Client(scheduler, timeout=timeout)
     except (OSError, TimeoutError) as err:
-        raise OSError(f"cannot reach the Dask scheduler at {scheduler}: {' '.join(str(err).split())}") from None
+        raise RunError(f"cannot reach the Dask scheduler at {scheduler}: {' '.join(str(err).split())}") from None
 
 
 # --------------------------------------------------------------------------------------------- the sweep
