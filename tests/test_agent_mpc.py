@@ -36,7 +36,7 @@ def _agents_run(setup: TeamSetup, n_cycles: int) -> tuple[np.ndarray, np.ndarray
                 x0, _ = plant_step(x0, a.leader_exec[None], a.theta_exec[None], np.array([t + k * setup.plant_dt
                                    - a.t_switch]), setup.plant_dt, setup.tau[i : i + 1], setup.limits[i : i + 1],
                                    setup.obstacles, active, count, st.field)  # fmt: skip
-            a.begin_cycle(x0[0], t0, setup.tau[i], setup.limits[i], goal, setup.obstacles)
+            a.begin_cycle(x0[0], t0, setup.tau[i], setup.limits[i], goal, setup.obstacles, degree=len(nbrs[i]))
             p = poses[i : i + 1]
             for k in range(spc):
                 p, _ = plant_step(p, a.leader_exec[None], a.theta_exec[None], np.array([t + k * setup.plant_dt

@@ -13,6 +13,7 @@ from formation_mpc.consensus import (
     average_step,
     flood_batch,
     flood_step,
+    jacobi_steps,
     leader_consensus_batch,
     leader_consensus_step,
     pi_step,
@@ -24,7 +25,10 @@ from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
 
 BOUNDS = np.array([[-np.pi, np.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
 FREE = np.array([True, True, False, True])
-GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1)
+GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed")
+#: the shipped rule: per-agent, per-component steps from curvature and degree
+JACOBI = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step_rule="jacobi", damping=0.5)
+RULES = pytest.mark.parametrize("gains", [GAINS, JACOBI], ids=["fixed", "jacobi"])
 
 
 def _static_problem(n: int = 6, seed: int = 0) -> RolloutProblem:
@@ -39,7 +43,7 @@ def _static_problem(n: int = 6, seed: int = 0) -> RolloutProblem:
                           cost=cost, free=FREE)  # fmt: skip
 
 
-def _run_pi(problem, graphs, rounds, theta0, *, clip=1e3, joins=None):
+def _run_pi(problem, graphs, rounds, theta0, *, clip=1e3, joins=None, gains=GAINS):
     """Rounds of PI on graphs[r % len]; joins: {round: agent} agents absent (and z=0) before that round."""
     n = problem.n_agents
     theta = np.tile(np.asarray(theta0, dtype=float), (n, 1))
@@ -64,7 +68,12 @@ def _run_pi(problem, graphs, rounds, theta0, *, clip=1e3, joins=None):
             g = graph_from_edges(n, [(i, j) for i in range(n) for j in nbr[i, : deg[i]] if i < j], alive=alive)
         _, grad = problem.evaluate(theta)
         grad = bound_gradient(grad, clip)
-        new_theta, new_z = pi_step_batch(theta, z, grad, g.nbr, g.deg, g.nbr >= 0, GAINS, FREE, BOUNDS)
+        # the jacobi rule sizes its steps once per "cycle" (here: each graph period of 5 rounds)
+        if gains.step_rule == "jacobi" and r % 5 == 0:
+            steps = jacobi_steps(problem.curvature(theta), g.deg, gains)
+        elif gains.step_rule == "fixed":
+            steps = None
+        new_theta, new_z = pi_step_batch(theta, z, grad, g.nbr, g.deg, g.nbr >= 0, gains, FREE, BOUNDS, steps)
         theta = np.where(alive[:, None], new_theta, theta)
         z = np.where(alive[:, None], new_z, z)
         assert np.allclose(z[alive].sum(axis=0), 0.0, atol=1e-9), "the node-stored integrals always sum to zero"
@@ -84,22 +93,25 @@ def optimum():
     return problem, res.theta
 
 
-def test_distributed_reaches_centralized_optimum_on_connected_graph(optimum) -> None:
+@RULES
+def test_distributed_reaches_centralized_optimum_on_connected_graph(optimum, gains) -> None:
     problem, theta_star = optimum
-    theta = _run_pi(problem, [_path(problem.n_agents)], 1500, [0.0, 1.0, 0.5, 0.0])
+    theta = _run_pi(problem, [_path(problem.n_agents)], 1500, [0.0, 1.0, 0.5, 0.0], gains=gains)
     np.testing.assert_allclose(theta, np.tile(theta_star, (problem.n_agents, 1)), atol=1e-6)
 
 
-def test_distributed_reaches_optimum_on_switching_graph(optimum) -> None:
+@RULES
+def test_distributed_reaches_optimum_on_switching_graph(optimum, gains) -> None:
     problem, theta_star = optimum
     n = problem.n_agents
     ring_a = _path(n)
     star = graph_from_edges(n, [(0, j) for j in range(1, n)])
-    theta = _run_pi(problem, [ring_a, star], 1500, [0.0, 1.0, 0.5, 0.0])
+    theta = _run_pi(problem, [ring_a, star], 1500, [0.0, 1.0, 0.5, 0.0], gains=gains)
     np.testing.assert_allclose(theta, np.tile(theta_star, (n, 1)), atol=1e-6)
 
 
 def test_distributed_reaches_optimum_on_only_jointly_connected_graphs(optimum) -> None:
+    gains = GAINS  # the fixed rule; the jacobi rule's fixed point on jointly connected graphs is not claimed
     problem, theta_star = optimum
     n = problem.n_agents
     evens = graph_from_edges(n, [(i, i + 1) for i in range(0, n - 1, 2)])
@@ -107,14 +119,15 @@ def test_distributed_reaches_optimum_on_only_jointly_connected_graphs(optimum) -
     assert not is_connected(evens)
     assert not is_connected(odds)
     assert union_connected([evens, odds])
-    theta = _run_pi(problem, [evens, odds], 4000, [0.0, 1.0, 0.5, 0.0])
+    theta = _run_pi(problem, [evens, odds], 4000, [0.0, 1.0, 0.5, 0.0], gains=gains)
     np.testing.assert_allclose(theta, np.tile(theta_star, (n, 1)), atol=1e-6)
 
 
-def test_joining_agent_does_not_bias_the_result(optimum) -> None:
+@RULES
+def test_joining_agent_does_not_bias_the_result(optimum, gains) -> None:
     problem, theta_star = optimum
     n = problem.n_agents
-    theta = _run_pi(problem, [_path(n)], 2000, [0.0, 1.0, 0.5, 0.0], joins={300: n - 1})
+    theta = _run_pi(problem, [_path(n)], 2000, [0.0, 1.0, 0.5, 0.0], joins={300: n - 1}, gains=gains)
     np.testing.assert_allclose(theta, np.tile(theta_star, (n, 1)), atol=1e-6)
 
 

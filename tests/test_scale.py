@@ -73,7 +73,7 @@ def test_trust_region_bounds_and_per_agent_projection() -> None:
     grad = rng.normal(scale=50, size=(3, 4))
     nbr = np.array([[1, -1], [0, 2], [1, -1]])
     deg = np.array([1, 2, 1])
-    gains = PIGains()
+    gains = PIGains(step_rule="fixed")
     t1, _ = pi_step_batch(theta, np.zeros((3, 4)), grad, nbr, deg, nbr >= 0, gains, settings.free, b)
     for i in range(3):
         one, _ = pi_step(theta[i], np.zeros(4), grad[i], theta[nbr[i, : deg[i]]], gains, settings.free, b[i])

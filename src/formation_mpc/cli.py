@@ -348,6 +348,9 @@ def _add_run(sub: Any) -> None:
                    help="distributed PI or the SciPy centralized reference (default: the scenario's)")  # fmt: skip
     p.add_argument("--log-every", type=count_at_least_1, default=None,
                    help="record every k-th plant step (default: the scenario's world.log_every)")  # fmt: skip
+    p.add_argument("--check-optimality", action="store_true",
+                   help="compare every switch with the centralized optimum of its cycle problem "
+                   "(summary: optimality_gap_*; slower)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=_cmd_run)
 
@@ -368,7 +371,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     summary, out = run_scenario(args.scenario, overrides, args.out, optimizer=args.optimizer,
-                                log_every=args.log_every, force=args.force, command=_command_line())  # fmt: skip
+                                log_every=args.log_every, force=args.force, command=_command_line(),
+                                check_optimality=args.check_optimality)  # fmt: skip
     _warn_close_pair(summary)
     if args.json:
         print(json.dumps(summary))

@@ -34,15 +34,52 @@ from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc.graph import laplacian_apply_masked
 
+STEP_RULES = ("jacobi", "fixed")
+
 
 @dataclass(frozen=True)
 class PIGains:
-    """Gains of the PI optimizer: k_G on the gradient, k_P and k_I on the disagreement, step α [s]."""
+    """Gains of the PI optimizer and how a round discretizes it.
+
+    k_G on the gradient, k_P and k_I on the disagreement (the paper's gains); step_rule "jacobi" (steps from
+    each agent's curvature and degree, `jacobi_steps`, with `damping` β) or "fixed" (one step α = `step` [s]
+    for θ and z, the plain Euler discretization).
+    """
 
     k_G: float = 1.0
     k_P: float = 2.5
     k_I: float = 1.5
     step: float = 0.1
+    step_rule: str = "jacobi"
+    damping: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.step_rule not in STEP_RULES:
+            raise ValueError(f"step_rule {self.step_rule!r} is unknown; use one of {', '.join(STEP_RULES)}")
+
+    @property
+    def integral_step(self) -> float:
+        """The step of z: α under "fixed"; under "jacobi" 0.3 k_P / (β k_I), which keeps the loop gain of the
+        integral, about 2 β k_I α_z / k_P, at 0.6 (measured: 1.0 converged on every frozen cycle tried, 3.0
+        diverged)."""
+        if self.step_rule == "fixed" or self.k_I == 0.0:
+            return self.step
+        return 0.3 * self.k_P / (self.damping * self.k_I)
+
+
+def jacobi_steps(curvature: NDArray[np.float64], deg: ArrayLike, gains: PIGains) -> NDArray[np.float64]:
+    """Per-agent, per-component θ steps (N, 4) [s]: β / (k_G c_i,c + k_P max(deg_i, 1)).
+
+    curvature: (N, 4) each agent's own |∂²J_i/∂θ_c²| (`RolloutProblem.curvature`); deg: (N,) its degree.
+    This is a Jacobi (diagonal) preconditioner of the PI round: the denominator is the diagonal of agent i's
+    row of the linearized PI dynamics, its own curvature plus k_P times its Laplacian diagonal, so stiff
+    components (ω_l's curvature is 10–100 times Ψ's) take small steps and flat ones large, each stable.
+    A positive per-agent step leaves the fixed point where it is: there the bracket k_G ∇J_i + k_P (Lθ)_i +
+    k_I z_i is zero (or in the box's normal cone) whatever multiplies it, and z, stepped by the common
+    `integral_step`, still sums to zero — so Σ_i ∇J_i(θ*) = 0.
+    """
+    d = np.maximum(np.asarray(deg, dtype=float), 1.0)
+    return gains.damping / (gains.k_G * curvature + gains.k_P * d[:, None])
 
 
 def pi_step(
@@ -53,15 +90,18 @@ def pi_step(
     gains: PIGains,
     free: ArrayLike,
     bounds: ArrayLike,
+    theta_step: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """One agent's PI round: (θ^i (4,), z^i (4,)) after hearing its neighbours' θ^j (K, 4) (K may be 0).
 
-    grad: (4,) the agent's (bounded) gradient at θ^i; free: (4,) bool; bounds: (4, 2) box for θ.
+    grad: (4,) the agent's (bounded) gradient at θ^i; free: (4,) bool; bounds: (4, 2) box for θ;
+    theta_step: (4,) its θ steps (`jacobi_steps`), or None for the fixed step α.
     """
     theta = np.asarray(theta, dtype=float)
     nbrs = np.asarray(theta_nbrs, dtype=float).reshape(-1, 4)
     dis = (theta[None, :] - nbrs).sum(axis=0)
-    return _pi_update(theta, np.asarray(z, dtype=float), np.asarray(grad, dtype=float), dis, gains, free, bounds)
+    z = np.asarray(z, dtype=float)
+    return _pi_update(theta, z, np.asarray(grad, dtype=float), dis, gains, free, bounds, theta_step)
 
 
 def pi_step_batch(
@@ -74,22 +114,26 @@ def pi_step_batch(
     gains: PIGains,
     free: ArrayLike,
     bounds: ArrayLike,
+    theta_step: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """`pi_step` for N agents at once: theta, z, grad (N, 4); nbr (N, K) padded −1, deg (N,), heard (N, K).
 
-    bounds: (4, 2) shared, or (N, 4, 2) per agent (a cycle's trust region around its executed θ̄).
+    bounds: (4, 2) shared, or (N, 4, 2) per agent (a cycle's trust region around its executed θ̄);
+    theta_step: (N, 4) per-agent θ steps, or None for the fixed step α.
     """
     dis = laplacian_apply_masked(nbr, deg, heard, np.ascontiguousarray(theta))
-    return _pi_update(theta, z, grad, dis, gains, free, bounds)
+    return _pi_update(theta, z, grad, dis, gains, free, bounds, theta_step)
 
 
-def _pi_update(theta, z, grad, dis, gains: PIGains, free, bounds):
+def _pi_update(theta, z, grad, dis, gains: PIGains, free, bounds, theta_step=None):
     free = np.asarray(free, dtype=bool)
     bounds = np.asarray(bounds, dtype=float)  # (4, 2), or per agent (N, 4, 2)
-    a = gains.step
+    if theta_step is None and gains.step_rule != "fixed":
+        raise ValueError(f"step_rule {gains.step_rule!r} needs per-agent steps (theta_step, see jacobi_steps)")
+    a = gains.step if theta_step is None else np.asarray(theta_step, dtype=float)
     new = theta - a * (gains.k_G * grad + gains.k_P * dis + gains.k_I * z)
     new = np.where(free, np.clip(new, bounds[..., 0], bounds[..., 1]), theta)
-    z_new = np.where(free, z + a * dis, z)
+    z_new = np.where(free, z + gains.integral_step * dis, z)
     return new, z_new
 
 

@@ -54,6 +54,10 @@ SUMMARY_KEYS = {
     "formation_max_sq_error_m2": "maximum of the max squared robust formation error [m²]",
     "naive_mean_distance_m": "time average of the mean distance to the commanded desired points [m]",
     "naive_max_distance_m": "maximum distance to a commanded desired point [m]",
+    "optimality_gap_median": "median over cycles of the relative gap (J_team(θ switched) − J*)/max(J*, ε) to the "
+    "centralized optimum of the same cycle problem (null unless checked: --check-optimality, reproduce)",
+    "optimality_gap_max": "max over cycles of that gap (null unless checked)",
+    "optimality_gap_within_1pct": "fraction of cycles whose gap is at most 0.01 (null unless checked)",
     "closest_pair_time_s": "when that closest approach happened [s]",
     "wall_time_s": "wall-clock time of the control loop (the cycles, without the post-processing) [s]",
     "post_time_s": "wall-clock time of the post-processing: clearances, separations, the formation measure and "
@@ -125,11 +129,22 @@ def summarize(
         "formation_max_sq_error_m2": fe["max_sq_error"],
         "naive_mean_distance_m": ne["mean_distance"],
         "naive_max_distance_m": ne["max_distance"],
+        **_gap_summary(result.optimality_gap),
         "wall_time_s": wall,
         "post_time_s": None,
         "real_time_factor": t_end / wall if wall > 0 else math.inf,
     }
     return {k: _jsonable(v) for k, v in out.items()}
+
+
+def _gap_summary(gap: np.ndarray) -> dict[str, float | None]:
+    if gap.size == 0:
+        return {"optimality_gap_median": None, "optimality_gap_max": None, "optimality_gap_within_1pct": None}
+    return {
+        "optimality_gap_median": float(np.median(gap)),
+        "optimality_gap_max": float(gap.max()),
+        "optimality_gap_within_1pct": float(np.mean(gap <= 0.01)),
+    }
 
 
 def _jsonable(v: Any) -> Any:

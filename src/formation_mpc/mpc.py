@@ -18,6 +18,7 @@ through the same per-agent update functions' batched forms.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,7 @@ from formation_mpc.consensus import (
     average_step,
     flood_batch,
     flood_step,
+    jacobi_steps,
     leader_consensus_batch,
     leader_consensus_step,
     pi_step,
@@ -47,7 +49,9 @@ class MPCSettings:
     """Settings of Algorithm 1 shared by the team.
 
     cost: weights and horizon (steps, dt); field: obstacle field and cost band; free: (4,) bool over
-    (Ψ, γ, v_l, ω_l); bounds: (4, 2) box for θ; gradient_clip: bound on each agent's gradient norm;
+    (Ψ, γ, v_l, ω_l); bounds: (4, 2) box for θ; gradient_clip: bound on each agent's gradient norm (inf: none,
+    which keeps the fixed point on the team optimum); change_weight: (4,) weights w of the change term
+    ½ Σ_c w_c (θ_c − θ̄_c)² (zeros: the paper's per-cycle problem);
     gains: PI gains and step α; rounds: communication rounds per cycle (PI rounds + agreement rounds);
     agreement_rounds: how many of the last rounds only agree (no gradient), by local averaging or by min-id
     flooding (`agreement`); consensus_gain: leader-pose averaging gain;
@@ -58,7 +62,7 @@ class MPCSettings:
     field: FieldParams
     free: NDArray[np.bool_]
     bounds: NDArray[np.float64]
-    gradient_clip: float = 10.0
+    gradient_clip: float = math.inf
     gains: PIGains = dataclasses.field(default_factory=PIGains)
     rounds: int = 40
     agreement_rounds: int = 0
@@ -67,6 +71,20 @@ class MPCSettings:
     delta_execute: float = 0.4
     #: (4,) largest change of each θ component in one cycle, relative to the executed value (inf: none)
     rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
+    change_weight: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(4))
+
+    def problem(self, x0, leader0, tau, limits, goal, obstacles, theta_exec) -> RolloutProblem:
+        """The cycle's rollout problem of the agents whose rows are given (x0 (N, 3), leader0 (N, 3), ...),
+        with the change term centred on their executed θ̄ (N, 4)."""
+        return RolloutProblem(x0, leader0, tau, limits, goal, obstacles, self.field, self.cost, self.free,
+                              theta_ref=theta_exec, change_weight=self.change_weight)  # fmt: skip
+
+    def theta_steps(self, problem: RolloutProblem, theta, leader0, deg) -> NDArray[np.float64] | None:
+        """The cycle's per-agent θ steps (N, 4) under the "jacobi" rule (None under "fixed"), from the agents'
+        curvature at their warm start and their degrees (N,)."""
+        if self.gains.step_rule == "fixed":
+            return None
+        return jacobi_steps(problem.curvature(theta, leader0), deg, self.gains)
 
 
 def trust_region(settings: MPCSettings, theta_exec: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -108,6 +126,8 @@ class TeamMPC:
         self.leader_exec = self.leader_exec.copy()
         self.leader_est = self.leader_exec.copy()
         self.t_switch = float(t0)
+        #: the last cycle's rollout problem (for optimality checks against the centralized optimum)
+        self.last_problem: RolloutProblem | None = None
 
     @property
     def n_agents(self) -> int:
@@ -138,9 +158,11 @@ class TeamMPC:
         st = self.settings
         self.leader_est = self.leader_at(t0)
         goal_rows = np.broadcast_to(np.asarray(goal, dtype=float), (self.n_agents, 2))
-        problem = RolloutProblem(x0, self.leader_est, tau, limits, goal_rows, obstacles, st.field, st.cost, st.free)
+        problem = st.problem(x0, self.leader_est, tau, limits, goal_rows, obstacles, self.theta_exec)
+        self.last_problem = problem
         live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
         bounds = self.cycle_bounds()
+        steps = st.theta_steps(problem, self.theta, self.leader_est, graph.deg)
         cost = 0.0
         n_pi = st.rounds - st.agreement_rounds
         owner = np.arange(self.n_agents)
@@ -157,7 +179,7 @@ class TeamMPC:
                 cost = float(j[live].sum())
                 g = bound_gradient(g, st.gradient_clip)
                 theta, z = pi_step_batch(self.theta, self.z, g, graph.nbr, graph.deg, heard, st.gains, st.free,
-                                         bounds)  # fmt: skip
+                                         bounds, steps)  # fmt: skip
             else:
                 theta = np.where(st.free, average_batch(self.theta, graph.nbr, heard), self.theta)
                 z = self.z
@@ -215,6 +237,7 @@ class AgentMPC:
         self.leader_est = self.leader_exec.copy()
         self.t_switch = float(t0)
         self.problem: RolloutProblem | None = None
+        self.steps: NDArray[np.float64] | None = None
         self.cost = float("nan")
         #: flooding: the id of the agent whose values this one holds (its own at the start of every cycle)
         self.owner = self.agent_id
@@ -237,20 +260,23 @@ class AgentMPC:
         limits: ArrayLike,
         goal: ArrayLike,
         obstacles: NDArray[np.float64],
+        degree: int = 0,
     ) -> None:
         """Step 1b: the leader estimate at t0 from the executed values, and this agent's 1-agent rollout problem.
 
         x0: (3,) the predicted pose at t0 (step 1a, by the caller's plant model); tau (2,); limits (4,);
-        goal (2,) [m]; obstacles (M, 3).
+        goal (2,) [m]; obstacles (M, 3); degree: its number of neighbours this cycle (sizes its steps).
         """
         st = self.settings
         self.leader_est = self.leader_at(t0)
         x = np.asarray(x0, dtype=float).reshape(1, 3)
-        self.problem = RolloutProblem(
+        self.problem = st.problem(
             x, self.leader_est[None, :], np.asarray(tau, dtype=float).reshape(1, 2),
             np.asarray(limits, dtype=float).reshape(1, 4), np.asarray(goal, dtype=float).reshape(1, 2),
-            obstacles, st.field, st.cost, st.free,
+            obstacles, self.theta_exec[None, :],
         )  # fmt: skip
+        steps = st.theta_steps(self.problem, self.theta[None, :], self.leader_est[None, :], np.array([degree]))
+        self.steps = None if steps is None else steps[0]
         self.cost = float("nan")
         self.owner = self.agent_id
 
@@ -280,7 +306,9 @@ class AgentMPC:
             j, g = self.problem.evaluate(self.theta[None, :], self.leader_est[None, :])
             self.cost = float(j[0])
             g = bound_gradient(g, st.gradient_clip)[0]
-            self.theta, self.z = pi_step(self.theta, self.z, g, nbrs, st.gains, st.free, self.cycle_bounds())
+            self.theta, self.z = pi_step(
+                self.theta, self.z, g, nbrs, st.gains, st.free, self.cycle_bounds(), self.steps
+            )
         else:
             self.theta = np.where(st.free, average_step(self.theta, nbrs), self.theta)
         self.leader_est = leader_consensus_step(self.leader_est, leader_nbrs, st.consensus_gain)

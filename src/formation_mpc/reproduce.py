@@ -37,6 +37,8 @@ COLUMNS = {
     "min_obstacle_clearance_m": "closest approach of an agent centre to an obstacle surface [m] (< 0: penetrated)",
     "final_waypoint_reached": "the leader reached the last waypoint",
     "max_disagreement": "max over switches and over θ components of max_i θ^i − min_i θ^i",
+    "gap_median": "median over cycles of the relative gap of the switched θ to the cycle's team optimum",
+    "gap_within_1pct": "fraction of cycles whose relative optimality gap is at most 1 %",
     "wall_time_s": "wall-clock time of the control loop [s]",
 }
 
@@ -54,6 +56,7 @@ TERMINAL_COLUMNS = {
     "clear [m]": "min_obstacle_clearance_m",
     "reached": "final_waypoint_reached",
     "disagree": "max_disagreement",
+    "gap<=1%": "gap_within_1pct",
     "loop [s]": "wall_time_s",
 }
 
@@ -80,6 +83,8 @@ def _row(formation: str, trial: str, summary: dict[str, Any]) -> dict[str, Any]:
         "min_obstacle_clearance_m": summary["min_obstacle_clearance_m"],
         "final_waypoint_reached": bool(summary["final_waypoint_reached"]),
         "max_disagreement": max(theta) if theta else 0.0,
+        "gap_median": summary.get("optimality_gap_median"),
+        "gap_within_1pct": summary.get("optimality_gap_within_1pct"),
         "wall_time_s": summary["wall_time_s"],
     }
 
@@ -184,7 +189,8 @@ def reproduce(
             if verbose:
                 print(f"[{i}/{n_runs}] {formation} / {trial}", flush=True)
             summary, _ = run_scenario(formation, trial_overrides(trial, duration), out / formation / trial,
-                                      force=True, label=f"{formation} {trial} ({i}/{n_runs})")  # fmt: skip
+                                      force=True, label=f"{formation} {trial} ({i}/{n_runs})",
+                                      check_optimality=True)  # fmt: skip
             rows.append(_row(formation, trial, summary))
         figures[formation] = write_figures(out / formation, formation, fmt, dpi)
     _write_results(out, rows, figures, duration)

@@ -7,9 +7,13 @@ exact unicycle step — the very `follower.closed_loop_step` the plant runs. The
 
     J_i = ρ_1 Σ_k Σ_o c(clearance_o(q_k))             obstacle proximity, summed over the horizon's H steps
         + ρ_2 ½ (γ − γ_desired)²                       scaling
-        + ρ_3 ½ ‖q(T) − q_fd(T)‖²                      formation tracking at the horizon's end
+        + ρ_3 φ_δ(‖q(T) − q_fd(T)‖)                    formation tracking at the horizon's end
         + ρ_4 (1 − h(ψ_l(T)) · ĝ(T))                   leader heading toward the goal, ĝ the unit vector q_l → goal
-        + ρ_5 ½ ‖q_l(T) − q_goal‖²                     goal distance (paper footnote 3; free v_l, no obstacles)
+        + ρ_5 φ_δ(‖q_l(T) − q_goal‖)                   goal distance (paper footnote 3; free v_l, no obstacles)
+        + ½ Σ_c w_c (θ_c − θ̄_c)²                       change of θ from the executed θ̄ (an addition to the paper)
+
+φ_δ(e) = δ² (√(1 + e²/δ²) − 1) is the pseudo-Huber form of ½e² (`robust_sq`; δ = 0 gives ½e², the paper's
+form): quadratic near the target, linear far from it, so every term's gradient is bounded by its form.
 
 (forms reconstructed, ALGORITHM.md §3). The proximity term is the usual discrete-time stage cost, a sum over
 the rollout steps, not a dt-weighted integral: with the integral it is 1/dt = 20 times weaker against the
@@ -19,10 +23,17 @@ for seconds (max formation error 0.79 m, worse than "leader only"; 0.30 m with t
 The rollout runs in forward-mode dual arithmetic, so the gradient is the exact derivative of the
 *discretized* rollout (saturation contributes zero slope where active, which is exact almost everywhere).
 
-**Bounded gradients.** The exact gradient can be huge for outer agents of a large formation (their
-desired speed grows with the offset) and the PI optimizer needs it bounded (paper Sec. III-A). The
-optimizer therefore uses `bound_gradient`, which rescales each agent's free-gradient vector to a norm
-of at most `gradient_clip` — it keeps the direction and is the identity below the bound.
+**The change term** ½ Σ_c w_c (θ_c − θ̄_c)², θ̄ the agent's executed values, is an addition to the paper
+(weights 0 give the paper's problem). Nothing else in the per-cycle problem ties θ to what the team is
+executing, so its exact optimum may rotate the formation by radians from one cycle to the next; with the
+term the optimum moves θ by a fraction of the way per cycle, and the problem has curvature at least w_c
+in every free component, which also sets the optimizer's step (`consensus`).
+
+**Bounded gradients.** The PI optimizer needs bounded gradients (paper Sec. III-A). They come from the
+costs' forms: the pseudo-Huber terms grow linearly far from their targets, the proximity hinge and the
+heading term are bounded in slope, θ lives in a box. `bound_gradient` can still cap each agent's gradient
+norm (`mpc.gradient_clip`), but a cap that binds moves the optimizer's fixed point off the team optimum
+(it then satisfies Σ_i clip(∇J_i) = 0), so the built-ins leave it off.
 """
 
 from __future__ import annotations
@@ -59,6 +70,21 @@ class CostParams(NamedTuple):
     gamma_desired: float = 1.0
     steps: int = 80  #: horizon length H in steps
     dt: float = 0.05  #: rollout step [s]
+    #: δ [m] of the pseudo-Huber form of the formation and goal terms (0: the squared form ½‖e‖²)
+    robust_scale: float = 0.0
+
+
+@njit(cache=True, inline="always")
+def robust_sq(half_sq, delta):
+    """δ² (√(1 + 2 s/δ²) − 1) for s = ½‖e‖² (a dual): ≈ s for ‖e‖ ≪ δ, slope δ per metre beyond; s itself if δ = 0.
+
+    The pseudo-Huber form keeps the squared term's minimum and curvature there, but its gradient in e is
+    bounded by δ, so a robot far from its desired point cannot dominate the team's gradient.
+    """
+    if delta <= 0.0:
+        return half_sq
+    d2 = delta * delta
+    return d.scale(d.addc(d.sqrt(d.addc(d.scale(half_sq, 2.0 / d2), 1.0)), -1.0), d2)
 
 
 @njit(cache=True, fastmath=d.KERNEL_FASTMATH)
@@ -120,7 +146,7 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
     gy = d.scale(gamma, tau[1])
     ex = d.sub(qx, d.add(q_lx, d.sub(d.mul(ca, gx), d.mul(sa, gy))))  # q(T) − q_fd(T), eq. (1)
     ey = d.sub(qy, d.add(q_ly, d.add(d.mul(sa, gx), d.mul(ca, gy))))
-    j_form = d.scale(d.add(d.mul(ex, ex), d.mul(ey, ey)), 0.5)
+    j_form = robust_sq(d.scale(d.add(d.mul(ex, ex), d.mul(ey, ey)), 0.5), cost.robust_scale)
     dg = d.addc(gamma, -cost.gamma_desired)
     j_scale = d.scale(d.mul(dg, dg), 0.5)
     to_gx = d.sub(d.const(goal[0]), q_lx)
@@ -128,7 +154,7 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
     dist2 = d.add(d.mul(to_gx, to_gx), d.mul(to_gy, to_gy))
     along = d.add(d.mul(cl, to_gx), d.mul(sl, to_gy))
     j_head = d.addc(d.neg(d.div(along, d.sqrt(d.addc(dist2, _GOAL_DELTA2)))), 1.0)
-    j_goal = d.scale(dist2, 0.5)
+    j_goal = robust_sq(d.scale(dist2, 0.5), cost.robust_scale)
     total = d.scale(j_obs, cost.rho_obstacle)
     total = d.add(total, d.scale(j_scale, cost.rho_scale))
     total = d.add(total, d.scale(j_form, cost.rho_formation))
@@ -197,6 +223,9 @@ class RolloutProblem:
     field: FieldParams = dataclasses.field(default_factory=FieldParams)
     cost: CostParams = dataclasses.field(default_factory=CostParams)
     free: NDArray[np.bool_] = dataclasses.field(default_factory=lambda: np.ones(4, dtype=bool))
+    #: (N, 4) or (4,) the executed θ̄ the change term is centred on, and its weights w (4,) (zeros: no term)
+    theta_ref: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(4))
+    change_weight: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(4))
     active: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
     count: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
 
@@ -211,7 +240,13 @@ class RolloutProblem:
         set_(self, "goal", _rows(self.goal, n, 2))
         set_(self, "obstacles", as_obstacles(self.obstacles))
         set_(self, "free", np.asarray(self.free, dtype=bool).reshape(4))
-        set_(self, "cost", CostParams(*self.cost[:6], int(self.cost.steps), float(self.cost.dt)))
+        set_(self, "theta_ref", _rows(self.theta_ref, n, 4))
+        w = np.asarray(self.change_weight, dtype=float).reshape(4)
+        if np.any(w < 0.0) or not np.all(np.isfinite(w)):
+            raise ValueError(f"change_weight must be 4 finite numbers >= 0, got {w}")
+        set_(self, "change_weight", w)
+        cost = CostParams(*self.cost[:6], int(self.cost.steps), float(self.cost.dt), float(self.cost.robust_scale))
+        set_(self, "cost", cost)
         reach = self.limits[:, V_MAX] * self.cost.steps * self.cost.dt + self.limits[:, EPS]
         active, count = reachable(self.x0[:, :2], reach, self.obstacles, self.field)
         set_(self, "active", active)
@@ -228,7 +263,7 @@ class RolloutProblem:
 
         leader0: (N, 3) leader poses at t_0 replacing the problem's (each round of consensus moves them).
         The gradient is exact and zero in the components that are not free; it is not bounded here
-        (see `bound_gradient`).
+        (see `bound_gradient`). Both include the change term ½ Σ_c w_c (θ_c − θ̄_c)².
         """
         th = _rows(theta, self.n_agents, 4)
         lead = self.leader0 if leader0 is None else _rows(leader0, self.n_agents, 3)
@@ -249,8 +284,28 @@ class RolloutProblem:
             out_j,
             out_g,
         )
+        diff = th - self.theta_ref
+        out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=1)
+        out_g += self.change_weight * diff
         out_g[:, ~self.free] = 0.0
         return out_j, out_g
+
+    def curvature(self, theta: ArrayLike, leader0: ArrayLike | None = None, rel_step: float = 1e-3) -> NDArray:
+        """Each agent's own diagonal curvature |∂²J_i/∂θ_c²| (N, 4) at theta (N, 4), by forward differences of
+        the exact gradient (one batched evaluation per free component), at least the change weight w_c.
+
+        It sizes the optimizer's steps (`consensus.jacobi_steps`); zero in the components that are not free.
+        """
+        th = _rows(theta, self.n_agents, 4).copy()
+        _, g0 = self.evaluate(th, leader0)
+        out = np.zeros_like(th)
+        for c in np.flatnonzero(self.free):
+            h = rel_step * np.maximum(1.0, np.abs(th[:, c]))  # per agent, so a row does not depend on the others
+            th_c = th.copy()
+            th_c[:, c] += h
+            _, g1 = self.evaluate(th_c, leader0)
+            out[:, c] = np.maximum(np.abs(g1[:, c] - g0[:, c]) / h, self.change_weight[c])
+        return out
 
     def trajectory(self, i: int, theta: ArrayLike) -> NDArray[np.float64]:
         """Agent i's predicted closed loop (H+1, 5): rows [x, y, ψ, v, ω], the input of row k applied over step k."""

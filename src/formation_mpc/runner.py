@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +25,7 @@ def run_scenario(
     force: bool = False,
     command: Sequence[str] | None = None,
     label: str | None = None,
+    check_optimality: bool = False,
 ) -> tuple[dict[str, Any], Path]:
     """Load, validate, simulate and write a scenario's run; returns (summary, output directory).
 
@@ -31,12 +33,15 @@ def run_scenario(
     a new folder results/<name>-<timestamp>; an existing folder with files in it needs force. The summary
     also holds "ended" (why the run stopped). Raises ScenarioError (a ValueError) with a one-line message for
     a bad file or override, and OutputExistsError (a ValueError) for an occupied folder, before any work.
+    check_optimality: compare every switch with the cycle's centralized optimum (summary optimality_gap_*).
     """
     from formation_mpc.warmup import ensure_compiled
 
     scn = load_scenario(name_or_path, overrides)
     check_run_plan(scn, log_every)
     setup = TeamSetup.from_scenario(scn, optimizer=optimizer, log_every=log_every)
+    if check_optimality:
+        setup = dataclasses.replace(setup, check_optimality=True)
     out = out if out is not None else default_out_dir(scn.name)
     check_out_dir(out, force)
     check_output_dir(out)

@@ -10,6 +10,7 @@ cycles, rounds and plant steps.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -23,8 +24,9 @@ from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges
 from formation_mpc.metrics import min_separation
 from formation_mpc.mpc import CycleLog, MPCSettings, TeamMPC
 from formation_mpc.obstacles import clearance, reachable
+from formation_mpc.optimality import cycle_gap
 from formation_mpc.plant import plant_step
-from formation_mpc.rollout import CostParams, RolloutProblem
+from formation_mpc.rollout import CostParams
 from formation_mpc.scenario import Scenario
 
 
@@ -53,6 +55,8 @@ class TeamSetup:
     seed: int = 0
     optimizer: str = "pi"
     log_every: int = 1
+    #: per cycle, compare the switched θ with the centralized optimum of the cycle's problem (`optimality`)
+    check_optimality: bool = False
 
     @property
     def n_agents(self) -> int:
@@ -65,10 +69,13 @@ class TeamSetup:
         rho = scn.rho()
         r = [float(x) for x in rho]
         steps = round(scn.mpc.horizon / scn.mpc.dt)
-        cost = CostParams(r[0], r[1], r[2], r[3], r[4], scn.formation.gamma_desired, steps, scn.mpc.dt)
+        cost = CostParams(r[0], r[1], r[2], r[3], r[4], scn.formation.gamma_desired, steps, scn.mpc.dt,
+                          scn.mpc.robust_scale)  # fmt: skip
+        clip = math.inf if scn.mpc.gradient_clip is None else scn.mpc.gradient_clip
+        gains = PIGains(opt.k_G, opt.k_P, opt.k_I, opt.step, opt.step_rule, opt.damping)
         settings = MPCSettings(
             cost=cost, field=scn.field_params(), free=scn.free_mask(), bounds=scn.bounds_array(),
-            gradient_clip=scn.mpc.gradient_clip, gains=PIGains(opt.k_G, opt.k_P, opt.k_I, opt.step),
+            gradient_clip=clip, gains=gains, change_weight=scn.change_weight_array(),
             rounds=opt.rounds, agreement_rounds=opt.agreement_rounds, agreement=opt.agreement,
             consensus_gain=opt.consensus_gain, delta_execute=scn.mpc.delta_execute,
         )  # fmt: skip
@@ -146,6 +153,8 @@ class RunResult:
     # (T,) closest agent centre to an obstacle surface per logged step [m] (inf without obstacles)
     min_separation: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
     # (T,) closest pair of agent centres per logged step [m]
+    optimality_gap: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+    # (C,) relative gap of the switched θ to the cycle's team optimum (`optimality.cycle_gap`), when checked
     wall_time: float = 0.0
 
     def arrays(self) -> dict[str, NDArray]:
@@ -183,6 +192,7 @@ def simulate(setup: TeamSetup, progress: Callable[[float, float], None] | None =
     rec_t, rec_p, rec_u, rec_d = [], [], [], []
     logs: list[CycleLog] = []
     goals, wp_idx, cycle_t = [], [], []
+    gaps: list[float] = []
     reached = False
     t = 0.0
     k_global = 0
@@ -198,6 +208,7 @@ def simulate(setup: TeamSetup, progress: Callable[[float, float], None] | None =
                                setup.obstacles, active, count, st.field)  # fmt: skip
         # steps 2–4: the communication rounds, on this cycle's graph
         graph = build_graph(setup.graph, poses[:, :2]) if setup.graph.kind != "file" else _file_graph(setup, n)
+        cycle_box = team.cycle_bounds()
         if setup.optimizer == "centralized":
             cost = _centralized_cycle(team, setup, x0, t0, goal)
         else:
@@ -220,6 +231,8 @@ def simulate(setup: TeamSetup, progress: Callable[[float, float], None] | None =
         wp_idx.append(wp)
         logs.append(team.switch(t0, cost=cost))
         cycle_t.append(t0)
+        if setup.check_optimality and team.last_problem is not None:
+            gaps.append(cycle_gap(team.last_problem, team.theta_exec, cycle_box)[0])
         # the only central act: broadcast the next goal once the (agreed) leader is within the radius
         leader_pos = team.leader_exec[:, :2].mean(axis=0)
         if np.linalg.norm(leader_pos - goal) <= setup.waypoint_radius:
@@ -245,7 +258,7 @@ def simulate(setup: TeamSetup, progress: Callable[[float, float], None] | None =
         goal=np.array(goals), waypoint_index=np.array(wp_idx, dtype=np.int64), tau=setup.tau,
         obstacles=setup.obstacles, waypoints=setup.waypoints, reached=reached,
         min_clearance=clearance(poses_log[:, :, :2], setup.obstacles).min(axis=1),
-        min_separation=min_separation(poses_log[:, :, :2]),
+        min_separation=min_separation(poses_log[:, :, :2]), optimality_gap=np.array(gaps),
         wall_time=_time.perf_counter() - wall0,
     )  # fmt: skip
 
@@ -261,8 +274,10 @@ def _centralized_cycle(team: TeamMPC, setup: TeamSetup, x0: NDArray[np.float64],
     """The SciPy reference in place of the rounds: one shared θ and one leader pose for the whole team."""
     st = setup.mpc
     leader = team.leader_at(t0)[0]
-    problem = RolloutProblem(x0, leader, setup.tau, setup.limits, goal, setup.obstacles, st.field, st.cost, st.free)
-    res = solve_centralized(problem, team.theta[0], st.bounds, tol=1e-9, max_iter=100)
+    problem = st.problem(x0, leader, setup.tau, setup.limits, goal, setup.obstacles, team.theta_exec)
+    team.last_problem = problem
+    box = team.cycle_bounds()
+    res = solve_centralized(problem, team.theta[0], box[0] if box.ndim == 3 else box, tol=1e-9, max_iter=100)
     team.theta[:] = res.theta
     team.leader_est = np.tile(leader, (team.n_agents, 1))
     return res.cost

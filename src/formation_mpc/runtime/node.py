@@ -394,7 +394,7 @@ class Node:
                 return self._joining_cycle(c, t, step)
             self.joining = False
         goal = su.waypoints[min(self.goal.waypoint, len(su.waypoints) - 1)]
-        a.begin_cycle(x0, t0, su.tau[self.i], su.limits[self.i], goal, su.obstacles)
+        a.begin_cycle(x0, t0, su.tau[self.i], su.limits[self.i], goal, su.obstacles, degree=len(nbrs))
         for r in range(st.rounds):
             t_r = t + r * st.delta_execute / st.rounds
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta), tuple(a.leader_est),

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_mpc import formation as formation_shapes
+from formation_mpc.consensus import STEP_RULES
 from formation_mpc.errors import ScenarioError
 from formation_mpc.follower import limits_array
 from formation_mpc.obstacles import FieldParams
@@ -158,6 +159,18 @@ class ParamBounds:
 
 
 @dataclass(frozen=True)
+class ChangeWeights:
+    """Weights w_c of the change term ½ Σ_c w_c (θ_c − θ̄_c)² per agent, θ̄ the executed values (an addition to
+    the paper; all 0 gives the paper's per-cycle problem). 1/√w_c is the change of θ_c in one cycle that costs
+    ½, as much as the heading term of a leader turned 60° away from its goal."""
+
+    Psi: float = 10.0  #: [1/rad²]
+    gamma: float = 10.0  #: [-]
+    v_l: float = 2.0  #: [s²/m²]
+    omega_l: float = 20.0  #: [s²/rad²]
+
+
+@dataclass(frozen=True)
 class MPC:
     """Behavior-based MPC: horizon, rollout step, execution period, costs and free parameters."""
 
@@ -167,7 +180,14 @@ class MPC:
     weights: Weights = field(default_factory=Weights)
     free: tuple[str, ...] = ("Psi", "gamma", "omega_l")  #: negotiated components of θ; the rest stay fixed
     bounds: ParamBounds = field(default_factory=ParamBounds)
-    gradient_clip: float = 10.0  #: max norm of an agent's gradient ∇J_i [cost units per θ unit]
+    #: the change term's weights (keeps the per-cycle optimum near what the team executes)
+    change_weights: ChangeWeights = field(default_factory=ChangeWeights)
+    #: δ [m] of the pseudo-Huber form of the formation and goal terms (quadratic within δ, linear beyond;
+    #: bounds their gradients); 0: the paper's squared form
+    robust_scale: float = 0.5
+    #: max norm of an agent's gradient ∇J_i; null: none. A bound that binds moves the optimizer's fixed point
+    #: off the team optimum (Σ_i clip(∇J_i) = 0 instead of Σ_i ∇J_i = 0)
+    gradient_clip: float | None = None
     #: tighten |ω_l| and limit how fast Ψ and γ may change per cycle so that every agent's desired motion
     #: stays within its own v_max and ω_max (needed by large formations; see sim.speed_feasible_limits)
     speed_feasible: bool = False
@@ -181,7 +201,11 @@ class Optimizer:
     k_G: float = 1.0  #: gradient gain [-]
     k_P: float = 2.5  #: proportional consensus gain [-]
     k_I: float = 1.5  #: integral consensus gain [-]
-    step: float = 0.01  #: α, integration step per communication round [s]
+    #: how a round discretizes the PI dynamics: jacobi (per-agent, per-component steps from the agent's own
+    #: curvature and degree) | fixed (one step α = `step` for θ and z, the plain Euler step)
+    step_rule: str = "jacobi"
+    damping: float = 0.5  #: β of the jacobi rule, in (0, 1]: the fraction of the diagonal-Newton step taken
+    step: float = 0.01  #: α of the fixed rule, integration step per communication round [s]
     rounds: int = 40  #: communication rounds per MPC cycle
     agreement_rounds: int = 0  #: of those, the last ones that only agree on θ and the leader pose (no gradient)
     agreement: str = "average"  #: how: average (local averaging) | flood (adopt the lowest id heard, exact)
@@ -252,6 +276,10 @@ class Scenario:
     def free_mask(self) -> NDArray[np.bool_]:
         """Which of θ = (Ψ, γ, v_l, ω_l) are negotiated, shape (4,) bool."""
         return np.array([n in self.mpc.free for n in THETA_NAMES], dtype=bool)
+
+    def change_weight_array(self) -> NDArray[np.float64]:
+        """Weights w of the change term for θ = (Ψ, γ, v_l, ω_l), shape (4,)."""
+        return np.array([getattr(self.mpc.change_weights, n) for n in THETA_NAMES], dtype=float)
 
     def bounds_array(self) -> NDArray[np.float64]:
         """Bounds on θ = (Ψ, γ, v_l, ω_l), shape (4, 2): columns lo, hi [rad, -, m/s, rad/s]."""
@@ -801,6 +829,7 @@ def _mpc(raw: Any, world: World) -> MPC:
     if twice is not None:
         raise _fail(free_path, free_raw, f"lists '{twice}' twice; name each parameter once")
 
+    cw = _Section(s.raw.get("change_weights"), "mpc.change_weights", ChangeWeights)
     bs = _Section(s.raw.get("bounds"), "mpc.bounds", ParamBounds)
     bounds = ParamBounds(**{k: _interval(bs.get(k), bs.path_of(k)) for k in THETA_NAMES})
     if bounds.gamma[0] <= 0.0:
@@ -812,7 +841,9 @@ def _mpc(raw: Any, world: World) -> MPC:
         weights=weights,
         free=free,
         bounds=bounds,
-        gradient_clip=s.number("gradient_clip", gt=0.0),
+        change_weights=ChangeWeights(**{k: cw.number(k, ge=0.0) for k in THETA_NAMES}),
+        robust_scale=s.number("robust_scale", ge=0.0),
+        gradient_clip=s.number("gradient_clip", gt=0.0) if s.has("gradient_clip") else None,
         speed_feasible=boolean(s.get("speed_feasible"), s.path_of("speed_feasible")),
     )
 
@@ -832,6 +863,8 @@ def _optimizer(raw: Any) -> Optimizer:
         k_G=s.number("k_G", gt=0.0),
         k_P=s.number("k_P", ge=0.0),
         k_I=s.number("k_I", ge=0.0),
+        step_rule=choice(s.get("step_rule"), s.path_of("step_rule"), STEP_RULES),
+        damping=s.number("damping", gt=0.0, le=1.0),
         step=s.number("step", gt=0.0),
         rounds=rounds,
         agreement_rounds=agreement,

@@ -1,0 +1,152 @@
+"""The per-cycle problem and the distributed optimizer at the shipped settings: change term, pseudo-Huber
+terms, Jacobi steps, the optimality gap, and the paper's headline claim."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from formation_mpc import mpc as mpc_module
+from formation_mpc.consensus import PIGains, jacobi_steps
+from formation_mpc.follower import limits_array
+from formation_mpc.io import summarize
+from formation_mpc.obstacles import FieldParams
+from formation_mpc.optimality import cycle_gap
+from formation_mpc.rollout import CostParams, RolloutProblem
+from formation_mpc.scenario import load_scenario
+from formation_mpc.sim import TeamSetup, simulate
+
+
+def _problem(robust: float, w: np.ndarray, n: int = 8, seed: int = 1) -> tuple[RolloutProblem, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    tau = rng.uniform(-1.5, 1.5, (n, 2))
+    x0 = np.c_[tau + rng.normal(scale=1.2, size=(n, 2)), rng.normal(scale=0.5, size=n)]
+    cost = CostParams(1.0, 1.0, 1.0, 1.0, 0.3, 1.0, 40, 0.05, robust)
+    obstacles = np.array([[1.5, 0.5, 0.4]])
+    theta_ref = np.c_[rng.uniform(-0.5, 0.5, n), rng.uniform(0.7, 1.3, n), np.full(n, 0.5), rng.uniform(-0.3, 0.3, n)]
+    problem = RolloutProblem(x0, [0.0, 0.0, 0.0], tau, limits_array(0.1, 1.5, 1.0, 4.0, n), [6.0, 2.0], obstacles,
+                             FieldParams(), cost, theta_ref=theta_ref, change_weight=w)  # fmt: skip
+    theta = theta_ref + rng.normal(scale=0.2, size=(n, 4))
+    return problem, theta
+
+
+@pytest.mark.parametrize("robust", [0.0, 0.5])
+def test_gradient_with_change_term_and_pseudo_huber_matches_central_differences(robust: float) -> None:
+    problem, theta = _problem(robust, np.array([10.0, 10.0, 2.0, 20.0]))
+    _, g = problem.evaluate(theta)
+    fd = np.zeros_like(theta)
+    h = 1e-6
+    for k in range(4):
+        tp, tm = theta.copy(), theta.copy()
+        tp[:, k] += h
+        tm[:, k] -= h
+        fd[:, k] = (problem.evaluate(tp)[0] - problem.evaluate(tm)[0]) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-7)
+
+
+def test_change_term_is_the_closed_form_and_zero_weights_are_the_papers_problem() -> None:
+    w = np.array([10.0, 10.0, 2.0, 20.0])
+    with_term, theta = _problem(0.5, w)
+    without, _ = _problem(0.5, np.zeros(4))
+    j1, g1 = with_term.evaluate(theta)
+    j0, g0 = without.evaluate(theta)
+    d = theta - with_term.theta_ref
+    np.testing.assert_allclose(j1 - j0, 0.5 * (w * d * d).sum(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(g1 - g0, w * d, rtol=1e-12, atol=1e-12)
+
+
+def test_pseudo_huber_is_quadratic_near_the_target_and_linear_far_from_it() -> None:
+    # one agent with only the formation term, standing still e metres from its desired point (k_track = 0)
+    def j_form(e: float, delta: float) -> float:
+        cost = CostParams(0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1, 0.05, delta)
+        p = RolloutProblem([e, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0], limits_array(0.1, 0.0, 1.0, 4.0, 1),
+                           [5.0, 0.0], cost=cost)  # fmt: skip
+        return float(p.evaluate([0.0, 1.0, 0.0, 0.0])[0][0])
+
+    for e in (0.01, 0.3, 3.0, 30.0):
+        assert j_form(e, 0.0) == pytest.approx(0.5 * e * e, rel=1e-12)
+        assert j_form(e, 0.5) == pytest.approx(0.25 * (np.sqrt(1.0 + e * e / 0.25) - 1.0), rel=1e-12)
+    assert j_form(0.01, 0.5) == pytest.approx(0.5 * 0.01**2, rel=1e-3)
+    slope = (j_form(30.0, 0.5) - j_form(29.0, 0.5)) / 1.0
+    assert slope == pytest.approx(0.5, rel=1e-3)  # bounded by δ
+
+
+def test_jacobi_steps_follow_curvature_and_degree() -> None:
+    gains = PIGains(step_rule="jacobi", damping=0.5)
+    curv = np.array([[2.0, 10.0, 0.0, 200.0], [2.0, 10.0, 0.0, 200.0]])
+    steps = jacobi_steps(curv, np.array([0, 4]), gains)
+    np.testing.assert_allclose(steps[0], 0.5 / (curv[0] + 2.5 * 1))  # a lone agent counts one neighbour
+    np.testing.assert_allclose(steps[1], 0.5 / (curv[1] + 2.5 * 4))
+    assert gains.integral_step == pytest.approx(0.3 * 2.5 / (0.5 * 1.5))
+    with pytest.raises(ValueError, match="step_rule"):
+        PIGains(step_rule="newton")
+
+
+def _frozen_cycle(name: str, cycle: int) -> tuple[mpc_module.TeamMPC, dict]:
+    """The team and the optimize() arguments of a built-in run's cycle (everything the rounds see, frozen)."""
+    caught: dict = {}
+    orig = mpc_module.TeamMPC.optimize
+
+    def spy(self, x0, t0, tau, limits, goal, obstacles, graph, rng, alive=None):
+        if len(caught) == 0 and spy.count == cycle:  # type: ignore[attr-defined]
+            caught.update(team=self, state=(self.theta.copy(), self.z.copy(), self.leader_est.copy()),
+                          args=(x0.copy(), t0, tau, limits, np.array(goal), obstacles, graph))  # fmt: skip
+        spy.count += 1  # type: ignore[attr-defined]
+        return orig(self, x0, t0, tau, limits, goal, obstacles, graph, rng, alive)
+
+    spy.count = 0  # type: ignore[attr-defined]
+    setup = TeamSetup.from_scenario(load_scenario(name, [f"world.duration={0.4 * (cycle + 1):g}"]))
+    mpc_module.TeamMPC.optimize = spy  # type: ignore[method-assign]
+    try:
+        simulate(setup)
+    finally:
+        mpc_module.TeamMPC.optimize = orig  # type: ignore[method-assign]
+    return caught["team"], caught
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "cycle"), [("paper-line", 40), ("paper-gt", 60), ("paper-gt", 110)])
+def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_optimum(name: str, cycle: int) -> None:
+    team, cap = _frozen_cycle(name, cycle)
+    theta, z, _ = cap["state"]
+    team.theta, team.z = theta.copy(), z.copy()
+    x0, t0, tau, limits, goal, obstacles, graph = cap["args"]
+    rng = np.random.default_rng(0)
+    t_switch = team.t_switch
+    for _ in range(30):  # the same cycle again and again: the leader estimate restarts from the executed arc
+        team.t_switch = t_switch
+        team.optimize(x0, t0, tau, limits, goal, obstacles, graph, rng)
+    assert team.last_problem is not None
+    gap, j_sw, j_star = cycle_gap(team.last_problem, team.theta, team.cycle_bounds())
+    # measured: |gap| < 1e-12 on these cycles; the bound is the issue's 1e-3
+    assert gap <= 1e-3, (gap, j_sw, j_star)
+
+
+@pytest.mark.slow
+def test_headline_claim_all_ones_beats_leader_only_and_both_reach() -> None:
+    # measured (built-ins): line mean 0.0579 → 0.0037 m, max 1.54 → 0.069 m; GT 0.0288 → 0.0055, 0.81 → 0.035
+    leader_only = ["mpc.weights.obstacle=0", "mpc.weights.scale=0", "mpc.weights.formation=0"]
+    for name in ("paper-line", "paper-gt"):
+        lo = summarize(simulate(TeamSetup.from_scenario(load_scenario(name, leader_only))))
+        ones = summarize(simulate(TeamSetup.from_scenario(load_scenario(name, []))))
+        assert lo["final_waypoint_reached"]
+        assert ones["final_waypoint_reached"]
+        assert ones["formation_mean_distance_m"] < lo["formation_mean_distance_m"]
+        assert ones["formation_max_distance_m"] < lo["formation_max_distance_m"]
+
+
+@pytest.mark.slow
+def test_check_optimality_fills_the_summary_with_the_gap() -> None:
+    setup = dataclasses.replace(
+        TeamSetup.from_scenario(load_scenario("paper-line", ["world.duration=8"])), check_optimality=True
+    )
+    res = simulate(setup)
+    assert res.optimality_gap.shape == res.cycle_time.shape
+    s = summarize(res)
+    assert s["optimality_gap_median"] == pytest.approx(float(np.median(res.optimality_gap)))
+    assert s["optimality_gap_max"] == pytest.approx(float(res.optimality_gap.max()))
+    # every gap is measured against a local optimum at least as good as the switched θ (up to disagreement)
+    assert res.optimality_gap.min() > -1e-3
+    assert s["optimality_gap_median"] <= 1e-2, s  # measured 2e-5
