@@ -57,7 +57,6 @@ TERMINAL_COLUMNS = {
     "reached": "final_waypoint_reached",
     "disagree": "max_disagreement",
     "gap<=1%": "gap_within_1pct",
-    "loop [s]": "wall_time_s",
 }
 
 
