@@ -108,7 +108,7 @@ def test_help_lists_user_commands_with_examples(capsys: pytest.CaptureFixture) -
     assert main(["--help"]) == 0
     top = capsys.readouterr().out
     listed = {line.split()[0] for line in top.splitlines() if line.startswith("    ") and line.split()}
-    assert {"run", "reproduce", "demo", "plot", "animate", "launch", "warmup"} <= listed
+    assert {"run", "reproduce", "demo", "plot", "animate", "export", "launch", "warmup"} <= listed
     assert not {"node", "record"} & listed  # internal: started by launch
     for name, p in _subparsers().items():
         text = p.format_help()

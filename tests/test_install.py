@@ -75,6 +75,14 @@ def test_run_reproduce_and_launch_from_a_base_install(venv: Path, tmp_path: Path
     assert "compiling" not in proc.stderr  # the cache of the first run is used
     assert (tmp_path / "paper" / "results.csv").is_file()
     assert (tmp_path / "paper" / "paper-gt" / "figures" / "fig4_row.png").is_file()
+    proc = subprocess.run([exe, "export", str(tmp_path / "r"), "--format", "csv"], env=env, capture_output=True,
+                          text=True, timeout=300, cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr  # CSV needs no extra
+    assert (tmp_path / "r" / "csv" / "steps.csv").is_file()
+    proc = subprocess.run([exe, "export", str(tmp_path / "r"), "--format", "mcap"], env=env, capture_output=True,
+                          text=True, timeout=300, cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 2
+    assert "pip install 'formation-mpc[export]'" in proc.stderr
     proc = subprocess.run([exe, "launch", "paper-line", "--duration", "0.8", "--out", str(tmp_path / "l")], env=env,
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)  # fmt: skip
     assert proc.returncode == 2

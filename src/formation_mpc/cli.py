@@ -529,6 +529,40 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- export ---------------------------------------------------------------------------------------------
+
+
+def _add_export(sub: Any) -> None:
+    p = sub.add_parser(
+        "export",
+        help="write a run as MCAP (ROS 2 messages, for Foxglove and ros2 bag), CSV or Parquet",
+        description="MCAP: per robot its pose, cmd_vel, desired point, leader estimate and θ as ROS 2 messages, the "
+        "obstacles and waypoints as markers (frame 'world', simulated time). CSV and Parquet: tidy tables steps "
+        "(time × robot), cycles (cycle × robot: θ and leader estimate) and team (per cycle). MCAP and Parquet need "
+        "the 'export' extra (pip install 'formation-mpc[export]').",
+        epilog=examples(
+            "formation-mpc export results/line --format mcap               # results/line/run.mcap",
+            "formation-mpc export results/line --format csv --out line-csv  # steps.csv, cycles.csv, team.csv",
+            "formation-mpc export results/line --format parquet",
+        ),
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", type=Path, help="a directory with run.npz and run.json")
+    p.add_argument("--format", choices=["mcap", "csv", "parquet"], required=True, help="what to write")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output file (mcap) or folder (csv, parquet); default RUN_DIR/run.mcap, RUN_DIR/csv, "
+                   "RUN_DIR/parquet")  # fmt: skip
+    _add_force(p)
+    p.set_defaults(func=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from formation_mpc.export import export_run
+
+    files = export_run(args.run_dir, args.format, args.out, force=args.force)
+    print("wrote " + ", ".join(str(f) for f in files))
+    return 0
+
+
 # --- entry point ----------------------------------------------------------------------------------------
 
 #: Subcommands in the order `--help` lists them; later issues append here.
@@ -539,6 +573,7 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_reproduce,
     _add_plot,
     _add_animate,
+    _add_export,
     _add_analyze,
     _add_warmup,
 ]
