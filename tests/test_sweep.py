@@ -72,6 +72,17 @@ def test_grid_points_product_and_seeds() -> None:
         parse_grid(["k=1,2", "k=3"])
 
 
+def test_run_folder_names_are_safe_and_bounded() -> None:
+    from formation_mpc.sweep import MAX_NAME, SweepPoint
+
+    p = SweepPoint((("graph.file", "/tmp/a b/graph.csv"), ("agents.initial_noise", "[0.05, 0.1]")))
+    assert p.name(3) == "0003-file=_tmp_a_b_graph.csv-initial_noise=_0.05_0.1"
+    long = SweepPoint((("mpc.horizon", "4" * 200),))
+    assert len(long.name(12)) == MAX_NAME
+    assert long.name(12).startswith("0012-horizon=444")
+    assert SweepPoint((), label="baseline-all-ones").name(0) == "0000-baseline-all-ones"
+
+
 def test_sweep_runs_every_combination_and_tables_the_summaries(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

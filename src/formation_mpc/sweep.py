@@ -488,6 +488,9 @@ def run_sweep(
     if client is not None:
         submit, close, threads = client.submit, client.close, None
     else:
+        from formation_mpc.warmup import ensure_compiled
+
+        ensure_compiled()  # once here, with its notice, rather than silently in every worker at once
         submit, close, threads = _local_jobs(min(jobs, len(todo)))
     t0 = time.perf_counter()
     futures: dict[Any, int] = {}
