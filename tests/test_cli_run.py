@@ -126,3 +126,16 @@ def test_launch_names_the_extra_it_needs(monkeypatch: pytest.MonkeyPatch, capsys
     err = capsys.readouterr().err
     assert err.count("\n") == 1
     assert "pip install 'formation-mpc[runtime]'" in err
+
+
+def test_scenario_texts_a_user_reads_have_no_development_history(capsys: pytest.CaptureFixture) -> None:
+    from formation_mpc.scenario import builtin_names
+
+    assert main(["scenarios"]) == 0
+    texts = [capsys.readouterr().out]
+    for name in builtin_names():
+        assert main(["scenarios", "--show", name]) == 0
+        texts.append(capsys.readouterr().out)
+    for text in texts:
+        for word in ("issue", "for now", "ALGORITHM.md", "shared/"):
+            assert word not in text, word

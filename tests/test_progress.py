@@ -68,3 +68,46 @@ def test_warmup_compiles_once_then_says_cached(tmp_path: Path) -> None:
     code, text = run_on_pty([*CLI, "warmup"], 300, _env())
     assert code == 0, text
     assert "compiled already" in text
+
+
+def test_launch_in_process_shows_progress_on_a_terminal(tmp_path: Path) -> None:
+    cmd = [*CLI, "launch", "paper-line", "--transport", "inproc", "--lockstep", "--set", "agents.count=3",
+           "--set", "formation.count=3", "--duration", "1.2", "--out", str(tmp_path / "l")]  # fmt: skip
+    code, text = run_on_pty(cmd, 300, _env())
+    assert code == 0, text
+    assert "3 nodes in-process: 00:0" in text  # the elapsed time while the nodes run
+    assert "3 cycles, 1.2 s" in text
+
+
+def test_launch_status_reads_the_nodes_cycle_events(tmp_path: Path, monkeypatch, capsys) -> None:
+    """The live status of a Zenoh launch from the node logs: the slowest node's cycle, the nodes still running,
+    the round messages missed (LaunchStatus is the `during` hook of launch_zenoh)."""
+    import json
+
+    from formation_mpc import progress
+
+    monkeypatch.setattr(progress, "on_terminal", lambda stream=None: True)
+    logs = {i: tmp_path / f"node-{i}.jsonl" for i in range(2)}
+
+    class Team:
+        def __init__(self) -> None:
+            self.n = 2
+            self.start_time: float | None = None
+            self.procs = {0: None, 1: None, 0xFFFF_FF00: None}
+            self.logs = {**logs, 0xFFFF_FF00: tmp_path / "recorder.err"}
+
+        def running(self) -> list[int]:
+            return [0]
+
+    team = Team()
+    status = progress.LaunchStatus(10, every_s=0.0)
+    status(team)
+    assert "3 processes ready, starting" in capsys.readouterr().err
+    team.start_time = 1.0
+    logs[0].write_text("".join(json.dumps({"event": "cycle", "cycle": c, "missing": c}) + "\n" for c in range(5)))
+    logs[1].write_text(json.dumps({"event": "cycle", "cycle": 2, "missing": 1}) + "\n" + '{"event": "cyc')
+    status(team)
+    status.close()
+    err = capsys.readouterr().err
+    assert "3/10 cycles" in err  # node 1 finished cycle 2: three cycles
+    assert "nodes running 1/2, round messages missed 5" in err  # 4 + 1; the half-written line is not read yet

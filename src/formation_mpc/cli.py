@@ -565,7 +565,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 # --- entry point ----------------------------------------------------------------------------------------
 
-#: Subcommands in the order `--help` lists them; later issues append here.
+#: Subcommands in the order `--help` lists them.
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_scenarios,
     _add_run,

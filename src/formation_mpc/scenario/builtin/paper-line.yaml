@@ -1,6 +1,6 @@
 # The paper's line trial (Droge, Sec. IV-B, Fig. 4 top row): 7 agents abreast cross an obstacle field by
 # waypoints, negotiating the formation's rotation Psi, scale gamma and the leader's turn rate omega_l while
-# the leader's speed v_l is held at 0.5 m/s (the paper's footnote 2). Defaults of ALGORITHM.md §7.
+# the leader's speed v_l is held at 0.5 m/s (the paper's footnote 2). Other values: the schema defaults.
 #
 # The field: four gates along the waypoint path, 2.0-2.5 m between obstacle surfaces (the gate near
 # x = 16 m is 1.8 m), plus side obstacles. The line is 3 m wide at gamma = 1, so it cannot pass a gate as it

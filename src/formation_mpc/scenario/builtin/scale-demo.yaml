@@ -1,11 +1,11 @@
-# Scale demo (issue 7): 1,000 robots in a 32 x 32 grid formation (0.5 m apart, ~15.5 m wide) cross an
+# Scale demo: 1,000 robots in a 32 x 32 grid formation (0.5 m apart, ~15.5 m wide) cross an
 # obstacle field by two waypoints. Every robot optimizes with the robots within 2.5 m only (range graph).
 # mpc.speed_feasible bounds the leader's turn rate and the per-cycle change of Psi and gamma so that even
 # the outer robots, 11 m from the leader, can follow within their own v_max (sim.speed_feasible_limits).
 # Units: m, s, rad.
 schema_version: 1
 name: scale-demo
-description: "1,000 robots in a grid formation cross an obstacle field (issue 7)"
+description: "1,000 robots in a grid formation cross an obstacle field"
 seed: 0
 world:
   duration: 100.0
