@@ -21,15 +21,20 @@ FILES = ("pyproject.toml", "README.md", "LICENSE", "MANIFEST.in", "CITATION.cff"
 pytestmark = pytest.mark.slow
 
 
+def _copy_sources(dest: Path) -> Path:
+    """A copy of what a clone holds for packaging (pip and build write into the tree they build from)."""
+    dest.mkdir()
+    for name in FILES:
+        shutil.copy2(ROOT / name, dest / name)
+    shutil.copytree(ROOT / "src", dest / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info", "*.nb?"))
+    return dest
+
+
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A fresh venv with `pip install .` of a copy of the sources (the checkout itself stays untouched)."""
     base = tmp_path_factory.mktemp("install")
-    src = base / "src-copy"
-    src.mkdir()
-    for name in FILES:
-        shutil.copy2(ROOT / name, src / name)
-    shutil.copytree(ROOT / "src", src / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info", "*.nb?"))
+    src = _copy_sources(base / "src-copy")
     env_dir = base / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(env_dir)], check=True, timeout=120)
     py = env_dir / "bin" / "python"
@@ -89,3 +94,30 @@ def test_run_reproduce_and_launch_from_a_base_install(venv: Path, tmp_path: Path
     assert proc.stderr.count("\n") == 1
     assert "pip install 'formation-mpc[runtime]'" in proc.stderr
     assert not (tmp_path / "l").exists()
+
+
+def test_wheel_and_sdist_build_with_the_license_and_the_scenarios(tmp_path: Path) -> None:
+    import tarfile
+    import zipfile
+
+    src = _copy_sources(tmp_path / "src")
+    subprocess.run([sys.executable, "-m", "build", "--outdir", str(tmp_path / "dist"), str(src)], check=True,
+                   capture_output=True, timeout=900)  # fmt: skip
+    (wheel,) = (tmp_path / "dist").glob("formation_mpc-*.whl")
+    (sdist,) = (tmp_path / "dist").glob("formation_mpc-*.tar.gz")
+    with zipfile.ZipFile(wheel) as whl:
+        names = whl.namelist()
+        meta = whl.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
+    assert {f"formation_mpc/scenario/builtin/{b}.yaml" for b in ("paper-line", "paper-gt", "scale-demo")} <= set(names)
+    assert "formation_mpc/py.typed" in names
+    assert not [n for n in names if n.endswith((".nbi", ".nbc", ".pyc"))]
+    assert "License-Expression: MIT" in meta
+    for extra in ("runtime", "export", "bench", "docs", "test"):
+        assert f"Provides-Extra: {extra}" in meta
+    runtime = [line for line in meta.splitlines() if line.startswith("Requires-Dist: eclipse-zenoh")]
+    assert len(runtime) == 1
+    assert 'extra == "runtime"' in runtime[0]  # Zenoh only with the runtime extra
+    with tarfile.open(sdist) as tar:
+        members = {m.split("/", 1)[1] for m in tar.getnames() if "/" in m}
+    assert {"LICENSE", "CITATION.cff", "pyproject.toml", "README.md"} <= members
