@@ -663,10 +663,24 @@ def pose_triple(text: str) -> tuple[float, float, float]:
 
 
 def _add_peer(p: argparse.ArgumentParser, peers: str) -> None:
-    """The flags every Zenoh peer process of a launch takes (node, record): the team key and its loopback ports."""
+    """The flags every Zenoh peer process takes (node, record): the team key and its endpoints."""
     p.add_argument("--key-file", type=Path, default=None, help="team key file (else FMPC_TEAM_KEY)")
-    p.add_argument("--listen-port", type=port, required=True, help="TCP port on 127.0.0.1 to listen on")
+    p.add_argument("--listen-port", type=port, default=None, help="TCP port on 127.0.0.1 to listen on")
     p.add_argument("--connect-ports", type=port_list, default=[], help=f"comma-separated loopback ports of {peers}")
+    _add_endpoints(p, peers)
+
+
+def _add_endpoints(p: argparse.ArgumentParser, peers: str) -> None:
+    """Zenoh endpoints beyond loopback (several hosts) and the session's mode or config file."""
+    p.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/192.168.1.10:7448 (or --listen-port)")  # fmt: skip
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help=f"Zenoh endpoint of {peers} or a router to dial, e.g. tcp/192.168.1.11:7448 "
+                   "(repeatable or comma-separated)")  # fmt: skip
+    p.add_argument("--zenoh-mode", choices=["peer", "client", "router"], default=None,
+                   help="Zenoh session mode (default peer; client: everything through the router dialled)")  # fmt: skip
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="Zenoh JSON5 config file as the session's base (the flags above override it)")  # fmt: skip
 
 
 def _add_node(sub: Any) -> None:
@@ -697,7 +711,33 @@ def _add_node(sub: Any) -> None:
     p.add_argument("--initial-pose", type=pose_triple, default=None, metavar="X,Y,PSI",
                    help="start the simulated robot here [m, m, rad] instead of the scenario's start pose")  # fmt: skip
     p.add_argument("--log", type=Path, default=None, help="JSON-lines event log file")
+    _add_ros2(p, one_robot=True)
     p.set_defaults(func=_cmd_node)
+
+
+def _add_ros2(p: argparse.ArgumentParser, one_robot: bool) -> None:
+    """The ROS 2 interface of a node (rmw_zenoh's wire format; see `formation_mpc.runtime.ros2`)."""
+    g = p.add_argument_group("ROS 2 robot (rmw_zenoh, Jazzy type hashes)")
+    g.add_argument(
+        "--ros2",
+        action="store_true",
+        help="drive a ROS 2 robot: pose from odom, commands on cmd_vel, status on formation/status",
+    )
+    g.add_argument("--ros-domain", type=int, default=None,
+                   help="ROS_DOMAIN_ID (default: the environment's ROS_DOMAIN_ID, else 0)")  # fmt: skip
+    if one_robot:
+        g.add_argument("--namespace", default=None, help="the robot's ROS 2 namespace (default /robot_<id>)")
+        g.add_argument("--ros-origin", type=pose_triple, default=(0.0, 0.0, 0.0), metavar="X,Y,PSI",
+                       help="pose of the robot's odometry frame in the world frame (default 0,0,0)")  # fmt: skip
+    g.add_argument("--ros-pose-type", choices=["odometry", "pose-stamped"], default="odometry",
+                   help="nav_msgs/msg/Odometry (default) or geometry_msgs/msg/PoseStamped")  # fmt: skip
+    g.add_argument("--ros-pose-topic", default="odom", help="pose topic, relative to the namespace (default odom)")
+    g.add_argument("--ros-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint of the ROS 2 side (default tcp/localhost:7447, the router)")  # fmt: skip
+    g.add_argument("--ros-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint the ROS 2 session listens on (default tcp/127.0.0.1:0)")  # fmt: skip
+    g.add_argument("--ros-zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="Zenoh config file of the ROS 2 session (e.g. rmw_zenoh's session config)")  # fmt: skip
 
 
 def _cmd_node(args: argparse.Namespace) -> int:
@@ -762,7 +802,34 @@ def _add_launch(sub: Any) -> None:
     p.add_argument("--drop", type=probability, default=0.0, help="drop probability of received messages, in [0, 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--listen-host", default="127.0.0.1", metavar="ADDR",
+                   help="IPv4 address of this computer every process listens on (default 127.0.0.1)")  # fmt: skip
+    _add_endpoints(p, "peers on other computers")
+    _add_ros2(p, one_robot=False)
     p.set_defaults(func=_cmd_launch)
+
+
+def _launch_flags(args: argparse.Namespace) -> tuple[list[str], Any]:
+    """The Zenoh flags every process of a launch gets, and node i's ROS 2 flags (namespace /robot_i)."""
+    zenoh_args = [a for e in args.connect for a in ("--connect", e)]
+    if args.zenoh_mode:
+        zenoh_args += ["--zenoh-mode", args.zenoh_mode]
+    if args.zenoh_config:
+        zenoh_args += ["--zenoh-config", str(args.zenoh_config)]
+    if args.listen is not None:
+        raise UsageError("launch starts several processes: give --listen-host ADDR, not --listen ENDPOINT")
+    if not args.ros2:
+        return zenoh_args, None
+    if args.lockstep:
+        raise UsageError("--ros2 drives real robots in wall-clock time: drop --lockstep")
+    ros = ["--ros2", "--ros-pose-type", args.ros_pose_type, "--ros-pose-topic", args.ros_pose_topic]
+    if args.ros_domain is not None:
+        ros += ["--ros-domain", str(args.ros_domain)]
+    ros += [a for e in args.ros_connect for a in ("--ros-connect", e)]
+    ros += [a for e in args.ros_listen for a in ("--ros-listen", e)]
+    if args.ros_zenoh_config:
+        ros += ["--ros-zenoh-config", str(args.ros_zenoh_config)]
+    return zenoh_args, lambda i: [*ros, "--namespace", f"/robot_{i}"]
 
 
 def _cmd_launch(args: argparse.Namespace) -> int:
@@ -789,6 +856,9 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 
     previous = signal.signal(signal.SIGTERM, _term)  # a terminated launcher stops its processes, as on Ctrl-C
     try:
+        zenoh_args, node_args = _launch_flags(args)
+        if args.transport == "inproc" and (zenoh_args or node_args or args.listen_host != "127.0.0.1"):
+            raise UsageError("--transport inproc has no Zenoh endpoints or ROS 2 interface: use --transport zenoh")
         ensure_compiled()
         if args.transport == "inproc":
             with ticking(f"{scn.n_agents} nodes in-process"):
@@ -797,7 +867,8 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         else:
             try:
                 res = launch_zenoh(args.scenario, args.overrides, args.out, duration=args.duration,
-                                   lockstep=args.lockstep, drop_p=args.drop, seed=args.seed, during=status)  # fmt: skip
+                                   lockstep=args.lockstep, drop_p=args.drop, seed=args.seed, during=status,
+                                   host=args.listen_host, zenoh_args=zenoh_args, node_args=node_args)  # fmt: skip
             finally:
                 status.close()
     except KeyboardInterrupt:

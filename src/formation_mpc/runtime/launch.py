@@ -27,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,14 +130,39 @@ def run_inproc(
 # --------------------------------------------------------------------------------------------- processes
 
 
+def _endpoint(host: str, port: int) -> str:
+    return f"tcp/{host}:{int(port)}"
+
+
+def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """`n` distinct TCP ports free on the IPv4 address `host` a moment ago (bound together, then released);
+    UsageError naming --listen-host if `host` is not an address of this computer."""
+    import socket
+
+    sockets = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            sockets.append(s)
+            try:
+                s.bind((host, 0))
+            except OSError as exc:
+                raise UsageError(f"--listen-host {host!r} is not an IPv4 address of this computer ({exc})") from None
+        return [s.getsockname()[1] for s in sockets]
+    finally:
+        for s in sockets:
+            s.close()
+
+
 def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports: list[int], *, lockstep: bool,
               drop_p: float, seed: int, pose_every: int | None, start_at: str, log_file: Path,
-              lease_ms: int, rejoin: bool = False, initial_pose: Any = None) -> list[str]:  # fmt: skip
+              lease_ms: int, rejoin: bool = False, initial_pose: Any = None, host: str = "127.0.0.1",
+              zenoh_args: Sequence[str] = ()) -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "formation_mpc.cli", "node", "--scenario", scenario, "--id", str(i),
-           "--transport", "zenoh", "--key-file", str(key_file), "--listen-port", str(ports[i]),
-           "--connect-ports", ",".join(str(p) for j, p in enumerate(ports) if j != i),
+           "--transport", "zenoh", "--key-file", str(key_file), "--listen", _endpoint(host, ports[i]),
+           "--connect", ",".join(_endpoint(host, p) for j, p in enumerate(ports) if j != i),
            "--drop", str(drop_p), "--seed", str(seed), "--start-at", start_at, "--log", str(log_file),
-           "--lease-ms", str(lease_ms)]  # fmt: skip
+           "--lease-ms", str(lease_ms), *zenoh_args]  # fmt: skip
     for o in overrides:
         cmd += ["--set", o]
     if lockstep:
@@ -170,9 +196,9 @@ class ProcessTeam:
     """The node processes of one Zenoh launch; `kill(i)` / `restart(i)` for fault tests; `stop()` ends all."""
 
     def __init__(self, scenario: str, overrides: list[str], out: Path, *, lockstep: bool, drop_p: float, seed: int,
-                 pose_every: int | None, n_agents: int, lease_ms: int = 500) -> None:  # fmt: skip
-        from formation_mpc.runtime.zenoh_transport import free_loopback_ports
-
+                 pose_every: int | None, n_agents: int, lease_ms: int = 500, host: str = "127.0.0.1",
+                 zenoh_args: Sequence[str] = (),
+                 node_args: Callable[[int], list[str]] | None = None) -> None:  # fmt: skip
         self.scenario, self.overrides, self.out = scenario, list(overrides), out
         self.lockstep, self.drop_p, self.seed, self.pose_every = lockstep, drop_p, seed, pose_every
         self.n = n_agents
@@ -182,7 +208,10 @@ class ProcessTeam:
         if self.key_file.exists():
             self.key_file.unlink()
         self.key = generate_key(self.key_file)
-        self.ports = free_loopback_ports(n_agents + 1)
+        self.host = host
+        self.zenoh_args = list(zenoh_args)  # e.g. --connect ENDPOINT, --zenoh-mode, --zenoh-config (every process)
+        self.node_args = node_args  # extra flags of node i (e.g. its ROS 2 interface)
+        self.ports = free_ports(n_agents + 1, host)
         self.procs: dict[int, subprocess.Popen] = {}
         self.start_time: float | None = None
         self.logs: dict[int, Path] = {}
@@ -196,7 +225,9 @@ class ProcessTeam:
         cmd = _node_cmd(self.scenario, self.overrides, i, self.key_file, self.ports, lockstep=self.lockstep,
                         drop_p=self.drop_p, seed=self.seed + 1000 * restart, pose_every=self.pose_every,
                         start_at=start_at, log_file=log, lease_ms=self.lease_ms, rejoin=restart > 0,
-                        initial_pose=initial_pose)  # fmt: skip
+                        initial_pose=initial_pose, host=self.host, zenoh_args=self.zenoh_args)  # fmt: skip
+        if self.node_args is not None:
+            cmd += self.node_args(i)
         env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         with open(log.with_suffix(".err"), "w") as err:  # the child keeps its own copy of the descriptor
             p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env,
@@ -210,8 +241,9 @@ class ProcessTeam:
         log.parent.mkdir(parents=True, exist_ok=True)
         self.logs[BROADCASTER_ID] = log
         cmd = [sys.executable, "-m", "formation_mpc.cli", "record", "--scenario", self.scenario, "--out", str(self.out),
-               "--key-file", str(self.key_file), "--listen-port", str(self.ports[-1]),
-               "--connect-ports", ",".join(str(p) for p in self.ports[:-1]), "--meta", json.dumps(meta)]  # fmt: skip
+               "--key-file", str(self.key_file), "--listen", _endpoint(self.host, self.ports[-1]),
+               "--connect", ",".join(_endpoint(self.host, p) for p in self.ports[:-1]), "--meta", json.dumps(meta),
+               *self.zenoh_args]  # fmt: skip
         for o in self.overrides:
             cmd += ["--set", o]
         if self.lockstep:
@@ -319,20 +351,25 @@ def launch_zenoh(
     ready_timeout_s: float = 120.0,
     timeout_s: float = 600.0,
     during: Any = None,
+    host: str = "127.0.0.1",
+    zenoh_args: Sequence[str] = (),
+    node_args: Callable[[int], list[str]] | None = None,
 ) -> LaunchResult:
     """One node process per robot over Zenoh plus a recorder process; returns the recorded run (read back from
     the files the recorder wrote into `out`).
 
     during: optional callable(team: ProcessTeam) called once before the START (team.start_time None), then
     repeatedly while the run goes (fault injection in tests); it must return quickly. Every process started
-    is stopped on return, on an exception and on Ctrl-C.
+    is stopped on return, on an exception and on Ctrl-C. host: the IPv4 address every process listens on
+    (default loopback); zenoh_args: extra Zenoh flags of every process (``--connect``, ``--zenoh-mode``,
+    ``--zenoh-config``); node_args(i): extra flags of node i (e.g. ``--ros2 --namespace /robot_i``).
     """
     ov = list(overrides) + ([f"world.duration={duration}"] if duration else [])
     scn, setup = _setup(scenario, ov, None)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
     team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
-                       n_agents=setup.n_agents)  # fmt: skip
+                       n_agents=setup.n_agents, host=host, zenoh_args=zenoh_args, node_args=node_args)  # fmt: skip
     nodes = list(range(setup.n_agents))
     warm_up(setup)
     try:
@@ -410,19 +447,38 @@ def warm_up(setup: TeamSetup, i: int = 0, robot: SimulatedRobot | None = None) -
 # --------------------------------------------------------------------------------------------- recorder
 
 
+def peer_endpoints(args: Any) -> tuple[str | None, list[str]]:
+    """(listen endpoint, endpoints to dial) of a peer process's flags: --listen or --listen-port (127.0.0.1),
+    --connect (repeatable, comma-separated) plus --connect-ports (127.0.0.1). UsageError naming the flags if
+    both listen forms are given or the process would have no link at all."""
+    from formation_mpc.runtime.zenoh_transport import loopback_endpoint
+
+    listen_ep, port = getattr(args, "listen", None), getattr(args, "listen_port", None)
+    if listen_ep is not None and port is not None:
+        raise UsageError("give --listen ENDPOINT or --listen-port PORT, not both")
+    listen = listen_ep if listen_ep is not None else (None if port is None else loopback_endpoint(int(port)))
+    connect = [e.strip() for arg in getattr(args, "connect", []) for e in arg.split(",") if e.strip()]
+    ports = getattr(args, "connect_ports", [])
+    connect += [loopback_endpoint(int(p)) for p in (ports.split(",") if isinstance(ports, str) else ports) if p]
+    if listen is None and not connect and getattr(args, "zenoh_config", None) is None:
+        raise UsageError("no Zenoh endpoint: give --listen ENDPOINT (or --listen-port PORT) and/or --connect ENDPOINT")
+    return listen, connect
+
+
 def _peer_process(args: Any, agent_id: int, **options: Any) -> Any:
     """A launch's peer process (node or recorder) from its CLI flags: SIGTERM stops it as Ctrl-C does, and its
-    Zenoh session listens on --listen-port and dials --connect-ports. In lock-step mode every message is a tick
-    of the barrier, so a full send queue blocks instead of dropping."""
-    from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
+    Zenoh session listens and dials as `peer_endpoints` says (--zenoh-mode, --zenoh-config as given). In
+    lock-step mode every message is a tick of the barrier, so a full send queue blocks instead of dropping."""
+    from formation_mpc.runtime.zenoh_transport import ZenohTransport
+
+    listen, connect = peer_endpoints(args)
 
     def _term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
-    connect = [loopback_endpoint(int(p)) for p in args.connect_ports]
-    return ZenohTransport(TEAM, agent_id, loopback_endpoint(args.listen_port), connect, block=args.lockstep,
-                          **options)  # fmt: skip
+    return ZenohTransport(TEAM, agent_id, listen, connect, block=args.lockstep, mode=args.zenoh_mode,
+                          config_file=args.zenoh_config, **options)  # fmt: skip
 
 
 def record_main(args: Any) -> int:
@@ -434,6 +490,7 @@ def record_main(args: Any) -> int:
     """
     from formation_mpc.runtime.keys import load_team_key
 
+    peer_endpoints(args)  # bad endpoint flags fail before anything starts
     try:
         meta = json.loads(args.meta) if args.meta else {}
     except (json.JSONDecodeError, RecursionError):
@@ -504,6 +561,7 @@ def node_main(args: Any) -> int:
     if args.transport != "zenoh":
         raise UsageError("--transport inproc runs nodes as threads of one process: use `formation-mpc launch "
                          "SCENARIO --transport inproc`")  # fmt: skip
+    peer_endpoints(args)  # bad endpoint flags fail before anything starts
     scn = load_scenario(args.scenario, list(args.overrides))
     start = resolve_start(args.start_at, scn.world.start_time)
     setup = TeamSetup.from_scenario(scn)
@@ -517,15 +575,22 @@ def node_main(args: Any) -> int:
             log_f.write(json.dumps(event) + "\n")
             log_f.flush()
 
+    if getattr(args, "ros2", False) and (args.lockstep or args.initial_pose is not None):
+        raise UsageError("--ros2 drives a real robot in wall-clock time: drop --lockstep and --initial-pose")
     tr: Any = _peer_process(args, args.id, lease_ms=args.lease_ms)
+    ros: Any = None
     try:
         if args.drop > 0:
             tr = FaultyTransport(tr, args.drop, 0.0, random.Random(f"{args.seed}/{args.id}"))
         robot = None
+        log_event: Callable[[dict], None] = log
         if args.initial_pose is not None:
             robot = SimulatedRobot(setup, args.id, np.array(args.initial_pose, dtype=float))
-        node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every, log=log,
-                    wait_s=args.wait, robot=robot, log_poses=True)  # fmt: skip
+        if getattr(args, "ros2", False):
+            ros, robot = _ros2_robot(args, setup)
+            log_event = _with_status(log, ros, lambda: node)
+        node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every,
+                    log=log_event, wait_s=args.wait, robot=robot, log_poses=True)  # fmt: skip
         warm_up(setup, args.id, node.robot)  # load the compiled kernels before the clock starts
         if not args.rejoin:
             end = time.monotonic() + args.wait
@@ -550,6 +615,40 @@ def node_main(args: Any) -> int:
     except KeyboardInterrupt:
         return 130
     finally:
+        if ros is not None:
+            ros.close()  # a zero command first: the robot stops
         tr.close()
         if log_f is not None:
             log_f.close()
+
+
+def _ros2_robot(args: Any, setup: TeamSetup) -> tuple[Any, Any]:
+    """`--ros2`: the node's ROS 2 robot (`ros2.Ros2Robot`) and the plant interface the node drives it through;
+    waits (bounded by --wait) for the robot's first pose."""
+    from formation_mpc.runtime import ros2
+
+    ns = args.namespace or f"/robot_{args.id}"
+    config = ros2.ros_zenoh_config(args.ros_connect or [ros2.DEFAULT_ROUTER], args.ros_listen or [ros2.DEFAULT_LISTEN],
+                                   args.ros_zenoh_config)  # fmt: skip
+    node = ros2.RosNode("formation_node", ns, ros2.resolve_domain(args.ros_domain), config)
+    try:
+        ros = ros2.Ros2Robot(node, pose_type=ros2.POSE_TYPES[args.ros_pose_type], pose_topic=args.ros_pose_topic,
+                             origin=args.ros_origin)  # fmt: skip
+        if not ros.wait_pose(args.wait):
+            raise RunError(f"agent {args.id}: no pose on {ros.pose_key} within {args.wait} s")
+    except BaseException:
+        node.close()
+        raise
+    return ros, ros2.CommandedRobot(setup, args.id, ros)
+
+
+def _with_status(log: Callable[[dict], None], ros: Any, node: Callable[[], Any]) -> Callable[[dict], None]:
+    """The node's event log, also publishing the ROS 2 status at every cycle start (executed θ and leader)."""
+
+    def _log(event: dict) -> None:
+        log(event)
+        if event.get("event") == "cycle":
+            a = node().agent
+            ros.publish_status(event["cycle"], a.theta_exec, a.leader_exec)
+
+    return _log

@@ -52,7 +52,7 @@ import zenoh
 from numpy.typing import NDArray
 from rosbags.typesys import Stores, get_typestore
 
-from formation_mpc.errors import UsageError
+from formation_mpc.errors import RunError, UsageError
 from formation_mpc.runtime.node import SimulatedRobot
 from formation_mpc.sim import TeamSetup
 
@@ -70,6 +70,10 @@ POSE_TYPES = {"odometry": ODOMETRY, "pose-stamped": POSE_STAMPED}
 STATUS_FIELDS = ("cycle", "Psi", "gamma", "v_l", "omega_l", "leader_x", "leader_y", "leader_psi")
 #: rmw_zenoh's router endpoint on the local host (what a ROS 2 session dials by default).
 DEFAULT_ROUTER = "tcp/localhost:7447"
+#: Where a ROS 2 session listens by default: any free port on loopback (rmw_zenoh: ``tcp/localhost:0``), so
+#: that peers which learn of it through the router connect to it directly (a router does not relay between
+#: peers).
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 ADMIN_SPACE = "@ros2_lv"
 
 _TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
@@ -132,7 +136,7 @@ def topic_key(domain: int, fq_topic: str, ros_type: str) -> str:
 def check_domain(domain: object) -> int:
     """Returns `domain` if it is a ROS_DOMAIN_ID (integer 0..232)."""
     if isinstance(domain, bool) or not isinstance(domain, int) or not 0 <= domain <= 232:
-        raise ValueError(f"--ros-domain must be an integer in [0, 232] (ROS_DOMAIN_ID), got {domain!r}")
+        raise UsageError(f"--ros-domain must be an integer in [0, 232] (ROS_DOMAIN_ID), got {domain!r}")
     return domain
 
 
@@ -144,7 +148,7 @@ def resolve_domain(domain: int | None, environ: Any = None) -> int:
     if not env:
         return 0
     if not env.isdecimal():
-        raise ValueError(f"ROS_DOMAIN_ID={env!r} must be an integer in [0, 232] (or give --ros-domain)")
+        raise UsageError(f"ROS_DOMAIN_ID={env!r} must be an integer in [0, 232] (or give --ros-domain)")
     return check_domain(int(env))
 
 
@@ -275,21 +279,22 @@ def deserialize(data: bytes, ros_type: str) -> Any:
 # --------------------------------------------------------------------------------------------- session
 
 
-def ros_zenoh_config(connect: Sequence[str] = (DEFAULT_ROUTER,), listen: Sequence[str] = (),
+def ros_zenoh_config(connect: Sequence[str] = (DEFAULT_ROUTER,), listen: Sequence[str] = (DEFAULT_LISTEN,),
                      config_file: str | Path | None = None) -> zenoh.Config:  # fmt: skip
     """The Zenoh configuration of a ROS 2 context: peer mode, multicast scouting off (rmw_zenoh's defaults),
-    dialling `connect` (default: rmw_zenoh's router on this host) and listening on `listen`. A config file,
-    if given, is the base (e.g. rmw_zenoh's own session config); the endpoints given here replace its own."""
+    dialling `connect` (default: rmw_zenoh's router on this host) and listening on `listen` (default: a free
+    loopback port). A config file, if given, is the base (e.g. rmw_zenoh's own session config); non-empty
+    endpoint lists given here replace its own."""
     if isinstance(connect, str) or isinstance(listen, str):
-        raise ValueError("connect and listen must be lists of endpoints like ['tcp/127.0.0.1:7447']")
+        raise UsageError("connect and listen must be lists of endpoints like ['tcp/127.0.0.1:7447']")
     for e in (*connect, *listen):
         if not isinstance(e, str) or "/" not in e:
-            raise ValueError(f"--ros-connect / --ros-listen {e!r} must be a Zenoh endpoint like 'tcp/127.0.0.1:7447'")
+            raise UsageError(f"--ros-connect / --ros-listen {e!r} must be a Zenoh endpoint like 'tcp/127.0.0.1:7447'")
     if config_file is not None:
         try:
             conf = zenoh.Config.from_file(str(config_file))
         except Exception as exc:  # zenoh raises its own error type for a missing or malformed file
-            raise ValueError(f"--ros-zenoh-config {str(config_file)!r}: {exc}") from None
+            raise UsageError(f"--ros-zenoh-config {str(config_file)!r}: {exc}") from None
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("peer"))
@@ -377,7 +382,7 @@ class RosNode:
         try:
             self.session = zenoh.open(config)
         except zenoh.ZError as exc:
-            raise RuntimeError(f"cannot open the ROS 2 Zenoh session: {exc} (check --ros-listen)") from None
+            raise RunError(f"cannot open the ROS 2 Zenoh session: {exc} (check --ros-listen)") from None
         self.zid = str(self.session.info.zid())
         self.token = node_token(self.domain, self.zid, self.node_id, self.namespace, self.name)
         self._entities.append(self.session.liveliness().declare_token(self.token))
@@ -422,7 +427,7 @@ class Ros2Robot:
                  origin: Sequence[float] = (0.0, 0.0, 0.0), max_age_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
         if pose_type not in (ODOMETRY, POSE_STAMPED):
-            raise ValueError(f"pose type must be {ODOMETRY} or {POSE_STAMPED}, got {pose_type!r}")
+            raise UsageError(f"pose type must be {ODOMETRY} or {POSE_STAMPED}, got {pose_type!r}")
         self.node = node
         self.origin = tuple(float(v) for v in origin)
         self.max_age_s = float(max_age_s)
@@ -458,10 +463,10 @@ class Ros2Robot:
         return self._arrived.wait(timeout_s)
 
     def pose(self) -> NDArray[np.float64]:
-        """The latest pose (3,) [m, m, rad] in the world frame; RuntimeError before the first message."""
+        """The latest pose (3,) [m, m, rad] in the world frame; RunError before the first message."""
         with self._lock:
             if self._pose is None:
-                raise RuntimeError(f"no pose received yet on {self._sub.key}")
+                raise RunError(f"no pose received yet on {self._sub.key}")
             return self._pose.copy()
 
     def apply(self, v: float, omega: float) -> None:

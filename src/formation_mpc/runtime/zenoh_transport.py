@@ -21,10 +21,12 @@ import json
 import socket
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
+from formation_mpc.errors import UsageError
 from formation_mpc.runtime.messages import check_team_name
 from formation_mpc.runtime.transport import DEFAULT_MAX_QUEUE, TransportError, _Inbox, check_agent_id
 
@@ -71,8 +73,12 @@ def loopback_endpoint(port: int) -> str:
 
 def _check_endpoint(name: str, endpoint: object) -> str:
     if not isinstance(endpoint, str) or "/" not in endpoint:
-        raise ValueError(f"{name} must be a Zenoh endpoint like 'tcp/127.0.0.1:7447', got {endpoint!r}")
+        raise UsageError(f"{name} must be a Zenoh endpoint like 'tcp/127.0.0.1:7447', got {endpoint!r}")
     return endpoint
+
+
+#: Zenoh session modes a node, recorder or launch accepts (`--zenoh-mode`).
+ZENOH_MODES = ("peer", "client", "router")
 
 
 def zenoh_config(
@@ -80,23 +86,45 @@ def zenoh_config(
     connect_endpoints: Sequence[str] = (),
     multicast: bool = False,
     lease_ms: int | None = None,
+    *,
+    mode: str | None = None,
+    config_file: str | Path | None = None,
 ) -> zenoh.Config:
-    """Returns the peer-mode session configuration used by `ZenohTransport`.
+    """Returns the session configuration used by `ZenohTransport` (peer mode unless `mode` says otherwise).
 
     listen_endpoint: e.g. ``tcp/127.0.0.1:7447`` (None: listen nowhere, connect only);
-    connect_endpoints: peers to dial (Zenoh keeps retrying those not up yet); multicast: multicast scouting;
-    lease_ms: link lease [ms] after which a silent peer counts as gone (Zenoh's default 10 s; a crashed process
-    on the same host is seen at once because its sockets close).
+    connect_endpoints: peers (or a router) to dial (Zenoh keeps retrying those not up yet); multicast:
+    multicast scouting; lease_ms: link lease [ms] after which a silent peer counts as gone (Zenoh's default
+    10 s; a crashed process on the same host is seen at once because its sockets close); mode: "peer",
+    "client" (all traffic through the router it connects to) or "router"; config_file: a Zenoh JSON5 config
+    file as the base (e.g. TLS, interfaces, a router list): then only the settings given here replace its own
+    (an endpoint list only when non-empty, multicast only when True, mode only when given).
     """
     listen = [] if listen_endpoint is None else [_check_endpoint("listen_endpoint", listen_endpoint)]
     if isinstance(connect_endpoints, str):
-        raise ValueError("connect_endpoints must be a list of endpoints, got a single string: wrap it in a list")
+        raise UsageError("connect_endpoints must be a list of endpoints, got a single string: wrap it in a list")
     connect = [_check_endpoint("connect_endpoints[]", e) for e in connect_endpoints]
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if mode is not None and mode not in ZENOH_MODES:
+        raise UsageError(f"--zenoh-mode must be one of {', '.join(ZENOH_MODES)}, got {mode!r}")
+    if config_file is None:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    else:
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except Exception as exc:  # zenoh raises its own error type for a missing or malformed file
+            raise UsageError(f"--zenoh-config {str(config_file)!r} is not a readable Zenoh config: {exc}") from None
+        if mode is not None:
+            conf.insert_json5("mode", json.dumps(mode))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if multicast:
+            conf.insert_json5("scouting/multicast/enabled", "true")
     if lease_ms is not None:
         if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
             raise ValueError(f"lease_ms must be an integer number of milliseconds >= 100, got {lease_ms!r}")
@@ -114,7 +142,7 @@ class ZenohTransport:
     (oldest dropped when full, counted in `overflowed`); block: publish with Zenoh's BLOCK congestion control
     (a full send queue waits instead of dropping the sample: lock-step runs, where every message is a tick of
     the barrier and a lost POSE is a hole in the record) instead of DROP (real time: a late θ is worth less
-    than the next one).
+    than the next one); mode, config_file: see `zenoh_config` (multi-host runs).
 
     Subscriber callbacks run on Zenoh threads and only append to a locked queue. Own messages are ignored.
     Raises TransportError if the session cannot be opened (e.g. the listen port is taken).
@@ -132,6 +160,8 @@ class ZenohTransport:
         lease_ms: int | None = DEFAULT_LEASE_MS,
         max_queue: int = DEFAULT_MAX_QUEUE,
         block: bool = False,
+        mode: str | None = None,
+        config_file: str | Path | None = None,
     ) -> None:
         self.team = check_team_name(team)
         self._agent_id = check_agent_id(agent_id)
@@ -142,7 +172,7 @@ class ZenohTransport:
         self._closed = False
         self._arrived = threading.Event()  # set by the callbacks: `wait` sleeps until something happens
         self.oversized = 0
-        conf = zenoh_config(listen_endpoint, connect_endpoints, multicast, lease_ms)
+        conf = zenoh_config(listen_endpoint, connect_endpoints, multicast, lease_ms, mode=mode, config_file=config_file)
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as exc:
