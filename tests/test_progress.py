@@ -111,3 +111,49 @@ def test_launch_status_reads_the_nodes_cycle_events(tmp_path: Path, monkeypatch,
     err = capsys.readouterr().err
     assert "3/10 cycles" in err  # node 1 finished cycle 2: three cycles
     assert "nodes running 1/2, round messages missed 5" in err  # 4 + 1; the half-written line is not read yet
+
+
+def test_the_bar_says_the_run_is_finishing_its_records(monkeypatch, capsys) -> None:
+    """After the last cycle the simulator still turns its logs into arrays and clearances (long for a large
+    team): the bar says so and counts the seconds instead of standing still."""
+    import time
+
+    from formation_mpc import progress
+
+    monkeypatch.setattr(progress, "on_terminal", lambda stream=None: True)
+    monkeypatch.setattr(progress.SimProgress, "TICK_S", 0.05)
+    p = progress.SimProgress("x", 2.0)
+    for k in range(1, 6):  # cycles 0.02 s apart, ending at the duration
+        p(0.4 * k, 2.0)
+        time.sleep(0.02)
+    time.sleep(1.3)
+    p.finish(False, 2.0)
+    err = capsys.readouterr().err
+    assert "finishing the records (1 s)" in err
+    assert err.rstrip().endswith("duration of 2 s reached")
+
+
+def test_the_compile_check_covers_every_kernel_a_run_compiles() -> None:
+    """In a fresh interpreter, the kernels a short run compiles or loads are exactly `warmup.RUN_KERNELS`, so
+    `ensure_compiled` cannot miss one (and leave a first run compiling silently inside its first cycle)."""
+    code = (
+        "import importlib, pkgutil, formation_mpc\n"
+        "from numba.core.registry import CPUDispatcher\n"
+        "from formation_mpc.warmup import compile_kernels\n"
+        "compile_kernels()\n"
+        "seen = set()\n"
+        "for m in pkgutil.walk_packages(formation_mpc.__path__, 'formation_mpc.'):\n"
+        "    try:\n"
+        "        mod = importlib.import_module(m.name)\n"
+        "    except ImportError:\n"
+        "        continue\n"
+        "    for k, v in vars(mod).items():\n"
+        "        if isinstance(v, CPUDispatcher) and v.__module__ == m.name and v.signatures:\n"
+        "            seen.add(m.name + ':' + k)\n"
+        "print(sorted(seen))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(), timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    from formation_mpc.warmup import RUN_KERNELS
+
+    assert proc.stdout.strip() == str(sorted(RUN_KERNELS))

@@ -37,20 +37,62 @@ def bar(total: float | None, desc: str, unit: str = "it", **kw: Any) -> tqdm:
 class SimProgress:
     """The bar of a simulation: simulated seconds out of the duration, rate = simulated s per wall s (the
     real-time factor), ETA. Call it as `progress(t, duration)` once per cycle; `finish` fills the bar and says
-    why the run ended."""
+    why the run ended. After the last cycle (t at the duration, or no new cycle for five typical cycle times:
+    the run ended at its last waypoint) the bar says the simulator is finishing its records and counts the
+    seconds, so that a large team's records are not a silent minute."""
+
+    #: How often the bar is redrawn while no cycle arrives [s].
+    TICK_S = 0.5
 
     def __init__(self, desc: str, total_s: float) -> None:
         self.total = float(total_s)
         fmt = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.0f} s sim [{elapsed}<{remaining}, {rate_fmt}]{postfix}"
         self.bar = bar(self.total, desc, unit=" sim-s", bar_format=fmt)
         self.last_call: float | None = None  # perf_counter of the last cycle's call: the loop's end
+        self.gaps: list[float] = []  # wall time between cycles [s]
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.ticker: threading.Thread | None = None
+        if not self.bar.disable:
+            self.ticker = threading.Thread(target=self._tick, daemon=True)
+            self.ticker.start()
 
     def __call__(self, t: float, total: float) -> None:
-        self.last_call = time.perf_counter()
-        self.bar.update(min(float(t), self.total) - self.bar.n)
+        now = time.perf_counter()
+        with self.lock:
+            if self.last_call is not None:
+                self.gaps.append(now - self.last_call)
+            self.last_call = now
+            self.bar.update(min(float(t), self.total) - self.bar.n)
+
+    def _finishing(self, now: float) -> float | None:
+        """Seconds since the loop ended, if it looks ended (see the class docstring), else None."""
+        if self.last_call is None:
+            return None
+        quiet = now - self.last_call
+        if self.bar.n >= self.total - 1e-9:
+            return quiet
+        typical = sorted(self.gaps)[len(self.gaps) // 2] if self.gaps else None
+        return quiet if typical is not None and quiet > max(1.0, 5.0 * typical) else None
+
+    def _tick(self) -> None:
+        while not self.stop.wait(self.TICK_S):
+            with self.lock:
+                if self.last_call is None:  # the first cycle (it may be compiling a kernel): keep the clock going
+                    self.bar.refresh()
+                    continue
+                quiet = self._finishing(time.perf_counter())
+                if quiet is not None and quiet >= 1.0:
+                    self.bar.set_postfix_str(f"finishing the records ({quiet:.0f} s)", refresh=True)
+
+    def _halt(self) -> None:
+        self.stop.set()
+        if self.ticker is not None:
+            self.ticker.join()
 
     def finish(self, reached: bool, t_end: float) -> str:
         """Fill the bar, close it; returns the reason the run ended (one short phrase)."""
+        self._halt()
         why = f"last waypoint reached at {t_end:.1f} s" if reached else f"duration of {self.total:g} s reached"
         self.bar.n = self.total  # full, without counting the jump into the rate
         self.bar.set_postfix_str(why, refresh=True)
@@ -58,6 +100,7 @@ class SimProgress:
         return why
 
     def close(self) -> None:
+        self._halt()
         self.bar.close()
 
 

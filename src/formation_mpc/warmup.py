@@ -14,12 +14,14 @@ import time
 from typing import Any
 
 #: The kernels a simulation calls from Python, as module:function; their cache tells whether a run compiles.
+#: A test checks that these are exactly the kernels `compile_kernels` compiles (add a new one here).
 RUN_KERNELS = (
     "formation_mpc.rollout:rollout_batch",
     "formation_mpc.plant:_step_batch",
     "formation_mpc.consensus:_average_kernel",
     "formation_mpc.consensus:_leader_consensus_kernel",
     "formation_mpc.graph:_laplacian_masked_kernel",
+    "formation_mpc.unicycle:_arc_values",
 )
 
 
