@@ -15,7 +15,8 @@ import numpy as np
 from formation_mpc.formation import grid
 from formation_mpc.rollout import RolloutProblem
 from formation_mpc.scenario import load_scenario, scenario_from_dict
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
+from formation_mpc.sim import simulate
 
 SIZES = (100, 1000, 10000)
 CYCLES = {100: 10, 1000: 4, 10000: 2}

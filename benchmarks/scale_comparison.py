@@ -4,8 +4,8 @@ All figures come from one run, on the same synthetic task (`realtime.synthetic`:
 v_l = 0.5 m/s towards a waypoint 50 m ahead, 20 obstacles of r 0.4 m in its path, the paper defaults of
 `paper-line`: 40 rounds per 0.4 s cycle, 15 PI + 25 agreement rounds, H = 80 steps of 0.05 s):
 
-* cycle time: ours = one `TeamMPC.optimize` call (all rounds: batched rollout gradients, PI and consensus
-  steps), timed inside `simulate` itself (a timing subclass of TeamMPC), median over the run's cycles after a
+* cycle time: ours = one cycle's optimization (all rounds: batched rollout gradients, PI and consensus
+  steps), timed inside `simulate` itself (a timing TeamMPC in the controller), median over the run's cycles after a
   warm-up run that compiles the kernels; the baseline = one warm-started IPOPT solve of
   `trajectory_mpc.TrajectoryMPC` (median over cycles 2.., the first, cold solve reported separately);
 * data each robot sends per cycle (bytes): ours = rounds × ROUND message (136 B) + one POSE message (86 B);
@@ -37,9 +37,10 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-import formation_mpc.sim as sim
+from formation_mpc.controller import FormationController
 from formation_mpc.mpc import TeamMPC
 from formation_mpc.runtime.messages import HEADER_BYTES, MAC_BYTES, POSE_BYTES, ROUND_BYTES
+from formation_mpc.sim import simulate
 
 BASELINE_N = (5, 10, 20, 50, 100)
 OURS_N = (5, 10, 20, 50, 100, 1000, 10000)
@@ -99,30 +100,33 @@ def blas_rate() -> float:
 
 
 class _TimedTeamMPC(TeamMPC):
-    """TeamMPC recording the wall time of each optimize call [s] (the real call simulate makes)."""
+    """TeamMPC recording the wall time of each cycle's optimization [s]: its begin_cycle and all its rounds (the
+    real calls the controller makes inside `simulate`)."""
 
     calls: ClassVar[list[float]] = []
 
-    def optimize(self, *args: Any, **kwargs: Any) -> float:
+    def begin_cycle(self, *args: Any, **kwargs: Any) -> None:
         t = time.perf_counter()
-        cost = super().optimize(*args, **kwargs)
+        super().begin_cycle(*args, **kwargs)
         _TimedTeamMPC.calls.append(time.perf_counter() - t)
-        return cost
+
+    def round(self, *args: Any, **kwargs: Any) -> None:
+        t = time.perf_counter()
+        super().round(*args, **kwargs)
+        _TimedTeamMPC.calls[-1] += time.perf_counter() - t
 
 
 def ours(n: int, cycles: int) -> dict[str, Any]:
-    """One simulate run of the synthetic team: cycle times of optimize, wall, real-time factor."""
+    """One simulate run of the synthetic team: cycle times of the optimization, wall, real-time factor."""
     from realtime import synthetic
 
     setup = synthetic(n, cycles)
     _TimedTeamMPC.calls = []
-    sim.TeamMPC = _TimedTeamMPC  # type: ignore[misc]
-    try:
-        t = time.perf_counter()
-        r = sim.simulate(setup)
-        wall = time.perf_counter() - t
-    finally:
-        sim.TeamMPC = TeamMPC  # type: ignore[misc]
+    ctrl = FormationController(setup)
+    ctrl.team = _TimedTeamMPC(setup.mpc, setup.theta0, setup.leader0, setup.n_agents)
+    t = time.perf_counter()
+    r = simulate(setup, controller=ctrl)
+    wall = time.perf_counter() - t
     sim_s = float(r.cycle_time[-1])
     c = len(r.cycle_time)
     return {"n": n, "cycles": c, "cycle_ms": float(np.median(_TimedTeamMPC.calls)) * 1e3,
@@ -237,7 +241,7 @@ def run() -> dict[str, Any]:
 
 def print_table(result: dict[str, Any]) -> None:
     """The issue-7 table."""
-    print("time per MPC cycle, ms (ours: one TeamMPC.optimize, 40 rounds; baseline: one warm IPOPT solve)")
+    print("time per MPC cycle, ms (ours: one cycle's rounds, 40 rounds; baseline: one warm IPOPT solve)")
     print(f"{'N':>6} {'ours':>9} {'baseline':>10} {'ratio':>8} {'base cold':>10} {'base max':>9} {'iters':>6} "
           f"{'ms/iter':>8} {'unconv':>6} {'vars':>6} {'build s':>8}")  # fmt: skip
     base = {b["n"]: b for b in result["baseline"]}

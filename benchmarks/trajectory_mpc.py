@@ -43,7 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_mpc.obstacles import clearance
-from formation_mpc.sim import TeamSetup
+from formation_mpc.setup import TeamSetup
 from formation_mpc.unicycle import step_exact
 
 #: Plan step [s] and steps: T = H dt = 4 s.

@@ -1,126 +1,131 @@
-"""`AgentMPC`: N single-agent instances exchanging values in-process reproduce the batched `TeamMPC`."""
+"""The per-robot MPC (`AgentMPC`) is the team's round on the robot's local team: each robot's row equals the team's.
+
+`negotiation_round` is the one implementation of a round; `AgentMPC.hear` runs it on the local team (the robot as
+row 0, the neighbours it heard as rows 1..K). These tests take the team state of a real cycle and check, round
+by round, that every robot's local round gives exactly its row of the team's round (PI and agreement rounds,
+averaging and flooding, dropped messages, rate limits). The lock-step runtime tests close the loop.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import re
+
 import numpy as np
+import pytest
 
-from formation_mpc.graph import build_graph
-from formation_mpc.mpc import AgentMPC, TeamMPC
-from formation_mpc.obstacles import reachable
-from formation_mpc.plant import plant_step
+from formation_mpc.controller import FormationController, RobotController
+from formation_mpc.graph import round_mask
+from formation_mpc.mpc import AgentMPC, MPCSettings
 from formation_mpc.scenario import load_scenario
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
 
 
-def _agents_run(setup: TeamSetup, n_cycles: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-agent Algorithm 1 (one AgentMPC and one 1-agent plant per robot): (θ (C,N,4), leader (C,N,3),
-    poses at the switches (C,N,3), costs (C,N))."""
-    st = setup.mpc
-    n = setup.n_agents
-    agents = [AgentMPC(st, setup.theta0, setup.leader0, agent_id=i) for i in range(n)]
-    poses = setup.poses0.copy()
-    spc = round(st.delta_execute / setup.plant_dt)
-    reach = setup.limits[:, 2] * (st.delta_execute * 2 + st.cost.steps * st.cost.dt) + setup.limits[:, 0]
-    wp, goal = 0, setup.waypoints[0]
-    thetas, leaders, at_switch, costs = [], [], [], []
-    t = 0.0
-    for c in range(n_cycles):
-        t0 = (c + 1) * st.delta_execute
-        graph = build_graph(setup.graph, poses[:, :2])
-        nbrs = [[int(j) for j in graph.nbr[i, : graph.deg[i]]] for i in range(n)]
-        new_poses = np.empty_like(poses)
+def _mid_run(*overrides: str, cycles: int = 3) -> FormationController:
+    """A team controller after `cycles` cycles of paper-line, at the start of the next one (rounds not run)."""
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", list(overrides)))
+    ctrl = FormationController(setup, rounds_per_step=1)
+    from formation_mpc.plant import Unicycle
+
+    plant, poses = Unicycle(), setup.poses0.copy()
+    end = cycles * setup.steps_per_cycle
+    for k in range(end):
+        poses = plant.step(poses, ctrl.step(setup.step_time(k), poses), setup.plant_dt)
+    ctrl._switch()  # the first part of the next step: switch, then begin the cycle, without running a round
+    ctrl._begin(setup.step_time(end), poses)
+    assert ctrl.cycle == cycles
+    return ctrl
+
+
+def _agents_like(ctrl: FormationController) -> list[AgentMPC]:
+    """One AgentMPC per robot holding exactly its row of the team's state, for the cycle the team began."""
+    team, su = ctrl.team, ctrl.setup
+    assert team.problem is not None
+    agents = []
+    for i in range(su.n_agents):
+        a = AgentMPC(su.mpc, team.theta[i], team.leader_exec[i], team.t_switch, agent_id=i)
+        a.theta_exec[0] = team.theta_exec[i]
+        a.state.z[0] = team.z[i]
+        assert ctrl._graph is not None
+        a.begin_cycle(team.problem.x0[i : i + 1], ctrl.t0, su.tau[i : i + 1], su.limits[i : i + 1], ctrl._goal,
+                      su.obstacles, ctrl._graph.deg[i : i + 1])  # fmt: skip
+        agents.append(a)
+    return agents
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["optimizer.agreement=flood"], ["graph.drop_probability=0.3"], ["mpc.speed_feasible=true"]],
+    ids=["average", "flood", "drops", "rate-limits"],
+)
+def test_each_robots_local_round_is_its_row_of_the_team_round(overrides: list[str]) -> None:
+    ctrl = _mid_run(*overrides)
+    team = ctrl.team
+    agents = _agents_like(ctrl)
+    graph = ctrl._graph
+    assert graph is not None
+    rng = np.random.default_rng(5)
+    spread = 0.0
+    for r in range(ctrl.setup.mpc.rounds):
+        heard = round_mask(graph, rng)
+        sent = [(a.theta_i.copy(), a.leader_est_i.copy(), a.owner_i) for a in agents]
+        team.round(r, graph, heard)
         for i, a in enumerate(agents):
-            active, count = reachable(poses[i : i + 1, :2], reach[i : i + 1], setup.obstacles, st.field)
-            x0 = poses[i : i + 1]
-            for k in range(spc):
-                x0, _ = plant_step(x0, a.leader_exec[None], a.theta_exec[None], np.array([t + k * setup.plant_dt
-                                   - a.t_switch]), setup.plant_dt, setup.tau[i : i + 1], setup.limits[i : i + 1],
-                                   setup.obstacles, active, count, st.field)  # fmt: skip
-            a.begin_cycle(x0[0], t0, setup.tau[i], setup.limits[i], goal, setup.obstacles, degree=len(nbrs[i]))
-            p = poses[i : i + 1]
-            for k in range(spc):
-                p, _ = plant_step(p, a.leader_exec[None], a.theta_exec[None], np.array([t + k * setup.plant_dt
-                                  - a.t_switch]), setup.plant_dt, setup.tau[i : i + 1], setup.limits[i : i + 1],
-                                  setup.obstacles, active, count, st.field)  # fmt: skip
-            new_poses[i] = p[0]
-        for r in range(st.rounds):
-            sent = [(a.theta.copy(), a.leader_est.copy(), a.owner) for a in agents]  # what each publishes this round
-            for i, a in enumerate(agents):
-                th = np.array([sent[j][0] for j in nbrs[i]]).reshape(-1, 4)
-                ld = np.array([sent[j][1] for j in nbrs[i]]).reshape(-1, 3)
-                a.round(th, ld, r, [sent[j][2] for j in nbrs[i]])
-        for a in agents:
-            a.switch(t0)
-        poses, t = new_poses, t0
-        thetas.append([a.theta_exec for a in agents])
-        leaders.append([a.leader_exec for a in agents])
-        at_switch.append(poses.copy())
-        costs.append([a.cost for a in agents])
-        lead = np.array([a.leader_exec[:2] for a in agents]).mean(axis=0)
-        if np.linalg.norm(lead - goal) <= setup.waypoint_radius and wp < len(setup.waypoints) - 1:
-            wp += 1
-            goal = setup.waypoints[wp]
-    return np.array(thetas), np.array(leaders), np.array(at_switch), np.array(costs)
+            js = [int(j) for j, h in zip(graph.nbr[i, : graph.deg[i]], heard[i, : graph.deg[i]], strict=True) if h]
+            a.hear(r, np.array([sent[j][0] for j in js]).reshape(-1, 4), np.array([sent[j][1] for j in js]).reshape(
+                -1, 3), [sent[j][2] for j in js])  # fmt: skip
+            np.testing.assert_array_equal(a.theta_i, team.theta[i], err_msg=f"round {r}, robot {i}")
+            np.testing.assert_array_equal(a.z[0], team.z[i])
+            np.testing.assert_array_equal(a.leader_est_i, team.leader_est[i])
+            assert a.owner_i == team.owner[i]
+        spread = max(spread, float(np.ptp(team.theta, axis=0).max()))
+    assert sum(a.cost for a in agents) == pytest.approx(team.cost, rel=1e-12)
+    # the rounds did something: θ moved, and the agents disagreed during the rounds (so the rows are not trivial)
+    assert spread > 1e-9
+    assert np.abs(team.theta - team.theta_exec).max() > 1e-6
 
 
-def test_agents_reproduce_team_mpc_over_several_cycles() -> None:
-    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["world.duration=2.0"]))
-    ref = simulate(setup)
-    n_cycles = ref.cycle_time.shape[0]
-    assert n_cycles == 5
-    theta, leader, poses, costs = _agents_run(setup, n_cycles)
-    np.testing.assert_allclose(theta, ref.theta, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(leader, ref.leader, rtol=0, atol=1e-12)
-    spc = round(setup.mpc.delta_execute / setup.plant_dt)
-    np.testing.assert_allclose(poses, ref.poses[spc::spc], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(costs.sum(axis=1), ref.team_cost, rtol=1e-12)
-    # the run did something: θ moved away from its start and the agents disagree before the agreement rounds
-    assert np.abs(theta[-1] - setup.theta0).max() > 1e-3
+def test_robot_controller_commands_and_prediction_are_the_team_controllers_rows() -> None:
+    ctrl = _mid_run(cycles=2)
+    su, team = ctrl.setup, ctrl.team
+    rng = np.random.default_rng(1)
+    poses = su.poses0 + rng.normal(scale=0.05, size=su.poses0.shape) + np.array([1.5, 0.0, 0.0])
+    t = su.step_time(ctrl.cycle * su.steps_per_cycle + 7)
+    from formation_mpc.controller import commands, cull, predict
 
-
-def test_agents_reproduce_team_mpc_with_flood_agreement() -> None:
-    """agreement "flood": each agent adopts the values of the lowest owner id it hears in the agreement rounds
-    (`consensus.flood_step` per agent, `flood_batch` in TeamMPC): the per-agent run == simulate, and every switch
-    agrees exactly (the 7-robot graph's diameter is below the 25 agreement rounds)."""
-    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["world.duration=2.0", "optimizer.agreement=flood"]))
-    ref = simulate(setup)
-    theta, leader, poses, costs = _agents_run(setup, ref.cycle_time.shape[0])
-    np.testing.assert_allclose(theta, ref.theta, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(leader, ref.leader, rtol=0, atol=1e-12)
-    spc = round(setup.mpc.delta_execute / setup.plant_dt)
-    np.testing.assert_allclose(poses, ref.poses[spc::spc], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(costs.sum(axis=1), ref.team_cost, rtol=1e-12)
-    assert np.all(theta == theta[:, :1])  # everyone executes agent 0's values: exact agreement
-    assert np.abs(theta[-1] - setup.theta0).max() > 1e-3
+    active, count = cull(su, ctrl.rows, poses)
+    u_team = commands(su, team, ctrl.rows, t, poses, active, count)
+    x_team = predict(su, team, ctrl.rows, t, poses, ctrl.t0, active, count)
+    for i in range(su.n_agents):
+        rc = RobotController(su, i)
+        rc.agent.rejoin(team.theta_exec[i], team.leader_exec[i], team.t_switch)
+        rc.cull(poses[i])
+        np.testing.assert_array_equal(rc.command(t, poses[i]), u_team[i])
+        np.testing.assert_array_equal(rc.predict(t, poses[i], ctrl.t0), x_team[i])
 
 
 def test_join_zeroes_the_integral_and_adopts_the_given_values() -> None:
     setup = TeamSetup.from_scenario(load_scenario("paper-line", []))
     a = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
     a.z[:] = 1.0
-    a.join([0.1, 0.9, 0.5, 0.2], [1.0, 2.0, 0.3], t_switch=4.0)
+    a.rejoin([0.1, 0.9, 0.5, 0.2], [1.0, 2.0, 0.3], t_switch=4.0)
     np.testing.assert_array_equal(a.z, 0.0)
-    np.testing.assert_array_equal(a.theta_exec, [0.1, 0.9, 0.5, 0.2])
+    np.testing.assert_array_equal(a.theta_exec[0], [0.1, 0.9, 0.5, 0.2])
     # the leader moves on the adopted arc: after 1 s at (v_l, ω_l) = (0.5, 0.2) it turned by 0.2 rad
-    np.testing.assert_allclose(a.leader_at(5.0)[2], 0.5, atol=1e-12)
+    np.testing.assert_allclose(a.leader_at(5.0)[0, 2], 0.5, atol=1e-12)
 
 
-def test_team_mpc_and_agent_mpc_start_equal() -> None:
+def test_unknown_option_values_are_rejected_by_the_settings() -> None:
+    """One place rejects an unknown agreement method, whoever builds the settings (team, robot, scenario)."""
     setup = TeamSetup.from_scenario(load_scenario("paper-line", []))
-    team = TeamMPC(setup.mpc, setup.theta0, setup.leader0, setup.n_agents)
-    a = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
-    np.testing.assert_array_equal(team.leader_at(1.3)[3], a.leader_at(1.3))
+    with pytest.raises(ValueError, match=re.escape("optimizer.agreement 'flod' is unknown; use one of average, flood")):
+        dataclasses.replace(setup.mpc, agreement="flod")
+    with pytest.raises(ValueError, match=re.escape("optimizer.agreement_rounds 40")):
+        dataclasses.replace(setup.mpc, agreement_rounds=40)
+    with pytest.raises(ValueError, match=re.escape("optimizer.method 'magic' is unknown")):
+        dataclasses.replace(setup, optimizer="magic")
+    from formation_mpc.scenario import ScenarioError
 
-
-def test_agents_reproduce_team_mpc_under_rate_limits() -> None:
-    """With mpc.speed_feasible the cycle's box narrows around θ̄ (TeamMPC.cycle_bounds): AgentMPC uses the same box."""
-    # 12 cycles: the line shrinks toward gate A faster than the γ limit allows
-    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["world.duration=4.8", "mpc.speed_feasible=true"]))
-    assert np.isfinite(setup.mpc.rate_limit).any()
-    ref = simulate(setup)
-    theta, leader, _, _ = _agents_run(setup, ref.cycle_time.shape[0])
-    np.testing.assert_allclose(theta, ref.theta, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(leader, ref.leader, rtol=0, atol=1e-9)
-    # the limits bind: some component moved by exactly its rate limit in one cycle
-    step = np.abs(np.diff(np.concatenate([np.broadcast_to(setup.theta0, (1, 7, 4)), ref.theta]), axis=0))
-    assert np.any(np.isclose(step, setup.mpc.rate_limit, rtol=0, atol=1e-9))
+    with pytest.raises(ScenarioError, match=re.escape("optimizer.agreement")):
+        load_scenario("paper-line", ["optimizer.agreement=flod"])
+    assert isinstance(setup.mpc, MPCSettings)

@@ -10,13 +10,9 @@ from formation_mpc.consensus import (
     PIGains,
     angle_spread,
     average_batch,
-    average_step,
     flood_batch,
-    flood_step,
     jacobi_steps,
     leader_consensus_batch,
-    leader_consensus_step,
-    pi_step,
     pi_step_batch,
 )
 from formation_mpc.follower import limits_array
@@ -25,9 +21,9 @@ from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
 
 BOUNDS = np.array([[-np.pi, np.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
 FREE = np.array([True, True, False, True])
-GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed")
+GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed", damping=0.5)
 #: the shipped rule: per-agent, per-component steps from curvature and degree
-JACOBI = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step_rule="jacobi", damping=0.5)
+JACOBI = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="jacobi", damping=0.5)
 RULES = pytest.mark.parametrize("gains", [GAINS, JACOBI], ids=["fixed", "jacobi"])
 
 
@@ -139,7 +135,19 @@ def test_bounded_gradient_still_reaches_optimum_when_agents_gradients_are_within
     np.testing.assert_allclose(theta, np.tile(theta_star, (problem.n_agents, 1)), atol=1e-6)
 
 
-def test_batched_updates_equal_per_agent_updates() -> None:
+def _local(values: np.ndarray, i: int, js: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Agent i's local team: its row, then the neighbours js (ascending); (values, nbr, deg) of that star."""
+    k = js.size
+    nbr = np.full((k + 1, max(k, 1)), -1, dtype=np.int64)
+    nbr[0, :k] = np.arange(1, k + 1)
+    deg = np.zeros(k + 1, dtype=np.int64)
+    deg[0] = k
+    return np.concatenate([values[i : i + 1], values[js]]), nbr, deg
+
+
+def test_each_agents_update_on_its_local_team_equals_its_row_of_the_team_update() -> None:
+    """What a robot computes alone (the same batched function on itself and the neighbours it heard) is its row of
+    the team's update, bit for bit: PI step, leader consensus, averaging and flooding."""
     rng = np.random.default_rng(4)
     n = 12
     g = build_graph(GraphSpec("range", range=1.5, drop_probability=0.3), rng.uniform(0, 4, (n, 2)))
@@ -148,16 +156,26 @@ def test_batched_updates_equal_per_agent_updates() -> None:
     z = rng.normal(size=(n, 4))
     grad = rng.normal(size=(n, 4))
     poses = np.c_[rng.normal(size=(n, 2)), rng.uniform(-np.pi, np.pi, n)]
+    owner = rng.permutation(n)
     bt, bz = pi_step_batch(theta, z, grad, g.nbr, g.deg, heard, GAINS, FREE, BOUNDS)
     bl = leader_consensus_batch(poses, g.nbr, heard, 0.8)
     ba = average_batch(theta, g.nbr, heard)
+    bv, bo = flood_batch(poses, owner, g.nbr, heard)
+    assert heard.sum() < (g.nbr >= 0).sum(), "some messages were dropped"
     for i in range(n):
         js = g.nbr[i, : g.deg[i]][heard[i, : g.deg[i]]]
-        t1, z1 = pi_step(theta[i], z[i], grad[i], theta[js], GAINS, FREE, BOUNDS)
-        np.testing.assert_allclose(bt[i], t1, atol=1e-14)
-        np.testing.assert_allclose(bz[i], z1, atol=1e-14)
-        np.testing.assert_allclose(bl[i], leader_consensus_step(poses[i], poses[js], 0.8), atol=1e-14)
-        np.testing.assert_allclose(ba[i], average_step(theta[i], theta[js]), atol=1e-14)
+        th, nbr, deg = _local(theta, i, js)
+        zl = np.concatenate([z[i : i + 1], np.zeros((js.size, 4))])
+        gl = np.concatenate([grad[i : i + 1], np.zeros((js.size, 4))])
+        t1, z1 = pi_step_batch(th, zl, gl, nbr, deg, nbr >= 0, GAINS, FREE, BOUNDS)
+        np.testing.assert_array_equal(bt[i], t1[0])
+        np.testing.assert_array_equal(bz[i], z1[0])
+        pl = _local(poses, i, js)[0]
+        np.testing.assert_array_equal(bl[i], leader_consensus_batch(pl, nbr, nbr >= 0, 0.8)[0])
+        np.testing.assert_array_equal(ba[i], average_batch(th, nbr, nbr >= 0)[0])
+        v1, o1 = flood_batch(pl, np.concatenate([owner[i : i + 1], owner[js]]), nbr, nbr >= 0)
+        np.testing.assert_array_equal(bv[i], v1[0])
+        assert bo[i] == o1[0]
 
 
 def test_leader_consensus_is_wrap_safe_and_agrees() -> None:
@@ -178,13 +196,16 @@ def test_leader_consensus_is_wrap_safe_and_agrees() -> None:
 def test_pi_projection_keeps_bounds_and_fixed_components() -> None:
     theta = np.array([3.1, 0.31, 0.5, 0.99])
     grad = np.array([-50.0, 50.0, 7.0, -50.0])
-    t1, z1 = pi_step(theta, np.zeros(4), grad, np.zeros((0, 4)), GAINS, FREE, BOUNDS)
+    alone = np.full((1, 1), -1)
+    t1, z1 = pi_step_batch(theta[None], np.zeros((1, 4)), grad[None], alone, np.zeros(1, dtype=np.int64),
+                           alone >= 0, GAINS, FREE, BOUNDS)  # fmt: skip
+    t1, z1 = t1[0], z1[0]
     np.testing.assert_allclose(t1[[0, 1, 3]], [np.pi, 0.3, 1.0])
     assert t1[2] == 0.5, "v_l is not free: it stays"
     np.testing.assert_array_equal(z1, 0.0)
 
 
-def test_flooding_reaches_exact_agreement_within_the_diameter_and_equals_per_agent_rounds() -> None:
+def test_flooding_reaches_exact_agreement_within_the_diameter() -> None:
     n = 9
     g = _path(n)  # diameter n − 1
     rng = np.random.default_rng(8)
@@ -193,11 +214,6 @@ def test_flooding_reaches_exact_agreement_within_the_diameter_and_equals_per_age
     for r in range(n - 1):
         heard = g.nbr >= 0
         new_v, new_o = flood_batch(values, owner, g.nbr, heard)
-        for i in range(n):
-            js = g.nbr[i, : g.deg[i]]
-            v1, o1 = flood_step(values[i], owner[i], values[js], owner[js])
-            np.testing.assert_array_equal(new_v[i], v1)
-            assert new_o[i] == o1
         values, owner = new_v, new_o
         if r < n - 2:
             assert owner.max() > 0, "the farthest agent has not heard agent 0 yet"

@@ -21,7 +21,8 @@ from formation_mpc.io import summarize
 from formation_mpc.metrics import formation_error
 from formation_mpc.runtime.launch import launch_zenoh, read_events
 from formation_mpc.scenario import load_scenario
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
+from formation_mpc.sim import simulate
 
 # 8 robots abreast, 0.5 m apart, range 2.0 m: killing the non-adjacent robots 2 and 5 leaves the range graph
 # connected (1-3 and 4-6 are 1.0 m apart). No obstacles: what is tested is how the team copes with the faults,
@@ -263,11 +264,11 @@ def test_rejoin_adopts_a_peers_switch_with_zero_integral_and_ignores_forgeries()
     peer.publish_round(encode(sw, key))
     assert node.rejoin(deadline_s=2.0)
     a = node.agent
-    np.testing.assert_array_equal(a.z, np.zeros(4))
-    np.testing.assert_array_equal(a.theta, sw.theta)
-    np.testing.assert_array_equal(a.theta_exec, sw.theta)
-    np.testing.assert_array_equal(a.leader_exec, sw.leader_pose)
-    np.testing.assert_array_equal(a.leader_est, sw.leader_pose)
+    np.testing.assert_array_equal(a.z[0], np.zeros(4))
+    np.testing.assert_array_equal(a.theta_i, sw.theta)
+    np.testing.assert_array_equal(a.theta_exec[0], sw.theta)
+    np.testing.assert_array_equal(a.leader_exec[0], sw.leader_pose)
+    np.testing.assert_array_equal(a.leader_est_i, sw.leader_pose)
     assert a.t_switch == 10 * setup.mpc.delta_execute
     assert node.cycle == 10
     assert node.goal.waypoint == 1

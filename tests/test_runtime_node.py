@@ -14,7 +14,8 @@ import pytest
 
 from formation_mpc.runtime.launch import launch_zenoh, run_inproc
 from formation_mpc.scenario import load_scenario
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
+from formation_mpc.sim import simulate
 
 
 def _ref(*overrides: str):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from formation_mpc.consensus import PIGains, pi_step, pi_step_batch
+from formation_mpc.consensus import PIGains, pi_step_batch
 from formation_mpc.follower import limits_array
 from formation_mpc.formation import grid
 from formation_mpc.leader import desired_motion_batch
@@ -13,9 +13,11 @@ from formation_mpc.mpc import MPCSettings, TeamMPC
 from formation_mpc.obstacles import FieldParams, reachable
 from formation_mpc.rollout import CostParams
 from formation_mpc.scenario import load_scenario
-from formation_mpc.sim import TeamSetup, simulate, speed_feasible_limits
+from formation_mpc.setup import TeamSetup, speed_feasible_limits
+from formation_mpc.sim import simulate
 
 FIELD = FieldParams()
+GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.05, step_rule="fixed", damping=0.5)
 
 
 def test_kd_tree_culling_equals_brute_force() -> None:
@@ -60,7 +62,7 @@ def test_speed_feasible_limits_keep_every_desired_eps_point_within_v_max() -> No
 def test_trust_region_bounds_and_per_agent_projection() -> None:
     settings = MPCSettings(
         CostParams(), FIELD, np.array([True, True, False, True]), np.array([[-1.0, 1.0], [0.5, 2.0], [0, 1], [-1, 1]]),
-        rate_limit=np.array([0.01, 0.02, np.inf, np.inf]),
+        1.0, GAINS, 40, 25, "average", 1.0, 0.4, rate_limit=np.array([0.01, 0.02, np.inf, np.inf]),
     )  # fmt: skip
     team = TeamMPC(settings, [0.995, 1.0, 0.5, 0.0], [0.0, 0.0, 0.0], 3)
     b = team.cycle_bounds()
@@ -73,11 +75,17 @@ def test_trust_region_bounds_and_per_agent_projection() -> None:
     grad = rng.normal(scale=50, size=(3, 4))
     nbr = np.array([[1, -1], [0, 2], [1, -1]])
     deg = np.array([1, 2, 1])
-    gains = PIGains(step_rule="fixed")
+    gains = GAINS
     t1, _ = pi_step_batch(theta, np.zeros((3, 4)), grad, nbr, deg, nbr >= 0, gains, settings.free, b)
-    for i in range(3):
-        one, _ = pi_step(theta[i], np.zeros(4), grad[i], theta[nbr[i, : deg[i]]], gains, settings.free, b[i])
-        np.testing.assert_array_equal(t1[i], one)
+    for i in range(3):  # each row on its local team (itself, then its neighbours) with its own box
+        js = nbr[i, : deg[i]]
+        lnbr = np.full((deg[i] + 1, max(deg[i], 1)), -1)
+        lnbr[0, : deg[i]] = np.arange(1, deg[i] + 1)
+        ldeg = np.r_[deg[i], np.zeros(deg[i], dtype=np.int64)]
+        th = np.concatenate([theta[i : i + 1], theta[js]])
+        g = np.concatenate([grad[i : i + 1], np.zeros((deg[i], 4))])
+        one, _ = pi_step_batch(th, np.zeros_like(th), g, lnbr, ldeg, lnbr >= 0, gains, settings.free, b[i])
+        np.testing.assert_array_equal(t1[i], one[0])
         assert np.all(t1[i] >= b[i, :, 0] - 1e-15)
         assert np.all(t1[i] <= b[i, :, 1] + 1e-15)
 

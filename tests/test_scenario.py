@@ -203,7 +203,7 @@ def test_defaults_map_onto_the_code_defaults():
     assert sc.obstacles_array().shape == (0, 3)
     assert (sc.mpc.horizon, sc.mpc.dt, sc.mpc.delta_execute, sc.world.plant_dt) == (4.0, 0.05, 0.4, 0.01)
     assert (sc.optimizer.k_G, sc.optimizer.k_P, sc.optimizer.k_I, sc.optimizer.rounds) == (1.0, 2.5, 1.5, 40)
-    assert sc.graph == type(sc.graph)(kind="range", range=1.2, k=6, file=None, drop_probability=0.0)
+    assert sc.graph == type(sc.graph)(kind="range", range=2.0, k=6, file=None, drop_probability=0.0)
     assert sc.name == "scenario"
 
 

@@ -11,7 +11,8 @@ from formation_mpc.cli import main
 from formation_mpc.io import SUMMARY_KEYS, load_run, summarize
 from formation_mpc.obstacles import clearance
 from formation_mpc.scenario import builtin_names, load_scenario
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
+from formation_mpc.sim import simulate
 
 
 def _setup(name: str, *overrides: str) -> TeamSetup:

@@ -239,7 +239,7 @@ def test_nearest_obstacles_by_surface_distance_with_far_empty_slots():
 def test_ipopt_baseline_moves_the_team_through_paper_line():
     pytest.importorskip("casadi")  # in the test extra; a plain install without it skips only this
     from formation_mpc.scenario import load_scenario
-    from formation_mpc.sim import TeamSetup
+    from formation_mpc.setup import TeamSetup
 
     setup = TeamSetup.from_scenario(load_scenario("paper-line"))
     result = tm.TrajectoryMPC(setup).run()

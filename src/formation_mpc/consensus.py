@@ -1,4 +1,4 @@
-"""PI distributed optimization of θ and consensus on the leader's start pose (ALGORITHM.md §4).
+"""PI distributed optimization of θ and consensus on the leader's start pose (docs/math.md, "PI optimizer").
 
 Team problem: minimize Σ_i J_i(θ), each agent i holding its own copy θ^i. One communication round of
 length α, for agent i with the neighbours N_i it heard this round:
@@ -18,9 +18,10 @@ wrap-safe for the heading through sin of differences:
 With c = 1 it is the average of the agent and its neighbours; it reaches agreement (not the average),
 which is all Algorithm 1 needs. The same averaging serves the optional agreement rounds on θ.
 
-Each function here is one agent's update from its own state and its neighbours' messages; the
-`*_batch` forms apply it to every agent at once over padded neighbour arrays and equal a loop over
-the single-agent form (tested), so the per-robot runtime and the simulator share one definition.
+Each update is written once, batched over the agents of a team with padded neighbour arrays (nbr (N, K),
+padded −1, in ascending id order; heard (N, K) the messages that arrived). A robot alone runs the same
+function on its local team (itself and the neighbours it heard, `mpc.AgentMPC`), so the per-robot runtime
+and the simulator share one definition.
 """
 
 from __future__ import annotations
@@ -43,15 +44,16 @@ class PIGains:
 
     k_G on the gradient, k_P and k_I on the disagreement (the paper's gains); step_rule "jacobi" (steps from
     each agent's curvature and degree, `jacobi_steps`, with `damping` β) or "fixed" (one step α = `step` [s]
-    for θ and z, the plain Euler discretization).
+    for θ and z, the plain Euler discretization). No defaults here: the scenario schema (`scenario.Optimizer`)
+    holds the one set.
     """
 
-    k_G: float = 1.0
-    k_P: float = 2.5
-    k_I: float = 1.5
-    step: float = 0.1
-    step_rule: str = "jacobi"
-    damping: float = 0.5
+    k_G: float
+    k_P: float
+    k_I: float
+    step: float
+    step_rule: str
+    damping: float
 
     def __post_init__(self) -> None:
         if self.step_rule not in STEP_RULES:
@@ -82,28 +84,6 @@ def jacobi_steps(curvature: NDArray[np.float64], deg: ArrayLike, gains: PIGains)
     return gains.damping / (gains.k_G * curvature + gains.k_P * d[:, None])
 
 
-def pi_step(
-    theta: ArrayLike,
-    z: ArrayLike,
-    grad: ArrayLike,
-    theta_nbrs: ArrayLike,
-    gains: PIGains,
-    free: ArrayLike,
-    bounds: ArrayLike,
-    theta_step: ArrayLike | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """One agent's PI round: (θ^i (4,), z^i (4,)) after hearing its neighbours' θ^j (K, 4) (K may be 0).
-
-    grad: (4,) the agent's (bounded) gradient at θ^i; free: (4,) bool; bounds: (4, 2) box for θ;
-    theta_step: (4,) its θ steps (`jacobi_steps`), or None for the fixed step α.
-    """
-    theta = np.asarray(theta, dtype=float)
-    nbrs = np.asarray(theta_nbrs, dtype=float).reshape(-1, 4)
-    dis = (theta[None, :] - nbrs).sum(axis=0)
-    z = np.asarray(z, dtype=float)
-    return _pi_update(theta, z, np.asarray(grad, dtype=float), dis, gains, free, bounds, theta_step)
-
-
 def pi_step_batch(
     theta: NDArray[np.float64],
     z: NDArray[np.float64],
@@ -116,7 +96,8 @@ def pi_step_batch(
     bounds: ArrayLike,
     theta_step: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """`pi_step` for N agents at once: theta, z, grad (N, 4); nbr (N, K) padded −1, deg (N,), heard (N, K).
+    """One PI round for N agents: (θ, z) (N, 4) after hearing; theta, z, grad (N, 4) (grad bounded); nbr (N, K)
+    padded −1, deg (N,), heard (N, K) bool; free (4,) bool.
 
     bounds: (4, 2) shared, or (N, 4, 2) per agent (a cycle's trust region around its executed θ̄);
     theta_step: (N, 4) per-agent θ steps, or None for the fixed step α.
@@ -137,21 +118,11 @@ def _pi_update(theta, z, grad, dis, gains: PIGains, free, bounds, theta_step=Non
     return new, z_new
 
 
-def leader_consensus_step(pose: ArrayLike, pose_nbrs: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
-    """One agent's leader-pose estimate (3,) [m, m, rad] after averaging with its neighbours' (K, 3)."""
-    pose = np.asarray(pose, dtype=float)
-    nbrs = np.asarray(pose_nbrs, dtype=float).reshape(-1, 3)
-    w = gain / (1.0 + nbrs.shape[0])
-    out = pose.copy()
-    out[:2] += w * (nbrs[:, :2] - pose[:2]).sum(axis=0)
-    out[2] += w * np.sin(nbrs[:, 2] - pose[2]).sum()
-    return out
-
-
 def leader_consensus_batch(
     poses: NDArray[np.float64], nbr: NDArray[np.int64], heard: NDArray[np.bool_], gain: float = 1.0
 ) -> NDArray[np.float64]:
-    """`leader_consensus_step` for N agents: poses (N, 3), nbr (N, K) padded −1, heard (N, K) bool."""
+    """Leader-pose estimates (N, 3) [m, m, rad] after one averaging round: poses (N, 3), nbr (N, K) padded −1,
+    heard (N, K) bool; the heading through sin of differences (wrap-safe)."""
     out = np.empty_like(poses)
     _leader_consensus_kernel(np.ascontiguousarray(poses), nbr, heard, float(gain), out)
     return out
@@ -159,7 +130,7 @@ def leader_consensus_batch(
 
 @njit(cache=True)
 def _leader_consensus_kernel(poses, nbr, heard, gain, out):
-    # one pass per agent over the neighbours it heard, in slot order (the per-agent function's order)
+    # one pass per agent over the neighbours it heard, in slot order (ascending id: a local team sums alike)
     for i in range(poses.shape[0]):
         cnt = 0
         dx = 0.0
@@ -178,17 +149,10 @@ def _leader_consensus_kernel(poses, nbr, heard, gain, out):
         out[i, 2] = poses[i, 2] + w * dpsi
 
 
-def average_step(values: ArrayLike, values_nbrs: ArrayLike, gain: float = 1.0) -> NDArray[np.float64]:
-    """One agent's local average of a vector (d,) with its neighbours' (K, d): an agreement round on θ."""
-    v = np.asarray(values, dtype=float)
-    nbrs = np.asarray(values_nbrs, dtype=float).reshape(-1, v.shape[0])
-    return v + gain / (1.0 + nbrs.shape[0]) * (nbrs - v).sum(axis=0)
-
-
 def average_batch(
     values: NDArray[np.float64], nbr: NDArray[np.int64], heard: NDArray[np.bool_], gain: float = 1.0
 ) -> NDArray[np.float64]:
-    """`average_step` for N agents: values (N, d)."""
+    """Local averages (N, d) of values (N, d) with the neighbours heard: an agreement round on θ."""
     out = np.empty_like(values)
     _average_kernel(np.ascontiguousarray(values), nbr, heard, float(gain), out)
     return out
@@ -212,26 +176,15 @@ def _average_kernel(values, nbr, heard, gain, out):
             out[i, c] = values[i, c] + w * acc[c]
 
 
-def flood_step(
-    values: ArrayLike, owner: int, values_nbrs: ArrayLike, owners_nbrs: ArrayLike
-) -> tuple[NDArray[np.float64], int]:
-    """One agent's min-id flooding round: (values (d,), owner) of the lowest owner id among itself and heard.
-
-    Started with owner = own id, after as many rounds as the graph's diameter every agent of a connected
-    graph holds the values of its lowest-id agent exactly: agreement, not an average. At an agreed fixed
-    point of the PI rounds it changes nothing.
-    """
-    owners = np.asarray(owners_nbrs, dtype=np.int64).reshape(-1)
-    if owners.size == 0 or owners.min() >= owner:
-        return np.asarray(values, dtype=float).copy(), int(owner)
-    k = int(np.argmin(owners))
-    return np.asarray(values_nbrs, dtype=float).reshape(owners.size, -1)[k].copy(), int(owners[k])
-
-
 def flood_batch(
     values: NDArray[np.float64], owner: NDArray[np.int64], nbr: NDArray[np.int64], heard: NDArray[np.bool_]
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """`flood_step` for N agents: values (N, d), owner (N,) int; nbr (N, K) padded −1, heard (N, K)."""
+    """One min-id flooding round: (values (N, d), owner (N,)) of the lowest owner id among each agent and those heard.
+
+    Started with owner = own id, after as many rounds as the graph's diameter every agent of a connected
+    graph holds the values of its lowest-id agent exactly: agreement, not an average. At an agreed fixed
+    point of the PI rounds it changes nothing. nbr (N, K) padded −1, heard (N, K).
+    """
     big = np.iinfo(np.int64).max
     cand = np.where(heard, owner[np.where(heard, nbr, 0)], big)  # (N, K) owners heard
     k = np.argmin(cand, axis=1)

@@ -29,7 +29,7 @@ import numpy as np
 from formation_mpc import __version__
 from formation_mpc.errors import UsageError
 from formation_mpc.metrics import closest_pair, formation_error, min_clearance, min_separation, naive_error
-from formation_mpc.sim import RunResult
+from formation_mpc.result import RunResult
 
 #: Distributions whose versions can change a run's numbers (run.json "versions"; missing ones are left out).
 RESULT_DEPENDENCIES = ("numpy", "numba", "llvmlite", "scipy", "pyyaml", "eclipse-zenoh")

@@ -1,24 +1,26 @@
 """Algorithm 1, behavior-based virtual-leader MPC: predict, optimize while executing, switch at t_0.
 
-Every δ_execute, at time t, each agent i (ALGORITHM.md §5):
+Every δ_execute, at time t, each agent i (docs/math.md, "Algorithm 1"):
 
 1. sets t_0 = t + δ_execute and predicts, with the parameters it is *executing*, its own pose x_0^i at t_0
    (its own closed loop, the plant model) and the leader pose at t_0 (the closed-form arc);
 2. runs communication rounds until t_0: exchange θ^i and the leader-pose estimate with the neighbours it
-   hears, one PI step on θ (`consensus.pi_step`) with the gradient of its own rollout from x_0^i, one
-   consensus step on the leader pose; optionally the last `agreement_rounds` rounds only average θ and the
-   leader pose (no gradient), which drives the disagreement at the switch down geometrically;
+   hears, one PI step on θ (`consensus.pi_step_batch`) with the gradient of its own rollout from x_0^i, one
+   consensus step on the leader pose; optionally the last `agreement_rounds` rounds only agree on θ and the
+   leader pose (no gradient): by local averaging, or by adopting the lowest id's values (flooding);
 3. at t_0 switches its executed values Ψ̄, γ̄, v̄_l, ω̄_l, q̄_l, ψ̄_l to the negotiated ones (γ̄ included, which
    the paper's step 5 omits) and keeps θ^i and z^i as the warm start of the next cycle.
 
-`TeamMPC` holds these per-agent states as arrays (N, ·) and runs the rounds for all agents at once,
-through the same per-agent update functions' batched forms.
+`TeamMPC` holds these per-agent states as arrays (N, ·), and `negotiation_round` is the one implementation of a
+round, batched over the agents of a team. A robot on its own is the same object for one agent (`AgentMPC`):
+its round runs `negotiation_round` on its *local team* — itself as row 0 and the neighbours it heard as the
+other rows — so its values are, by construction, its row of the team's round.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,50 +30,66 @@ from formation_mpc.consensus import (
     PIGains,
     angle_spread,
     average_batch,
-    average_step,
     flood_batch,
-    flood_step,
     jacobi_steps,
     leader_consensus_batch,
-    leader_consensus_step,
-    pi_step,
     pi_step_batch,
     spread,
 )
+from formation_mpc.errors import ScenarioError
 from formation_mpc.graph import Graph, round_mask
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
 from formation_mpc.unicycle import step_exact
 
+#: Agreement rounds: "average" (local averaging of θ and the leader pose) or "flood" (adopt the lowest id's).
+AGREEMENT_METHODS = ("average", "flood")
+#: Optimizers: "pi" (the distributed PI rounds) or "centralized" (the SciPy reference on one shared θ).
+OPTIMIZER_METHODS = ("pi", "centralized")
+
 
 @dataclass(frozen=True)
 class MPCSettings:
-    """Settings of Algorithm 1 shared by the team.
+    """Settings of Algorithm 1 shared by the team (no defaults here: the scenario schema holds the one set).
 
     cost: weights and horizon (steps, dt); field: obstacle field and cost band; free: (4,) bool over
     (Ψ, γ, v_l, ω_l); bounds: (4, 2) box for θ; gradient_clip: bound on each agent's gradient norm (inf: none,
     which keeps the fixed point on the team optimum); change_weight: (4,) weights w of the change term
-    ½ Σ_c w_c (θ_c − θ̄_c)² (zeros: the paper's per-cycle problem);
-    gains: PI gains and step α; rounds: communication rounds per cycle (PI rounds + agreement rounds);
+    ½ Σ_c w_c (θ_c − θ̄_c)² (zeros: the paper's per-cycle problem); gains: PI gains and step rule;
+    rounds: communication rounds per cycle (PI rounds + agreement rounds);
     agreement_rounds: how many of the last rounds only agree (no gradient), by local averaging or by min-id
-    flooding (`agreement`); consensus_gain: leader-pose averaging gain;
-    delta_execute: cycle length [s].
+    flooding (`agreement`, one of AGREEMENT_METHODS); consensus_gain: leader-pose averaging gain;
+    delta_execute: cycle length [s]; rate_limit: (4,) largest change of each θ component in one cycle,
+    relative to the executed value (inf: none).
     """
 
     cost: CostParams
     field: FieldParams
     free: NDArray[np.bool_]
     bounds: NDArray[np.float64]
-    gradient_clip: float = math.inf
-    gains: PIGains = dataclasses.field(default_factory=PIGains)
-    rounds: int = 40
-    agreement_rounds: int = 0
-    agreement: str = "average"  #: "average" (local averaging) or "flood" (adopt the lowest id's values)
-    consensus_gain: float = 1.0
-    delta_execute: float = 0.4
-    #: (4,) largest change of each θ component in one cycle, relative to the executed value (inf: none)
+    gradient_clip: float
+    gains: PIGains
+    rounds: int
+    agreement_rounds: int
+    agreement: str
+    consensus_gain: float
+    delta_execute: float
+    change_weight: NDArray[np.float64]
     rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
-    change_weight: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(4))
+
+    def __post_init__(self) -> None:
+        # the one place an unknown option value is rejected (the scenario schema reports it with the field)
+        if self.agreement not in AGREEMENT_METHODS:
+            raise ScenarioError(f"optimizer.agreement {self.agreement!r} is unknown; use one of "
+                             f"{', '.join(AGREEMENT_METHODS)}")  # fmt: skip
+        if not 0 <= self.agreement_rounds < self.rounds:
+            raise ScenarioError(f"optimizer.agreement_rounds {self.agreement_rounds} must be >= 0 and < "
+                                f"optimizer.rounds = {self.rounds} (at least one gradient round)")  # fmt: skip
+
+    @property
+    def pi_rounds(self) -> int:
+        """Rounds per cycle that take a PI step (the rest are agreement rounds)."""
+        return self.rounds - self.agreement_rounds
 
     def problem(self, x0, leader0, tau, limits, goal, obstacles, theta_exec) -> RolloutProblem:
         """The cycle's rollout problem of the agents whose rows are given (x0 (N, 3), leader0 (N, 3), ...),
@@ -110,33 +128,171 @@ class CycleLog:
     cost: float  # Σ_i J_i(θ^i) at the last PI round
 
 
+Evaluate = Callable[[NDArray[np.float64], NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
+
+
+@dataclass
+class Negotiation:
+    """The values a team's rounds change: θ^i and z^i (N, 4), leader estimates (N, 3), flood owners (N,)."""
+
+    theta: NDArray[np.float64]
+    z: NDArray[np.float64]
+    leader: NDArray[np.float64]
+    owner: NDArray[np.int64]
+
+
+def negotiation_round(
+    st: MPCSettings,
+    r: int,
+    state: Negotiation,
+    evaluate: Evaluate,
+    nbr: NDArray[np.int64],
+    deg: NDArray[np.int64],
+    heard: NDArray[np.bool_],
+    bounds: NDArray[np.float64],
+    live: NDArray[np.bool_],
+    steps: NDArray[np.float64] | None = None,
+) -> float | None:
+    """Round r of a cycle for the agents of `state`, in place; returns Σ_live J_i in a PI round, else None.
+
+    Rounds below `st.pi_rounds` take a PI step with each agent's bounded gradient (`evaluate(θ, leader)` →
+    (J (N,), ∇J (N, 4))) and a leader-consensus step; later ones only agree: average θ and the leader pose, or
+    (agreement "flood") adopt θ and the leader estimate of the lowest owner id heard. nbr (N, K) padded −1, deg
+    (N,), heard (N, K): who hears whom this round, in ascending id order; bounds (4, 2) or (N, 4, 2); steps:
+    the cycle's per-agent θ steps (N, 4) (jacobi rule) or None (fixed step); agents with live False keep their
+    values. The one implementation of a round: the team simulator and each robot
+    (on its local team) call it.
+    """
+    if r >= st.pi_rounds and st.agreement == "flood":
+        both = np.concatenate([state.theta, state.leader], axis=1)
+        both, owner = flood_batch(both, state.owner, nbr, heard)
+        state.theta = np.where(live[:, None], both[:, :4], state.theta)
+        state.leader = np.where(live[:, None], both[:, 4:], state.leader)
+        state.owner = np.where(live, owner, state.owner)
+        return None
+    cost = None
+    if r < st.pi_rounds:
+        j, g = evaluate(state.theta, state.leader)
+        cost = float(j[live].sum())
+        g = bound_gradient(g, st.gradient_clip)
+        theta, z = pi_step_batch(state.theta, state.z, g, nbr, deg, heard, st.gains, st.free, bounds, steps)
+    else:
+        theta = np.where(st.free, average_batch(state.theta, nbr, heard), state.theta)
+        z = state.z
+    leader = leader_consensus_batch(state.leader, nbr, heard, st.consensus_gain)
+    state.theta = np.where(live[:, None], theta, state.theta)
+    state.z = np.where(live[:, None], z, state.z)
+    state.leader = np.where(live[:, None], leader, state.leader)
+    return cost
+
+
 class TeamMPC:
     """The MPC state of N agents and one cycle of Algorithm 1 for all of them.
 
     theta, z: (N, 4) the negotiated parameters and the node-stored PI integrals; theta_exec (N, 4) and
-    leader_exec (N, 3) the executed values and the leader pose at the last switch time t_switch [s].
+    leader_exec (N, 3) the executed values and the leader pose at the last switch time t_switch [s];
+    leader_est (N, 3) the leader estimates negotiated for the coming t_0; ids (N,) the agents' ids (flooding
+    adopts the lowest), default 0..N−1; owner (N,) whose values each holds; cost: Σ J_i at the last PI round.
     """
 
-    def __init__(self, settings: MPCSettings, theta0: ArrayLike, leader0: ArrayLike, n_agents: int, t0: float = 0.0):
+    def __init__(
+        self,
+        settings: MPCSettings,
+        theta0: ArrayLike,
+        leader0: ArrayLike,
+        n_agents: int,
+        t0: float = 0.0,
+        ids: ArrayLike | None = None,
+    ):
         self.settings = settings
-        self.theta = np.ascontiguousarray(np.broadcast_to(np.asarray(theta0, dtype=float), (n_agents, 4))).copy()
-        self.z = np.zeros((n_agents, 4))
-        self.theta_exec = self.theta.copy()
-        self.leader_exec = np.ascontiguousarray(np.broadcast_to(np.asarray(leader0, dtype=float), (n_agents, 3)))
-        self.leader_exec = self.leader_exec.copy()
-        self.leader_est = self.leader_exec.copy()
+        theta = np.ascontiguousarray(np.broadcast_to(np.asarray(theta0, dtype=float), (n_agents, 4))).copy()
+        leader = np.ascontiguousarray(np.broadcast_to(np.asarray(leader0, dtype=float), (n_agents, 3))).copy()
+        self.ids = np.arange(n_agents, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64).copy()
+        self.state = Negotiation(theta, np.zeros((n_agents, 4)), leader.copy(), self.ids.copy())
+        self.theta_exec = theta.copy()
+        self.leader_exec = leader
         self.t_switch = float(t0)
+        self.problem: RolloutProblem | None = None
+        self.bounds = settings.bounds
+        self.steps: NDArray[np.float64] | None = None
+        self.cost = float("nan")
         #: the last cycle's rollout problem (for optimality checks against the centralized optimum)
         self.last_problem: RolloutProblem | None = None
 
+    # the negotiated values, as arrays (N, ·) a caller may read and assign
+    @property
+    def theta(self) -> NDArray[np.float64]:
+        return self.state.theta
+
+    @theta.setter
+    def theta(self, value: NDArray[np.float64]) -> None:
+        self.state.theta = value
+
+    @property
+    def z(self) -> NDArray[np.float64]:
+        return self.state.z
+
+    @property
+    def leader_est(self) -> NDArray[np.float64]:
+        return self.state.leader
+
+    @leader_est.setter
+    def leader_est(self, value: NDArray[np.float64]) -> None:
+        self.state.leader = value
+
+    @property
+    def owner(self) -> NDArray[np.int64]:
+        return self.state.owner
+
     @property
     def n_agents(self) -> int:
-        return int(self.theta.shape[0])
+        return int(self.state.theta.shape[0])
 
     def leader_at(self, t: float) -> NDArray[np.float64]:
         """Each agent's executed leader pose at time t (N, 3): the arc of its executed (v̄_l, ω̄_l)."""
         s = t - self.t_switch
         return step_exact(self.leader_exec, self.theta_exec[:, 2], self.theta_exec[:, 3], s)
+
+    def begin_cycle(
+        self,
+        x0: NDArray[np.float64],
+        t0: float,
+        tau: NDArray[np.float64],
+        limits: NDArray[np.float64],
+        goal: ArrayLike,
+        obstacles: NDArray[np.float64],
+        degree: ArrayLike = 0,
+    ) -> None:
+        """Step 1b for the cycle ending at t0: the leader estimates at t0 and each agent's rollout problem.
+
+        x0: (N, 3) each agent's predicted pose at t0 (step 1a, by the caller's model); tau (N, 2); limits (N, 4);
+        goal (2,) or (N, 2) [m]; obstacles (M, 3); degree: (N,) each agent's number of neighbours this cycle
+        (sizes its steps under the jacobi rule).
+        """
+        st = self.settings
+        n = self.n_agents
+        self.leader_est = self.leader_at(t0)
+        goal_rows = np.broadcast_to(np.asarray(goal, dtype=float), (n, 2))
+        self.problem = st.problem(np.asarray(x0, dtype=float).reshape(n, 3), self.leader_est,
+                                  np.asarray(tau, dtype=float).reshape(n, 2),
+                                  np.asarray(limits, dtype=float).reshape(n, 4), goal_rows, obstacles,
+                                  self.theta_exec)  # fmt: skip
+        self.last_problem = self.problem
+        self.steps = st.theta_steps(self.problem, self.theta, self.leader_est,
+                                    np.broadcast_to(np.asarray(degree), (n,)))  # fmt: skip
+        self.bounds = self.cycle_bounds()
+        self.state.owner = self.ids.copy()
+        self.cost = float("nan")
+
+    def round(self, r: int, graph: Graph, heard: NDArray[np.bool_], alive: NDArray[np.bool_] | None = None) -> None:
+        """Round r of the cycle for every agent, on `graph` with the messages `heard` (N, K) this round."""
+        if self.problem is None:
+            raise RuntimeError("TeamMPC.round called before begin_cycle")
+        live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
+        cost = negotiation_round(self.settings, r, self.state, self.problem.evaluate, graph.nbr, graph.deg, heard,
+                                 self.bounds, live, self.steps)  # fmt: skip
+        if cost is not None:
+            self.cost = cost
 
     def optimize(
         self,
@@ -150,58 +306,30 @@ class TeamMPC:
         rng: np.random.Generator,
         alive: NDArray[np.bool_] | None = None,
     ) -> float:
-        """Steps 1b–4 for the cycle ending at t0: leader prediction, then all rounds; returns Σ_i J_i.
-
-        x0: (N, 3) each agent's predicted pose at t0 (step 1a, by the caller's plant model).
-        Dead agents (alive False) keep their state.
-        """
-        st = self.settings
-        self.leader_est = self.leader_at(t0)
-        goal_rows = np.broadcast_to(np.asarray(goal, dtype=float), (self.n_agents, 2))
-        problem = st.problem(x0, self.leader_est, tau, limits, goal_rows, obstacles, self.theta_exec)
-        self.last_problem = problem
-        live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
-        bounds = self.cycle_bounds()
-        steps = st.theta_steps(problem, self.theta, self.leader_est, graph.deg)
-        cost = 0.0
-        n_pi = st.rounds - st.agreement_rounds
-        owner = np.arange(self.n_agents)
-        for r in range(st.rounds):
-            heard = round_mask(graph, rng)
-            if r >= n_pi and st.agreement == "flood":
-                both = np.concatenate([self.theta, self.leader_est], axis=1)
-                both, owner = flood_batch(both, owner, graph.nbr, heard)
-                self.theta = np.where(live[:, None], both[:, :4], self.theta)
-                self.leader_est = np.where(live[:, None], both[:, 4:], self.leader_est)
-                continue
-            if r < n_pi:
-                j, g = problem.evaluate(self.theta, self.leader_est)
-                cost = float(j[live].sum())
-                g = bound_gradient(g, st.gradient_clip)
-                theta, z = pi_step_batch(self.theta, self.z, g, graph.nbr, graph.deg, heard, st.gains, st.free,
-                                         bounds, steps)  # fmt: skip
-            else:
-                theta = np.where(st.free, average_batch(self.theta, graph.nbr, heard), self.theta)
-                z = self.z
-            leader = leader_consensus_batch(self.leader_est, graph.nbr, heard, st.consensus_gain)
-            self.theta = np.where(live[:, None], theta, self.theta)
-            self.z = np.where(live[:, None], z, self.z)
-            self.leader_est = np.where(live[:, None], leader, self.leader_est)
-        return cost
+        """Steps 1b–4 in one call: `begin_cycle`, then all rounds (messages dropped by `rng`); returns Σ_i J_i."""
+        self.begin_cycle(x0, t0, tau, limits, goal, obstacles, graph.deg)
+        for r in range(self.settings.rounds):
+            self.round(r, graph, round_mask(graph, rng), alive)
+        return self.cost
 
     def cycle_bounds(self) -> NDArray[np.float64]:
         """This cycle's box for θ: the settings' bounds, or (N, 4, 2) around the executed θ̄ under rate limits."""
         return trust_region(self.settings, self.theta_exec)
 
-    def switch(self, t0: float, alive: NDArray[np.bool_] | None = None, cost: float = float("nan")) -> CycleLog:
-        """Step 5: execute the negotiated values from t0 on; returns the cycle's log."""
-        self.theta_exec = self.theta.copy()
-        self.leader_exec = self.leader_est.copy()
+    def switch(self, t0: float, alive: NDArray[np.bool_] | None = None, cost: float | None = None) -> CycleLog:
+        """Step 5: the alive agents execute their negotiated values from t0 on; returns the cycle's log."""
+        if alive is None:
+            self.theta_exec = self.theta.copy()
+            self.leader_exec = self.leader_est.copy()
+        else:
+            self.theta_exec = np.where(alive[:, None], self.theta, self.theta_exec)
+            self.leader_exec = np.where(alive[:, None], self.leader_est, self.leader_exec)
         self.t_switch = float(t0)
         pos = spread(self.leader_exec[:, :2], alive)
         return CycleLog(
             theta=self.theta_exec.copy(), leader=self.leader_exec.copy(), theta_spread=spread(self.theta_exec, alive),
-            leader_spread=np.array([pos.max(), angle_spread(self.leader_exec[:, 2], alive)]), cost=cost,
+            leader_spread=np.array([pos.max(), angle_spread(self.leader_exec[:, 2], alive)]),
+            cost=self.cost if cost is None else cost,
         )  # fmt: skip
 
     def join(self, i: int, theta: ArrayLike, leader_exec: ArrayLike) -> None:
@@ -213,122 +341,77 @@ class TeamMPC:
         self.leader_est[i] = leader_exec
 
 
-class AgentMPC:
-    """Algorithm 1 for ONE agent: its θ^i, z^i, leader estimate, executed values; the per-robot form of `TeamMPC`.
+class AgentMPC(TeamMPC):
+    """Algorithm 1 for ONE agent (`agent_id`): a `TeamMPC` of one row, whose rounds run on its local team.
 
-    theta, z: (4,) negotiated parameters and the node-stored PI integral; leader_est: (3,) leader-pose estimate
-    at the coming t_0; theta_exec (4,), leader_exec (3,): the executed values and the leader pose at the last
-    switch time t_switch [s]; agent_id: this agent's id, and owner: whose values it holds (flood agreement).
-    One `round` is exactly one row of one round of `TeamMPC.optimize`, through the single-agent forms of the
-    same update functions (`pi_step`, `average_step`, `leader_consensus_step`, `flood_step`).
+    `hear(r, ...)` is round r after hearing the neighbours' values: `negotiation_round` on the local team (this
+    agent as row 0, the neighbours heard as rows 1..K in ascending id order, as the team's graph orders them),
+    with this agent's own gradient; its row 0 is kept. The 1-D views (`theta_i`, ...) are row 0.
     """
 
     def __init__(
         self, settings: MPCSettings, theta0: ArrayLike, leader0: ArrayLike, t0: float = 0.0, agent_id: int = 0
     ):
-        if settings.agreement not in ("average", "flood"):
-            raise ValueError(f"optimizer.agreement {settings.agreement!r} is unknown; use 'average' or 'flood'")
-        self.settings = settings
+        super().__init__(settings, theta0, leader0, 1, t0, ids=[agent_id])
         self.agent_id = int(agent_id)
-        self.theta = np.array(np.broadcast_to(np.asarray(theta0, dtype=float), (4,)))
-        self.z = np.zeros(4)
-        self.theta_exec = self.theta.copy()
-        self.leader_exec = np.array(np.broadcast_to(np.asarray(leader0, dtype=float), (3,)))
-        self.leader_est = self.leader_exec.copy()
-        self.t_switch = float(t0)
-        self.problem: RolloutProblem | None = None
-        self.steps: NDArray[np.float64] | None = None
-        self.cost = float("nan")
-        #: flooding: the id of the agent whose values this one holds (its own at the start of every cycle)
-        self.owner = self.agent_id
 
-    @property
-    def pi_rounds(self) -> int:
-        """Rounds per cycle that take a PI step (the rest are agreement rounds)."""
-        return self.settings.rounds - self.settings.agreement_rounds
+    def hear(self, r: int, theta_nbrs: ArrayLike, leader_nbrs: ArrayLike, owners_nbrs: ArrayLike | None = None) -> None:
+        """Round r after hearing neighbours' θ^j (K, 4), leader estimates (K, 3) and flood owners (K,), K ≥ 0.
 
-    def leader_at(self, t: float) -> NDArray[np.float64]:
-        """The executed leader pose (3,) at time t [s]: the arc of the executed (v̄_l, ω̄_l) from the last switch."""
-        out = step_exact(self.leader_exec[None, :], self.theta_exec[2], self.theta_exec[3], t - self.t_switch)
-        return np.asarray(out[0], dtype=float)
-
-    def begin_cycle(
-        self,
-        x0: ArrayLike,
-        t0: float,
-        tau: ArrayLike,
-        limits: ArrayLike,
-        goal: ArrayLike,
-        obstacles: NDArray[np.float64],
-        degree: int = 0,
-    ) -> None:
-        """Step 1b: the leader estimate at t0 from the executed values, and this agent's 1-agent rollout problem.
-
-        x0: (3,) the predicted pose at t0 (step 1a, by the caller's plant model); tau (2,); limits (4,);
-        goal (2,) [m]; obstacles (M, 3); degree: its number of neighbours this cycle (sizes its steps).
-        """
-        st = self.settings
-        self.leader_est = self.leader_at(t0)
-        x = np.asarray(x0, dtype=float).reshape(1, 3)
-        self.problem = st.problem(
-            x, self.leader_est[None, :], np.asarray(tau, dtype=float).reshape(1, 2),
-            np.asarray(limits, dtype=float).reshape(1, 4), np.asarray(goal, dtype=float).reshape(1, 2),
-            obstacles, self.theta_exec[None, :],
-        )  # fmt: skip
-        steps = st.theta_steps(self.problem, self.theta[None, :], self.leader_est[None, :], np.array([degree]))
-        self.steps = None if steps is None else steps[0]
-        self.cost = float("nan")
-        self.owner = self.agent_id
-
-    def round(
-        self, theta_nbrs: ArrayLike, leader_nbrs: ArrayLike, round_index: int, owners_nbrs: ArrayLike | None = None
-    ) -> None:
-        """One communication round after hearing neighbours' θ^j (K, 4) and leader estimates (K, 3), K ≥ 0.
-
-        Rounds below `pi_rounds` take a PI step with this agent's bounded gradient; later ones only agree: average
-        θ, or (agreement "flood") adopt θ and the leader estimate of the lowest owner id heard — `owners_nbrs` (K,)
-        the neighbours' `owner`s, required then. Neighbours must be given in ascending id order (the order
-        `TeamMPC`'s Laplacian sums them in).
+        Neighbours must be given in ascending id order (the order the team's Laplacian sums them in); the owners
+        are required in flood agreement rounds.
         """
         if self.problem is None:
-            raise RuntimeError("AgentMPC.round called before begin_cycle")
+            raise RuntimeError("AgentMPC.hear called before begin_cycle")
         st = self.settings
-        nbrs = np.asarray(theta_nbrs, dtype=float).reshape(-1, 4)
-        if round_index >= self.pi_rounds and st.agreement == "flood":
-            if owners_nbrs is None:
+        th = np.asarray(theta_nbrs, dtype=float).reshape(-1, 4)
+        k = th.shape[0]
+        if owners_nbrs is None:
+            if r >= st.pi_rounds and st.agreement == "flood":
                 raise ValueError("flood agreement rounds need the neighbours' owners (owners_nbrs)")
-            both = np.concatenate([self.theta, self.leader_est])
-            heard = np.concatenate([nbrs, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)], axis=1)
-            both, self.owner = flood_step(both, self.owner, heard, owners_nbrs)
-            self.theta, self.leader_est = both[:4].copy(), both[4:].copy()
-            return
-        if round_index < self.pi_rounds:
-            j, g = self.problem.evaluate(self.theta[None, :], self.leader_est[None, :])
-            self.cost = float(j[0])
-            g = bound_gradient(g, st.gradient_clip)[0]
-            self.theta, self.z = pi_step(
-                self.theta, self.z, g, nbrs, st.gains, st.free, self.cycle_bounds(), self.steps
-            )
-        else:
-            self.theta = np.where(st.free, average_step(self.theta, nbrs), self.theta)
-        self.leader_est = leader_consensus_step(self.leader_est, leader_nbrs, st.consensus_gain)
+            owners_nbrs = np.full(k, np.iinfo(np.int64).max)
+        local = Negotiation(
+            np.concatenate([self.state.theta, th]), np.concatenate([self.state.z, np.zeros((k, 4))]),
+            np.concatenate([self.state.leader, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)]),
+            np.concatenate([self.state.owner, np.asarray(owners_nbrs, dtype=np.int64).reshape(k)]),
+        )  # fmt: skip
+        nbr = np.full((k + 1, max(k, 1)), -1, dtype=np.int64)
+        nbr[0, :k] = np.arange(1, k + 1)
+        deg = np.zeros(k + 1, dtype=np.int64)
+        deg[0] = k
+        live = np.zeros(k + 1, dtype=bool)
+        live[0] = True
+        problem = self.problem
 
-    def cycle_bounds(self) -> NDArray[np.float64]:
-        """This cycle's box for θ (4, 2): the bounds narrowed around θ̄ by the rate limits (a row of `TeamMPC`'s)."""
-        return trust_region(self.settings, self.theta_exec)
+        def evaluate(theta, leader):  # this agent's rollout only: the neighbours' rows are not kept
+            j, g = problem.evaluate(theta[:1], leader[:1])
+            return np.concatenate([j, np.zeros(k)]), np.concatenate([g, np.zeros((k, 4))])
 
-    def switch(self, t0: float) -> None:
-        """Step 5: execute the negotiated θ and leader estimate from t0 on."""
-        self.theta_exec = self.theta.copy()
-        self.leader_exec = self.leader_est.copy()
-        self.t_switch = float(t0)
+        # bounds: (4, 2) or this agent's (1, 4, 2); steps: this agent's row (the neighbours' rows are not kept)
+        steps = None if self.steps is None else np.concatenate([self.steps, np.ones((k, 4))])
+        cost = negotiation_round(st, r, local, evaluate, nbr, deg, nbr >= 0, self.bounds, live, steps)
+        self.state = Negotiation(local.theta[:1].copy(), local.z[:1].copy(), local.leader[:1].copy(),
+                                 local.owner[:1].copy())  # fmt: skip
+        if cost is not None:
+            self.cost = cost
 
-    def join(self, theta: ArrayLike, leader_exec: ArrayLike, t_switch: float | None = None) -> None:
+    @property
+    def theta_i(self) -> NDArray[np.float64]:
+        """This agent's negotiated θ^i (4,)."""
+        return self.state.theta[0]
+
+    @property
+    def leader_est_i(self) -> NDArray[np.float64]:
+        """This agent's leader estimate (3,) for the coming t_0."""
+        return self.state.leader[0]
+
+    @property
+    def owner_i(self) -> int:
+        """Whose values this agent holds (flood agreement rounds; its own id at the start of a cycle)."""
+        return int(self.state.owner[0])
+
+    def rejoin(self, theta: ArrayLike, leader_exec: ArrayLike, t_switch: float | None = None) -> None:
         """(Re)join: zero integral, adopt the given θ (4,) and executed leader pose (3,) (at t_switch if given)."""
-        self.theta = np.array(np.asarray(theta, dtype=float).reshape(4))
-        self.theta_exec = self.theta.copy()
-        self.z = np.zeros(4)
-        self.leader_exec = np.array(np.asarray(leader_exec, dtype=float).reshape(3))
-        self.leader_est = self.leader_exec.copy()
+        self.join(0, np.asarray(theta, dtype=float).reshape(4), np.asarray(leader_exec, dtype=float).reshape(3))
         if t_switch is not None:
             self.t_switch = float(t_switch)

@@ -1,18 +1,26 @@
-"""The plant of N agents: each closed loop stepped at the plant step with its *executed* parameters.
+"""The robots' motion: each agent's model of its own closed loop, and the plants `simulate` steps.
 
-This is the same per-agent `follower.closed_loop_step` the MPC rollouts differentiate, evaluated with
-constant duals, lifted across agents here (numba `prange`), once.
+`plant_step` is one step of N agents' closed loops under their *executed* parameters: the same per-agent
+`follower.closed_loop_step` the MPC rollouts differentiate, evaluated with constant duals, lifted across
+agents here (numba `prange`), once. The controller predicts x_0 with it.
+
+A `Plant` moves the robots under the controller's commands: `Unicycle` is the exact unicycle (the arc of
+each held (v, ω), the same arithmetic as the closed loop's step, so a plant that follows the commands is
+the model); `ActuatorNoise`, `InputDelay` and `WheelLimits` wrap a plant to study model mismatch.
 """
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 from numba import njit, prange
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
 from formation_mpc.follower import closed_loop_step
 from formation_mpc.obstacles import FieldParams
+from formation_mpc.unicycle import arc_h
 
 
 @njit(cache=True, fastmath=d.KERNEL_FASTMATH)
@@ -61,3 +69,102 @@ def plant_step(
     _step_batch(poses, leader0, theta, s, float(dt), tau, limits, obstacles, active, count, field, out_poses,
                 out_inputs)  # fmt: skip
     return out_poses, out_inputs
+
+
+# ------------------------------------------------------------------------------------------------- plants
+
+
+class Plant(Protocol):
+    """What `simulate` steps: the robots' motion under the controller's commands (model mismatch goes here).
+
+    `step(poses (N, 3), inputs (N, 2), dt)` returns the poses after dt [s] with the inputs [v m/s, ω rad/s]
+    (what the robots are told to do; a plant may apply something else, e.g. noisy or delayed).
+    """
+
+    def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]: ...
+
+
+@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
+def _arc_one(pose, u, dt, out):
+    # the exact arc of the closed loop's step (`follower.follower_step`: arc_h from cos ψ, sin ψ, then ψ + ω dt)
+    psi = d.const(pose[2])
+    qx, qy, _, _, turn = arc_h(d.const(pose[0]), d.const(pose[1]), d.cos(psi), d.sin(psi), d.const(u[0]),
+                               d.const(u[1]), dt)  # fmt: skip
+    out[0] = qx[0]
+    out[1] = qy[0]
+    out[2] = d.add(psi, turn)[0]
+
+
+@njit(cache=True, parallel=True)
+def _arc_batch(poses, inputs, dt, out):
+    for i in prange(poses.shape[0]):
+        _arc_one(poses[i], inputs[i], dt, out[i])
+
+
+class Unicycle:
+    """The exact unicycle: each robot moves on the arc of its (v, ω) held over the step (zero-order hold).
+
+    >>> import numpy as np
+    >>> Unicycle().step(np.zeros((1, 3)), np.array([[1.0, 0.0]]), 0.5).round(6).tolist()
+    [[0.5, 0.0, 0.0]]
+    """
+
+    def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
+        out = np.empty_like(poses)
+        _arc_batch(np.ascontiguousarray(poses, dtype=float), np.ascontiguousarray(inputs, dtype=float), float(dt),
+                   out)  # fmt: skip
+        return out
+
+
+class ActuatorNoise:
+    """A plant whose actuators add noise: v and ω each scaled by (1 + σ_rel N(0, 1)) plus σ_abs N(0, 1).
+
+    relative (2,) and absolute (2,) [m/s, rad/s] standard deviations; the draws come from `seed`.
+    """
+
+    def __init__(self, base: Plant, relative: ArrayLike = (0.0, 0.0), absolute: ArrayLike = (0.0, 0.0),
+                 seed: int = 0) -> None:  # fmt: skip
+        self.base = base
+        self.relative = np.asarray(relative, dtype=float)
+        self.absolute = np.asarray(absolute, dtype=float)
+        self.rng = np.random.default_rng(seed)
+
+    def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
+        noise = self.rng.standard_normal((2, *inputs.shape))
+        u = inputs * (1.0 + self.relative * noise[0]) + self.absolute * noise[1]
+        return self.base.step(poses, u, dt)
+
+
+class InputDelay:
+    """A plant that applies each command `steps` plant steps late (zero inputs before the first arrives)."""
+
+    def __init__(self, base: Plant, steps: int) -> None:
+        if steps < 0:
+            raise ValueError(f"an input delay is a number of steps >= 0, got {steps}")
+        self.base = base
+        self.steps = int(steps)
+        self._queue: list[NDArray[np.float64]] = []
+
+    def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
+        self._queue.append(np.array(inputs, dtype=float))
+        u = self._queue.pop(0) if len(self._queue) > self.steps else np.zeros_like(inputs)
+        return self.base.step(poses, u, dt)
+
+
+class WheelLimits:
+    """A differential-drive plant: (v, ω) → wheel speeds v ± ω b/2, each clipped to ±wheel_max [m/s], and back.
+
+    axle: the wheel separation b [m]. Models a robot whose wheels saturate before the controller's limits do.
+    """
+
+    def __init__(self, base: Plant, axle: float, wheel_max: float) -> None:
+        self.base = base
+        self.axle = float(axle)
+        self.wheel_max = float(wheel_max)
+
+    def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
+        half = 0.5 * self.axle * inputs[:, 1]
+        right = np.clip(inputs[:, 0] + half, -self.wheel_max, self.wheel_max)
+        left = np.clip(inputs[:, 0] - half, -self.wheel_max, self.wheel_max)
+        u = np.stack([0.5 * (right + left), (right - left) / self.axle], axis=1)
+        return self.base.step(poses, u, dt)

@@ -12,7 +12,8 @@ from formation_mpc.inputs import check_output_dir
 from formation_mpc.io import check_out_dir, default_out_dir, write_run
 from formation_mpc.progress import SimProgress, bar
 from formation_mpc.scenario import check_run_plan, load_scenario
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
+from formation_mpc.sim import simulate
 
 
 def run_scenario(

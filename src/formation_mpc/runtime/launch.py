@@ -35,12 +35,13 @@ from typing import Any
 from formation_mpc.errors import RunError, UsageError
 from formation_mpc.inputs import check_output_dir
 from formation_mpc.io import write_run
+from formation_mpc.result import RunResult
 from formation_mpc.runtime.keys import generate_key
-from formation_mpc.runtime.node import BROADCASTER_ID, Node, SimulatedRobot
+from formation_mpc.runtime.node import BROADCASTER_ID, Node, SimulatedRobot, runtime_support
 from formation_mpc.runtime.recorder import Recorder
 from formation_mpc.runtime.transport import InProcBus
 from formation_mpc.scenario import check_run_plan, load_scenario
-from formation_mpc.sim import RunResult, TeamSetup
+from formation_mpc.setup import TeamSetup
 
 TEAM = "team"
 
@@ -57,10 +58,18 @@ class LaunchResult:
     heard: Any = None  # (T, N) bool: pose samples the recorder received (the rest carried forward)
 
 
-def _setup(scenario: str, overrides: list[str], duration: float | None) -> tuple[Any, TeamSetup]:
+def _setup(scenario: str, overrides: list[str], duration: float | None, lockstep: bool) -> tuple[Any, TeamSetup]:
+    """The scenario and its task, checked for the runtime before anything starts (one-line ValueError)."""
     scn = load_scenario(scenario, list(overrides) + ([f"world.duration={duration}"] if duration else []))
     check_run_plan(scn)
-    return scn, TeamSetup.from_scenario(scn)
+    setup = TeamSetup.from_scenario(scn)
+    runtime_support(setup, lockstep=lockstep)
+    return scn, setup
+
+
+def _drop(drop_p: float, setup: TeamSetup) -> float:
+    """The drop probability of received messages: the flag's if given (> 0), else the scenario's."""
+    return drop_p if drop_p > 0 else setup.graph.drop_probability
 
 
 def run_inproc(
@@ -76,7 +85,8 @@ def run_inproc(
     timeout_s: float = 600.0,
 ) -> LaunchResult:
     """All nodes as threads on one `InProcBus`; returns the recorded run (written to `out` if given)."""
-    scn, setup = _setup(scenario, list(overrides), duration)
+    scn, setup = _setup(scenario, list(overrides), duration, lockstep)
+    drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
     key = os.urandom(32)
@@ -365,7 +375,8 @@ def launch_zenoh(
     ``--zenoh-config``); node_args(i): extra flags of node i (e.g. ``--ros2 --namespace /robot_i``).
     """
     ov = list(overrides) + ([f"world.duration={duration}"] if duration else [])
-    scn, setup = _setup(scenario, ov, None)
+    scn, setup = _setup(scenario, ov, None, lockstep)
+    drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
     team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
@@ -427,21 +438,23 @@ def read_launch(out: Path, events: dict[int, list[dict]] | None = None) -> Launc
     return LaunchResult(RunResult(**kw), summary, out, events or {}, dict(rec.get("drops", {})), heard)
 
 
-def warm_up(setup: TeamSetup, i: int = 0, robot: SimulatedRobot | None = None) -> None:
-    """Run a node's kernels once (plant step, rollout value and gradient, a round) so they are compiled/loaded.
+def warm_up(setup: TeamSetup, i: int = 0, robot: Any = None) -> None:
+    """Run a node's kernels once (prediction, command, plant step, rollout value and gradient, a round) so they are
+    compiled/loaded.
 
     `launch_zenoh` calls it before spawning the nodes: numba then compiles once and writes its cache, and the N
     node processes load it instead of compiling N times side by side on 2 cores (minutes after a code change).
     """
     import numpy as np
 
-    from formation_mpc.mpc import AgentMPC
+    from formation_mpc.controller import RobotController
 
-    robot = robot or SimulatedRobot(setup, i)
-    warm = AgentMPC(setup.mpc, setup.theta0, setup.leader0)
-    warm.begin_cycle(robot.predict(warm.leader_exec, warm.theta_exec, 0.0, 0.0, 2), setup.mpc.delta_execute,
-                     setup.tau[i], setup.limits[i], setup.waypoints[0], setup.obstacles)  # fmt: skip
-    warm.round(np.zeros((0, 4)), np.zeros((0, 3)), 0)
+    pose = setup.poses0[i] if robot is None else robot.pose()
+    warm = RobotController(setup, i)
+    warm.begin_cycle(0, setup.cycle_start(1) - 2 * setup.plant_dt, pose)
+    warm.start_rounds(0, 0)
+    warm.hear(0, np.zeros((0, 4)), np.zeros((0, 3)), [])
+    SimulatedRobot(setup, i, pose).apply(*warm.command(0.0, pose))
 
 
 # --------------------------------------------------------------------------------------------- recorder
@@ -567,6 +580,7 @@ def node_main(args: Any) -> int:
     setup = TeamSetup.from_scenario(scn)
     if args.id >= setup.n_agents:
         raise UsageError(f"--id {args.id} is outside 0..{setup.n_agents - 1} for this scenario")
+    runtime_support(setup, lockstep=args.lockstep)
     key = load_team_key(args.key_file)
     log_f = open(args.log, "a") if args.log else None  # noqa: SIM115 - closed in finally
 
@@ -580,8 +594,9 @@ def node_main(args: Any) -> int:
     tr: Any = _peer_process(args, args.id, lease_ms=args.lease_ms)
     ros: Any = None
     try:
-        if args.drop > 0:
-            tr = FaultyTransport(tr, args.drop, 0.0, random.Random(f"{args.seed}/{args.id}"))
+        drop_p = _drop(args.drop, setup)
+        if drop_p > 0:
+            tr = FaultyTransport(tr, drop_p, 0.0, random.Random(f"{args.seed}/{args.id}"))
         robot = None
         log_event: Callable[[dict], None] = log
         if args.initial_pose is not None:

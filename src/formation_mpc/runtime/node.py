@@ -1,30 +1,30 @@
-"""One robot's process: its plant interface, its `AgentMPC`, a transport and a decoder (Algorithm 1 per robot).
+"""One robot's process: its robot, its `RobotController`, a transport and a decoder (Algorithm 1 per robot).
 
-Each cycle c (t = c δ_execute, t_0 = t + δ_execute) a node
+The node is the network wrapped around the per-robot controller (`controller.RobotController`, the team
+controller's code for one row): the node moves messages, the controller does the arithmetic. Each cycle c
+(t = c δ_execute, t_0 = (c + 1) δ_execute) a node
 
-1. predicts its pose x_0 at t_0 with its executed values (`plant_step` for N = 1, its own model) and publishes
-   its POSE at t;
-2. takes as neighbours the alive peers (liveliness) whose latest authenticated pose is within the scenario's
-   communication range (kind "range"; kind "complete": every alive peer) — in lock-step mode exactly the
-   simulator's range graph of the poses at t;
+1. measures its robot's pose, lets the controller predict x_0 at t_0 (its own model) and publishes its POSE at t;
+2. takes as neighbours the alive peers (liveliness) whose latest authenticated pose passes the team's graph
+   test (`RobotController.neighbours`: kind "range" or "complete") — in lock-step mode exactly the simulator's
+   graph of the poses at t;
 3. runs the rounds: publish ROUND (θ^i, leader estimate, x_0, c, r), collect the neighbours' ROUND messages of
-   (c, r) — waiting boundedly; missing ones count as dropped — and calls `AgentMPC.round` with them in
-   ascending id order;
-4. executes the current values on its robot until t_0, switches, publishes SWITCH, and takes the goal of the
-   next cycle from the goal broadcaster's GOAL message.
+   (c, r) — waiting boundedly; missing ones count as dropped — and hands them to the controller in ascending
+   id order (`RobotController.hear`: the round on its local team);
+4. at every plant step applies the controller's command for the measured pose (`robot.apply(v, ω)`) until t_0,
+   switches, publishes SWITCH, and takes the goal of the next cycle from the goal broadcaster's GOAL message.
 
 Timing: in lock-step mode (`lockstep=True`) time is the simulated t and every wait is for the full set of
 expected messages (the messages are the tick barrier), bounded by `wait_s`; in wall-clock mode cycle c starts
 at `start_time + c δ_execute` (epoch seconds) and round r ends at a deadline spread over 80 % of the cycle.
 
-`GoalBroadcaster` is the only central act (ALGORITHM.md §5): it listens to the SWITCH reports and publishes the
-waypoint index of the next cycle.
+`GoalBroadcaster` is the only central act (`controller.GoalRule`): it listens to the SWITCH reports and
+publishes the waypoint index of the next cycle.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,10 +33,9 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from formation_mpc.controller import GoalRule, RobotController
 from formation_mpc.errors import RunError, UsageError
-from formation_mpc.mpc import AgentMPC
-from formation_mpc.obstacles import reachable
-from formation_mpc.plant import plant_step
+from formation_mpc.plant import Plant, Unicycle
 from formation_mpc.runtime.messages import (
     Decoder,
     Drop,
@@ -50,7 +49,7 @@ from formation_mpc.runtime.messages import (
     team_id,
 )
 from formation_mpc.runtime.transport import Transport
-from formation_mpc.sim import TeamSetup
+from formation_mpc.setup import TeamSetup
 
 #: Agent id of the goal broadcaster / recorder on the team's transport (above every robot id).
 BROADCASTER_ID = 0xFFFF_FF00
@@ -58,6 +57,28 @@ BROADCASTER_ID = 0xFFFF_FF00
 ROUND_BUDGET = 0.8
 _POLL_S = 0.0005
 _WAIT_S = 0.005  # longest block in one `Transport.wait` call (bounds the reaction to a deadline or a leave)
+
+
+def runtime_support(setup: TeamSetup, *, lockstep: bool = False) -> None:
+    """Raise UsageError (one line naming the field and the fix) for a task the per-robot runtime cannot run.
+
+    Nodes negotiate with the peers they hear, so a graph must be decidable by each robot from the poses it
+    hears ("range", "complete"); the centralized optimizer has no per-robot form. Message drops
+    (graph.drop_probability) are honoured by the launcher (each node drops that share of what it receives),
+    except in lock-step mode, where every message is a tick of the barrier.
+    """
+    if lockstep and setup.graph.drop_probability > 0:
+        raise UsageError(f"graph.drop_probability {setup.graph.drop_probability:g}: lock-step nodes wait for every "
+                         "message; set graph.drop_probability=0 or run in wall-clock time (no --lockstep)")  # fmt: skip
+    if setup.graph.kind not in ("range", "complete"):
+        raise UsageError(f"graph.kind {setup.graph.kind!r} cannot be decided by each robot; nodes support 'range' "
+                         "or 'complete' (or simulate it with `formation-mpc run`)")  # fmt: skip
+    if setup.optimizer != "pi":
+        raise UsageError(f"optimizer.method {setup.optimizer!r} has no per-robot form; nodes run 'pi' (or simulate "
+                         "it with `formation-mpc run`)")  # fmt: skip
+    if setup.faults:
+        raise UsageError("faults: are simulator events; in the runtime kill and restart nodes instead "
+                         "(`formation-mpc node --rejoin`), or remove faults from the scenario")  # fmt: skip
 
 
 def team_decoder(setup: TeamSetup, team: str, key: bytes, *, lockstep: bool, max_age_cycles: float) -> Decoder:
@@ -77,58 +98,32 @@ class NodeError(RunError):
 
 
 class RobotInterface(Protocol):
-    """A robot's pose source and command sink, as a node drives it.
+    """A robot as a node drives it: a pose source and a command sink (the control law stays in the controller).
 
-    `pose()` returns the measured pose (3,) [m, m, rad]; `execute(leader_exec, theta_exec, s, dt)` applies the
-    closed-loop control of the executed values for one plant step dt [s] at time s [s] since the switch and
-    returns the input applied (2,) [m/s, rad/s].
+    `pose()` returns the measured pose (3,) [m, m, rad]; `apply(v, omega)` commands the inputs [m/s, rad/s] for
+    the next plant step.
     """
 
     def pose(self) -> NDArray[np.float64]: ...
 
-    def execute(self, leader_exec: NDArray[np.float64], theta_exec: NDArray[np.float64], s: float,
-                dt: float) -> NDArray[np.float64]: ...  # fmt: skip
+    def apply(self, v: float, omega: float) -> None: ...
 
 
 class SimulatedRobot:
-    """Software in the loop: one unicycle stepped with `plant_step` (N = 1), the simulator's plant."""
+    """Software in the loop: one robot moved by a `plant.Plant` (the exact unicycle by default), one plant step
+    dt per `apply`."""
 
-    def __init__(self, setup: TeamSetup, agent_id: int, pose0: NDArray[np.float64] | None = None) -> None:
-        self.setup = setup
-        self.i = agent_id
+    def __init__(self, setup: TeamSetup, agent_id: int, pose0: NDArray[np.float64] | None = None,
+                 plant: Plant | None = None) -> None:  # fmt: skip
+        self.dt = setup.plant_dt
+        self.plant = plant or Unicycle()
         self._pose = np.array(setup.poses0[agent_id] if pose0 is None else pose0, dtype=float).reshape(1, 3)
-        st = setup.mpc
-        self.reach = setup.limits[agent_id : agent_id + 1, 2] * (st.delta_execute * 2 + st.cost.steps * st.cost.dt)
-        self.reach = self.reach + setup.limits[agent_id : agent_id + 1, 0]
-        self.cull()
-
-    def cull(self) -> None:
-        """Re-select the obstacles this robot can meet this cycle and the next horizon (once per cycle)."""
-        self.active, self.count = reachable(self._pose[:, :2], self.reach, self.setup.obstacles, self.setup.mpc.field)
 
     def pose(self) -> NDArray[np.float64]:
         return self._pose[0].copy()
 
-    def predict(self, leader_exec, theta_exec, t: float, t_switch: float, steps: int) -> NDArray[np.float64]:
-        """The pose (3,) after `steps` plant steps from time t under the executed values (the robot's own model).
-
-        The time since the switch is formed as (t + k dt) − t_switch, in the simulator's order of operations, so
-        that lock-step nodes and `simulate` round alike.
-        """
-        x = self._pose
-        for k in range(steps):
-            x, _ = self._step(x, leader_exec, theta_exec, (t + k * self.setup.plant_dt) - t_switch)
-        return np.asarray(x[0], dtype=float)
-
-    def _step(self, x, leader_exec, theta_exec, s):
-        i, su = self.i, self.setup
-        return plant_step(x, leader_exec[None, :], theta_exec[None, :], np.array([s]), su.plant_dt,
-                          su.tau[i : i + 1], su.limits[i : i + 1], su.obstacles, self.active, self.count,
-                          su.mpc.field)  # fmt: skip
-
-    def execute(self, leader_exec, theta_exec, s: float, dt: float) -> NDArray[np.float64]:
-        self._pose, u = self._step(self._pose, leader_exec, theta_exec, s)
-        return np.asarray(u[0], dtype=float)
+    def apply(self, v: float, omega: float) -> None:
+        self._pose = self.plant.step(self._pose, np.array([[v, omega]], dtype=float), self.dt)
 
 
 @dataclass
@@ -162,14 +157,13 @@ class Node:
         start_time: float | None = None,
         pose_every: int | None = None,
         wait_s: float = 30.0,
-        robot: SimulatedRobot | None = None,
+        robot: RobotInterface | None = None,
         n_cycles: int | None = None,
         log: Callable[[dict], None] | None = None,
         clock: Callable[[], float] = time.time,
         log_poses: bool = False,
     ) -> None:
-        if setup.graph.kind not in ("range", "complete"):
-            raise UsageError(f"graph.kind {setup.graph.kind!r} is not supported by nodes; use 'range' or 'complete'")
+        runtime_support(setup, lockstep=lockstep)
         if not 0 <= agent_id < setup.n_agents:
             raise UsageError(f"--id {agent_id} is outside 0..{setup.n_agents - 1} for this scenario")
         self.setup = setup
@@ -186,9 +180,10 @@ class Node:
         self.start_time = start_time
         self.wait_s = wait_s
         self.clock = clock
-        self.robot = robot or SimulatedRobot(setup, agent_id)
-        self.agent = AgentMPC(st, setup.theta0, setup.leader0, agent_id=agent_id)
-        self.n_cycles = n_cycles if n_cycles is not None else int(np.ceil(setup.duration / st.delta_execute - 1e-9))
+        self.robot: RobotInterface = robot or SimulatedRobot(setup, agent_id)
+        self.controller = RobotController(setup, agent_id)
+        self.agent = self.controller.agent
+        self.n_cycles = n_cycles if n_cycles is not None else setup.n_cycles
         self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=2.0)
         self.seq = SequenceCounter()
         self.stats = NodeStats()
@@ -303,7 +298,7 @@ class Node:
 
     def _adopt(self, m: SwitchMessage) -> None:
         # the switch instant is t_0 of its cycle exactly (m.time is when it was sent, a few ms later)
-        self.agent.join(m.theta, m.leader_pose, t_switch=(m.cycle + 1) * self.setup.mpc.delta_execute)
+        self.agent.rejoin(m.theta, m.leader_pose, t_switch=self.setup.cycle_start(m.cycle + 1))
         self.cycle = m.cycle + 1
         if m.cycle >= self.goal.cycle:  # the waypoint it steered to, until the broadcaster's next GOAL
             self.goal = GoalMessage(self.team, BROADCASTER_ID, 0, m.time, m.cycle, m.waypoint, False)
@@ -327,7 +322,7 @@ class Node:
         a neighbour is in range. Its SWITCH report then repeats the adopted one. Returns as `run_cycle`.
         """
         su, st, a = self.setup, self.setup.mpc, self.agent
-        t0 = (c + 1) * st.delta_execute  # as the simulator forms it (not t + δ: they differ in the last bit)
+        t0 = su.cycle_start(c + 1)
         for k in range(step, self.spc, self.pose_every):
             self._sleep_until(t + k * su.plant_dt)
             step = self._advance(t, step, min(k + self.pose_every, self.spc))
@@ -339,8 +334,8 @@ class Node:
             self._adopt(m)
         else:
             a.switch(t0)
-        sw = SwitchMessage(self.team, self.i, self.seq.next(), self.now(t0), tuple(a.theta_exec), tuple(a.leader_exec),
-                           float("nan"), c, self.goal.waypoint)  # fmt: skip
+        sw = SwitchMessage(self.team, self.i, self.seq.next(), self.now(t0), tuple(a.theta_exec[0]),
+                           tuple(a.leader_exec[0]), float("nan"), c, self.goal.waypoint)  # fmt: skip
         self.transport.publish_round(encode(sw, self.key))
         self.cycle = c + 1
         self._wait(lambda: self.goal.cycle >= c + 1, t0, t0 + 0.1 * st.delta_execute, "GOAL")
@@ -361,30 +356,21 @@ class Node:
             k = round(t / self.setup.plant_dt)
             self._wait(lambda: all((j, k) in self.cycle_poses for j in peers), t, None, f"POSE of cycle {self.cycle}")
             poses = {j: self.cycle_poses.pop((j, k)) for j in peers}
-        if self.setup.graph.kind == "complete":
-            return sorted(peers)
-        me = (self.robot.pose() if me is None else me)[:2]
-        r = self.setup.graph.range
-        out = []
-        for j in sorted(peers):
-            p = poses.get(j)
-            if p is not None and math.hypot(p.pose[0] - me[0], p.pose[1] - me[1]) <= r:
-                out.append(j)
-        return out
+        me = self.robot.pose() if me is None else me
+        return self.controller.neighbours(me, {j: poses[j].pose for j in peers if j in poses})
 
     def run_cycle(self) -> bool:
         """One cycle of Algorithm 1; returns False when the run is over (last waypoint reached or duration)."""
         su, st, a, c = self.setup, self.setup.mpc, self.agent, self.cycle
-        t = c * st.delta_execute
-        t0 = (c + 1) * st.delta_execute  # as the simulator forms it (not t + δ: they differ in the last bit)
+        t = su.cycle_start(c)
+        t0 = su.cycle_start(c + 1)
         if not self.lockstep:
             self._sleep_until(t)
             if self.joining:
                 self._adopt_fresh(c, t)
-        self.robot.cull()
-        x0 = self.robot.predict(a.leader_exec, a.theta_exec, t, a.t_switch, self.spc)
-        step = 0
         pose_t = self.robot.pose()
+        x0 = self.controller.begin_cycle(c, t, pose_t)
+        step = 0
         step = self._advance(t, step, 1)  # the pose at t is published (with its input) before the rounds
         nbrs = self.neighbours(t, pose_t)
         self.log({"event": "cycle", "cycle": c, "nbrs": nbrs, "wall": self.clock(), "joining": self.joining,
@@ -393,12 +379,11 @@ class Node:
             if not nbrs:
                 return self._joining_cycle(c, t, step)
             self.joining = False
-        goal = su.waypoints[min(self.goal.waypoint, len(su.waypoints) - 1)]
-        a.begin_cycle(x0, t0, su.tau[self.i], su.limits[self.i], goal, su.obstacles, degree=len(nbrs))
+        self.controller.start_rounds(self.goal.waypoint, len(nbrs))
         for r in range(st.rounds):
             t_r = t + r * st.delta_execute / st.rounds
-            msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta), tuple(a.leader_est),
-                               tuple(x0), c, r, a.owner)  # fmt: skip
+            msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
+                               tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
             deadline = None if self.lockstep else t + (r + 1) * ROUND_BUDGET * st.delta_execute / st.rounds
             box = self.rounds.setdefault((c, r), {})
@@ -408,7 +393,7 @@ class Node:
             self.stats.missing += len(nbrs) - len(heard)
             th = np.array([box[j].theta for j in heard]).reshape(-1, 4)
             ld = np.array([box[j].leader_pose for j in heard]).reshape(-1, 3)
-            a.round(th, ld, r, [box[j].owner for j in heard])
+            self.controller.hear(r, th, ld, [box[j].owner for j in heard])
             del self.rounds[(c, r)]
             if not self.lockstep:
                 due = int((self.now(t_r) - t) / su.plant_dt)
@@ -417,8 +402,8 @@ class Node:
         if not self.lockstep:
             self._sleep_until(t0)
         a.switch(t0)
-        sw = SwitchMessage(self.team, self.i, self.seq.next(), self.now(t0), tuple(a.theta_exec), tuple(a.leader_exec),
-                           a.cost, c, self.goal.waypoint)  # fmt: skip
+        sw = SwitchMessage(self.team, self.i, self.seq.next(), self.now(t0), tuple(a.theta_exec[0]),
+                           tuple(a.leader_exec[0]), a.cost, c, self.goal.waypoint)  # fmt: skip
         self.transport.publish_round(encode(sw, self.key))
         self.cycle = c + 1
         # the goal of the next cycle: broadcast once the leader estimates of this switch are in
@@ -436,12 +421,13 @@ class Node:
 
     def _advance(self, t: float, step: int, to: int) -> int:
         """Execute plant steps step..to−1 of the cycle starting at t, publishing POSE every pose_every steps."""
-        su, a = self.setup, self.agent
+        su = self.setup
         k0 = round(t / su.plant_dt)
         for k in range(step, to):
             tk = t + k * su.plant_dt
             pose = self.robot.pose()
-            self.u = self.robot.execute(a.leader_exec, a.theta_exec, tk - a.t_switch, su.plant_dt)
+            self.u = self.controller.command(tk, pose)
+            self.robot.apply(float(self.u[0]), float(self.u[1]))
             if (k0 + k) % self.pose_every == 0:
                 # stamped with the plant time of the sample (the team clock it belongs to), not the send time:
                 # every robot's k-th sample then lands in the same recorder row
@@ -476,8 +462,9 @@ class Node:
 class GoalBroadcaster:
     """The only central act: from the agents' SWITCH reports of cycle c, the waypoint index of cycle c + 1.
 
-    The goal advances when the mean of the executed leader positions (over the reporting agents, in id order —
-    the simulator's mean) is within the waypoint radius; at the last waypoint it reports `reached`.
+    The goal rule is the controller's (`controller.GoalRule`): it advances when the mean of the executed leader
+    positions (over the reporting agents, in id order) is within the waypoint radius; at the last waypoint it
+    reports `reached`.
     """
 
     def __init__(self, setup: TeamSetup, transport: Transport, key: bytes, team: str = "team") -> None:
@@ -486,23 +473,20 @@ class GoalBroadcaster:
         self.key = key
         self.team = team_id(team)
         self.seq = SequenceCounter()
-        self.wp = 0
-        self.reached = False
+        self.rule = GoalRule(setup.waypoints, setup.waypoint_radius)
         self.decided = -1  # last cycle decided
+
+    @property
+    def wp(self) -> int:
+        return self.rule.waypoint
+
+    @property
+    def reached(self) -> bool:
+        return self.rule.reached
 
     def decide(self, cycle: int, reports: dict[int, SwitchMessage], t: float) -> GoalMessage:
         """Decide and publish the goal of cycle + 1 from the reports of `cycle` (agent id → SWITCH)."""
-        su = self.setup
-        lead = np.array([reports[j].leader_pose[:2] for j in sorted(reports)])
-        if (
-            not self.reached
-            and lead.size
-            and np.linalg.norm(lead.mean(axis=0) - su.waypoints[self.wp]) <= (su.waypoint_radius)
-        ):
-            if self.wp == len(su.waypoints) - 1:
-                self.reached = True
-            else:
-                self.wp += 1
+        self.rule.update(np.array([reports[j].leader_pose[:2] for j in sorted(reports)]).reshape(-1, 2))
         msg = GoalMessage(self.team, BROADCASTER_ID, self.seq.next(), t, cycle + 1, self.wp, self.reached)
         self.transport.publish_round(encode(msg, self.key))
         self.decided = cycle

@@ -1,4 +1,4 @@
-"""The recorder: subscribes to every message of a team and fills a `sim.RunResult` (so run files match `run`).
+"""The recorder: subscribes to every message of a team and fills a `RunResult` (so run files match `run`).
 
 It also hosts the `GoalBroadcaster` (the only central act): once the SWITCH reports of cycle c are in (all
 expected agents in lock-step mode; in wall-clock mode all alive agents, or whoever reported within a short
@@ -23,10 +23,11 @@ from formation_mpc.consensus import angle_spread, spread
 from formation_mpc.formation import desired_points
 from formation_mpc.metrics import min_separation
 from formation_mpc.obstacles import clearance
+from formation_mpc.result import RunResult
 from formation_mpc.runtime.messages import Drop, GoalMessage, PoseMessage, SwitchMessage
 from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster, team_decoder
 from formation_mpc.runtime.transport import Transport
-from formation_mpc.sim import RunResult, TeamSetup
+from formation_mpc.setup import TeamSetup
 from formation_mpc.unicycle import step_exact
 
 

@@ -25,6 +25,7 @@ from formation_mpc import formation as formation_shapes
 from formation_mpc.consensus import STEP_RULES
 from formation_mpc.errors import ScenarioError
 from formation_mpc.follower import limits_array
+from formation_mpc.mpc import AGREEMENT_METHODS, OPTIMIZER_METHODS
 from formation_mpc.obstacles import FieldParams
 
 SCHEMA_VERSION = 1
@@ -35,7 +36,6 @@ THETA_NAMES = ("Psi", "gamma", "v_l", "omega_l")
 RHO_NAMES = ("obstacle", "scale", "formation", "heading", "goal")
 #: Formation shapes: the built-ins of formation.py plus explicit offsets.
 SHAPE_NAMES = (*formation_shapes.SHAPES, "offsets")
-OPTIMIZER_METHODS = ("pi", "centralized")
 GRAPH_KINDS = ("range", "knn", "complete", "file")
 
 #: Largest team a scenario may describe (the built-in scale-demo has 1,000 robots; every agent costs a rollout
@@ -207,7 +207,7 @@ class Optimizer:
     damping: float = 0.5  #: β of the jacobi rule, in (0, 1]: the fraction of the diagonal-Newton step taken
     step: float = 0.01  #: α of the fixed rule, integration step per communication round [s]
     rounds: int = 40  #: communication rounds per MPC cycle
-    agreement_rounds: int = 0  #: of those, the last ones that only agree on θ and the leader pose (no gradient)
+    agreement_rounds: int = 10  #: of those, the last ones that only agree on θ and the leader pose (no gradient)
     agreement: str = "average"  #: how: average (local averaging) | flood (adopt the lowest id heard, exact)
     consensus_gain: float = 1.0  #: leader-pose consensus gain per round [-]
 
@@ -217,7 +217,7 @@ class GraphSettings:
     """Who talks to whom; the fields of graph.GraphSpec."""
 
     kind: str = "range"  #: range | knn | complete | file
-    range: float = 1.2  #: communication range [m] (kind = range)
+    range: float = 2.0  #: communication range [m] (kind = range)
     k: int = 6  #: neighbours per agent (kind = knn)
     file: str | None = None  #: edge-list file (kind = file); relative paths resolve from the scenario file
     drop_probability: float = 0.0  #: probability that one message is lost, in [0, 1)
@@ -846,9 +846,6 @@ def _mpc(raw: Any, world: World) -> MPC:
         gradient_clip=s.number("gradient_clip", gt=0.0) if s.has("gradient_clip") else None,
         speed_feasible=boolean(s.get("speed_feasible"), s.path_of("speed_feasible")),
     )
-
-
-AGREEMENT_METHODS = ("average", "flood")
 
 
 def _optimizer(raw: Any) -> Optimizer:
