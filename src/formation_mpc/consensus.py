@@ -1,4 +1,4 @@
-"""PI distributed optimization of θ and consensus on the leader's start pose (docs/math.md, "PI optimizer").
+"""PI distributed optimization of θ and consensus on the leader's start pose (docs/math.md §4).
 
 Team problem: minimize Σ_i J_i(θ), each agent i holding its own copy θ^i. One communication round of
 length α, for agent i with the neighbours N_i it heard this round:

@@ -216,6 +216,10 @@ class FormationController:
     task: a `TeamSetup` or a `Scenario`; rounds_per_step: communication rounds run per control step (default:
     all of a cycle's rounds at its first step); n_cycles: cycles to run (default: the scenario's duration),
     after which (or once the last waypoint is reached) `done` is True and the commands are zero.
+
+    >>> ctrl = FormationController(load_scenario("paper-line"), rounds_per_step=2)  # doctest: +SKIP
+    >>> ctrl.listeners.append(print)  # doctest: +SKIP
+    >>> commands = ctrl.step(t, measured_poses)  # (N, 2) [v m/s, ω rad/s]  # doctest: +SKIP
     """
 
     def __init__(

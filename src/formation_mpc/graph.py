@@ -22,7 +22,7 @@ Every kind gives a symmetric graph (j ∈ N_i ⇔ i ∈ N_j). Message drops are 
 whether i hears j (probability 1 − p, independently, from a seeded ``numpy.random.Generator``). The mask
 (N, K_max) is then the in-neighbour set of that round and may be asymmetric (i hears j while j does not
 hear i); the PI optimizer uses it as such, i.e. agent i's consensus term is Σ over the j it heard of
-(θ^i − θ^j) (`laplacian_apply_masked`). Caveat for the PI integral (ALGORITHM.md §4): Σ_i z^i ≡ 0 relies
+(θ^i − θ^j) (`laplacian_apply_masked`). Caveat for the PI integral (docs/math.md §4): Σ_i z^i ≡ 0 relies
 on the Laplacian's columns summing to zero, which holds for symmetric masks only; with one-sided drops
 Σ_i z^i drifts while the agents disagree, which shifts the agreed point off the team optimum by an amount
 that shrinks with the disagreement. ``round_mask(..., symmetric=True)`` drops both directions of a link

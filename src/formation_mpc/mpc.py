@@ -1,6 +1,6 @@
 """Algorithm 1, behavior-based virtual-leader MPC: predict, optimize while executing, switch at t_0.
 
-Every δ_execute, at time t, each agent i (docs/math.md, "Algorithm 1"):
+Every δ_execute, at time t, each agent i (docs/math.md §5):
 
 1. sets t_0 = t + δ_execute and predicts, with the parameters it is *executing*, its own pose x_0^i at t_0
    (its own closed loop, the plant model) and the leader pose at t_0 (the closed-form arc);
@@ -81,7 +81,7 @@ class MPCSettings:
         # the one place an unknown option value is rejected (the scenario schema reports it with the field)
         if self.agreement not in AGREEMENT_METHODS:
             raise ScenarioError(f"optimizer.agreement {self.agreement!r} is unknown; use one of "
-                             f"{', '.join(AGREEMENT_METHODS)}")  # fmt: skip
+                                f"{', '.join(AGREEMENT_METHODS)}")  # fmt: skip
         if not 0 <= self.agreement_rounds < self.rounds:
             raise ScenarioError(f"optimizer.agreement_rounds {self.agreement_rounds} must be >= 0 and < "
                                 f"optimizer.rounds = {self.rounds} (at least one gradient round)")  # fmt: skip
@@ -272,7 +272,7 @@ class TeamMPC:
         st = self.settings
         n = self.n_agents
         self.leader_est = self.leader_at(t0)
-        goal_rows = np.broadcast_to(np.asarray(goal, dtype=float), (n, 2))
+        goal_rows = np.array(np.broadcast_to(np.asarray(goal, dtype=float), (n, 2)))
         self.problem = st.problem(np.asarray(x0, dtype=float).reshape(n, 3), self.leader_est,
                                   np.asarray(tau, dtype=float).reshape(n, 2),
                                   np.asarray(limits, dtype=float).reshape(n, 4), goal_rows, obstacles,

@@ -17,7 +17,7 @@ Far from obstacles u' = u; on the surface the command is tangential with an outw
 agent slides *around* an obstacle instead of stalling in front of it. Everything is C¹ except where
 ‖u‖ → 0, where the obstacle terms vanish continuously.
 
-**The cost** (ρ_1, ALGORITHM.md §3) is a squared hinge of the centre's clearance inside a band d_cost,
+**The cost** (ρ_1, docs/math.md §3) is a squared hinge of the centre's clearance inside a band d_cost,
 ½ max(0, 1 − c/d_cost)², summed over obstacles: bounded with a bounded gradient, never a barrier.
 """
 

@@ -79,6 +79,10 @@ class Plant(Protocol):
 
     `step(poses (N, 3), inputs (N, 2), dt)` returns the poses after dt [s] with the inputs [v m/s, ω rad/s]
     (what the robots are told to do; a plant may apply something else, e.g. noisy or delayed).
+
+    >>> class Frozen:  # a plant that ignores its inputs
+    ...     def step(self, poses, inputs, dt):
+    ...         return poses
     """
 
     def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]: ...
@@ -120,6 +124,8 @@ class ActuatorNoise:
     """A plant whose actuators add noise: v and ω each scaled by (1 + σ_rel N(0, 1)) plus σ_abs N(0, 1).
 
     relative (2,) and absolute (2,) [m/s, rad/s] standard deviations; the draws come from `seed`.
+
+    >>> plant = ActuatorNoise(Unicycle(), relative=(0.05, 0.05), seed=1)  # simulate(task, plant=plant)
     """
 
     def __init__(self, base: Plant, relative: ArrayLike = (0.0, 0.0), absolute: ArrayLike = (0.0, 0.0),
@@ -136,7 +142,10 @@ class ActuatorNoise:
 
 
 class InputDelay:
-    """A plant that applies each command `steps` plant steps late (zero inputs before the first arrives)."""
+    """A plant that applies each command `steps` plant steps late (zero inputs before the first arrives).
+
+    >>> plant = InputDelay(Unicycle(), steps=3)  # 30 ms late at plant_dt = 0.01 s
+    """
 
     def __init__(self, base: Plant, steps: int) -> None:
         if steps < 0:
@@ -155,6 +164,8 @@ class WheelLimits:
     """A differential-drive plant: (v, ω) → wheel speeds v ± ω b/2, each clipped to ±wheel_max [m/s], and back.
 
     axle: the wheel separation b [m]. Models a robot whose wheels saturate before the controller's limits do.
+
+    >>> plant = WheelLimits(Unicycle(), axle=0.105, wheel_max=0.2)
     """
 
     def __init__(self, base: Plant, axle: float, wheel_max: float) -> None:

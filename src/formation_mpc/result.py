@@ -25,7 +25,11 @@ if TYPE_CHECKING:
 
 @dataclass
 class RunResult:
-    """A run's records. Arrays per logged plant step (T,), per cycle (C,), as documented in the README."""
+    """A run's records. Arrays per logged plant step (T,), per cycle (C,), as documented in the README.
+
+    >>> result = simulate(load_scenario("paper-line"))  # doctest: +SKIP
+    >>> result.save("results/line"); RunResult.load("results/line").summary()["cycles"]  # doctest: +SKIP
+    """
 
     time: NDArray[np.float64]  # (T,) [s]
     poses: NDArray[np.float64]  # (T, N, 3) [m, m, rad]

@@ -1,7 +1,7 @@
 """Behavior-based MPC: one agent's horizon rollout, its cost J_i(θ) and the exact gradient ∇_θ J_i.
 
 Agent i scores a parameter vector θ = (Ψ, γ, v_l, ω_l) by simulating *its own* closed loop (paper
-Sec. III-A, ALGORITHM.md §3) over H steps of dt from its predicted state x_0^i and the agreed leader
+Sec. III-A, docs/math.md §3) over H steps of dt from its predicted state x_0^i and the agreed leader
 pose at t_0: leader arc → desired point → ε-point control with obstacle field and saturation →
 exact unicycle step — the very `follower.closed_loop_step` the plant runs. The cost is
 
@@ -15,7 +15,7 @@ exact unicycle step — the very `follower.closed_loop_step` the plant runs. The
 φ_δ(e) = δ² (√(1 + e²/δ²) − 1) is the pseudo-Huber form of ½e² (`robust_sq`; δ = 0 gives ½e², the paper's
 form): quadratic near the target, linear far from it, so every term's gradient is bounded by its form.
 
-(forms reconstructed, ALGORITHM.md §3). The proximity term is the usual discrete-time stage cost, a sum over
+(forms reconstructed, docs/math.md §3). The proximity term is the usual discrete-time stage cost, a sum over
 the rollout steps, not a dt-weighted integral: with the integral it is 1/dt = 20 times weaker against the
 terminal terms, and in the paper's "all ones" GT trial the team then keeps desired points inside obstacles
 for seconds (max formation error 0.79 m, worse than "leader only"; 0.30 m with the sum).
@@ -201,7 +201,9 @@ def _rows(x: ArrayLike, n: int, width: int) -> NDArray[np.float64]:
         a = np.broadcast_to(a, (n, width))
     if a.shape != (n, width):
         raise ValueError(f"expected shape ({n}, {width}) or ({width},), got {a.shape}")
-    return np.ascontiguousarray(a)
+    # always a writable C array: a read-only one (a broadcast row) is another numba type, compiled separately,
+    # and under fast-math the two compilations need not round alike (one agent's row then differs from a team's)
+    return np.ascontiguousarray(a) if a.flags.writeable else np.array(a, order="C")
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,10 @@ class TeamSetup:
     every agent's model of its own closed loop); mpc; graph; seed; optimizer "pi" (distributed) or
     "centralized" (the SciPy reference, one shared θ); log_every: record every k-th plant step; faults: kills
     and restarts of agents, in time order; source: the resolved scenario.
+
+    >>> setup = TeamSetup.from_scenario(load_scenario("paper-line"))  # doctest: +SKIP
+    >>> setup.poses0.shape, setup.steps_per_cycle  # doctest: +SKIP
+    ((7, 3), 40)
     """
 
     tau: NDArray[np.float64]

@@ -42,6 +42,9 @@ def simulate(
     the robots (default the exact unicycle); rounds_per_step: the controller's round budget per plant step
     (default: all rounds at a cycle's first step; the result is the same); controller: one built by the caller
     (e.g. with listeners), else one is built from the task.
+
+    >>> result = simulate(load_scenario("paper-line"), plant=InputDelay(Unicycle(), 2))  # doctest: +SKIP
+    >>> result.summary()["formation_mean_distance_m"]  # doctest: +SKIP
     """
     wall0 = _time.perf_counter()
     ctrl = controller or FormationController(task, rounds_per_step=rounds_per_step)

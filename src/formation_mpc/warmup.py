@@ -18,6 +18,8 @@ from typing import Any
 RUN_KERNELS = (
     "formation_mpc.rollout:rollout_batch",
     "formation_mpc.plant:_step_batch",
+    "formation_mpc.plant:_arc_batch",
+    "formation_mpc.controller:_command_batch",
     "formation_mpc.consensus:_average_kernel",
     "formation_mpc.consensus:_leader_consensus_kernel",
     "formation_mpc.graph:_laplacian_masked_kernel",
@@ -51,7 +53,8 @@ def missing_kernels() -> list[str]:
 def compile_kernels() -> float:
     """Compile (or load) the kernels by simulating two cycles of the built-in paper-line; returns seconds."""
     from formation_mpc.scenario import load_scenario
-    from formation_mpc.sim import TeamSetup, simulate
+    from formation_mpc.setup import TeamSetup
+    from formation_mpc.sim import simulate
 
     t0 = time.perf_counter()
     scn = load_scenario("paper-line", ["world.duration=0.8"])

@@ -53,8 +53,7 @@ from numpy.typing import NDArray
 from rosbags.typesys import Stores, get_typestore
 
 from formation_mpc.errors import RunError, UsageError
-from formation_mpc.runtime.node import SimulatedRobot
-from formation_mpc.sim import TeamSetup
+from formation_mpc.setup import TeamSetup
 
 #: The ROS 2 distribution whose message definitions (and so type hashes) are used.
 DISTRO = "jazzy"
@@ -489,37 +488,22 @@ class Ros2Robot:
         self.node.close()
 
 
-class CommandedRobot(SimulatedRobot):
-    """A node's plant interface over a robot that offers only ``pose()`` and ``apply(v, ω)`` (e.g. `Ros2Robot`).
+class CommandedRobot:
+    """A node's robot over one that offers only ``pose()`` and ``apply(v, ω)`` (e.g. `Ros2Robot`).
 
-    Each plant step reads the measured pose, computes the closed-loop input with the node's own model (the
-    simulator's control law) and applies it; the prediction of x_0 starts from the measured pose. The node
-    paces its steps in wall-clock time (`realtime`), so each command goes out when its step begins.
+    The node's controller computes every command from the measured pose (the control law stays in the
+    controller), so this only passes the measured pose in and the command out. The node paces its steps in
+    wall-clock time (`realtime`), so each command goes out when its step begins.
     """
 
     realtime = True
 
     def __init__(self, setup: TeamSetup, agent_id: int, robot: Any) -> None:
         self.robot = robot
-        super().__init__(setup, agent_id, np.asarray(robot.pose(), dtype=float))
-
-    def _measure(self) -> NDArray[np.float64]:
-        self._pose = np.asarray(self.robot.pose(), dtype=float).reshape(1, 3)
-        return self._pose
-
-    def cull(self) -> None:
-        self._measure()
-        super().cull()
+        self.agent_id = agent_id
 
     def pose(self) -> NDArray[np.float64]:
-        return self._measure()[0].copy()
+        return np.asarray(self.robot.pose(), dtype=float).reshape(3).copy()
 
-    def predict(self, leader_exec, theta_exec, t: float, t_switch: float, steps: int) -> NDArray[np.float64]:
-        self._measure()
-        return super().predict(leader_exec, theta_exec, t, t_switch, steps)
-
-    def execute(self, leader_exec, theta_exec, s: float, dt: float) -> NDArray[np.float64]:
-        _, u = self._step(self._measure(), leader_exec, theta_exec, s)
-        u = np.asarray(u[0], dtype=float)
-        self.robot.apply(float(u[0]), float(u[1]))
-        return u
+    def apply(self, v: float, omega: float) -> None:
+        self.robot.apply(float(v), float(omega))

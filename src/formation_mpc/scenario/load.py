@@ -96,7 +96,11 @@ def _builtin_dir() -> Any:
 
 
 def builtin_names() -> list[str]:
-    """Names of the built-in scenarios (their file stems), sorted."""
+    """Names of the built-in scenarios (their file stems), sorted.
+
+    >>> "paper-line" in builtin_names()
+    True
+    """
     return sorted(p.name[: -len(".yaml")] for p in _builtin_dir().iterdir() if p.name.endswith(".yaml"))
 
 
@@ -236,6 +240,9 @@ def load_scenario(name_or_path: str, overrides: Iterable[str] = ()) -> Scenario:
     """The validated Scenario of a built-in name or a .yaml/.yml file, with "a.b=value" overrides applied.
 
     Raises ScenarioError (a ValueError) with a one-line message on any problem.
+
+    >>> load_scenario("paper-line", ["world.duration=10", "graph.range=1.5"]).graph.range
+    1.5
     """
     overrides = list(overrides)
     raw, source, folder = read_raw(name_or_path)
@@ -251,7 +258,14 @@ def load_scenario(name_or_path: str, overrides: Iterable[str] = ()) -> Scenario:
 
 
 def scenario_from_dict(raw: Mapping[str, Any], overrides: Iterable[str] = ()) -> Scenario:
-    """The validated Scenario of a mapping (e.g. `Scenario.to_dict()` read back from a run's JSON sidecar)."""
+    """The validated Scenario of a mapping (e.g. `Scenario.to_dict()` read back from a run's JSON sidecar).
+
+    Unset fields take their documented defaults; only the waypoints are required:
+
+    >>> raw = {"formation": {"count": 3}, "agents": {"count": 3}, "waypoints": {"points": [[4, 0]]}}
+    >>> scenario_from_dict(raw).n_agents
+    3
+    """
     return parse_scenario(apply_overrides(raw, overrides))
 
 

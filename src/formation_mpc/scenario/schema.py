@@ -2,7 +2,7 @@
 
 A scenario is what one run needs: the world, the agents and their limits, the formation, the virtual
 leader's initial parameters, obstacles, waypoints, the MPC, the distributed optimizer, the communication
-graph and a seed. Every field has a documented default (ALGORITHM.md §7) except `waypoints.points`.
+graph and a seed. Every field has a documented default (docs/math.md §7) except `waypoints.points`.
 Numbers are SI: m, s, rad, m/s, rad/s. `parse_scenario` turns a mapping (from YAML) into a `Scenario`,
 raising `ScenarioError` with one line that names the field (dotted path, list indices), the bad value and
 what is allowed. The `Scenario` methods give the arrays the simulator uses (offsets τ, limits, ρ, ...).
@@ -139,7 +139,7 @@ class Waypoints:
 
 @dataclass(frozen=True)
 class Weights:
-    """Cost weights ρ (ALGORITHM.md §3)."""
+    """Cost weights ρ (docs/math.md §3)."""
 
     obstacle: float = 1.0  #: ρ_1, obstacle proximity
     scale: float = 1.0  #: ρ_2, ½(γ − γ_desired)²
@@ -195,7 +195,7 @@ class MPC:
 
 @dataclass(frozen=True)
 class Optimizer:
-    """The distributed PI optimizer (ALGORITHM.md §4), or the centralized SciPy reference."""
+    """The distributed PI optimizer (docs/math.md §4), or the centralized SciPy reference."""
 
     method: str = "pi"  #: pi | centralized
     k_G: float = 1.0  #: gradient gain [-]

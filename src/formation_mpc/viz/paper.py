@@ -1,7 +1,7 @@
 """Figures of Sec. IV: the environment, snapshots and bar chart of the paper's Fig. 4, and a Fig. 3-style picture.
 
 Every `draw_*` function draws on an Axes; every `*_figure` function returns a `matplotlib.figure.Figure` built
-without pyplot. Runs are the arrays of `run.npz` (names and shapes in `formation_mpc.sim.RunResult`), world
+without pyplot. Runs are the arrays of `run.npz` (names and shapes in `formation_mpc.RunResult`), world
 frame, metres and radians.
 """
 
