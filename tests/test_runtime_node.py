@@ -167,3 +167,34 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
     np.testing.assert_allclose(res.result.theta, ref.theta, rtol=0, atol=1e-9)
     assert sum(_done(res, i)["drops"]["bad_mac"] for i in range(3)) > 0
     assert res.recorder_drops["bad_mac"] > 0
+
+
+@pytest.mark.parametrize(
+    ("overrides", "needle"),
+    [
+        (["graph.kind=knn"], "graph.kind 'knn' cannot be decided by each robot"),
+        (["optimizer.method=centralized"], "optimizer.method 'centralized' has no per-robot form"),
+        (["graph.drop_probability=0.2"], "lock-step nodes wait for every message"),
+    ],
+)
+def test_launch_rejects_what_nodes_cannot_honour_in_one_line(overrides, needle, tmp_path: Path, capsys) -> None:
+    """Every scenario field is honoured by the nodes or rejected before anything starts (exit 2, one line)."""
+    from formation_mpc.cli import main
+
+    args = ["launch", "paper-line", "--transport", "inproc", "--lockstep", "--out", str(tmp_path / "run")]
+    assert main([*args, *[x for o in overrides for x in ("--set", o)]]) == 2
+    # (the first launch after a code change may also say that it compiled the kernels)
+    lines = [ln for ln in capsys.readouterr().err.strip().splitlines() if "compil" not in ln]
+    assert len(lines) == 1, lines
+    assert needle in lines[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_nodes_honour_the_scenarios_drop_probability(tmp_path: Path) -> None:
+    """graph.drop_probability in wall-clock nodes: each node drops that share of what it receives."""
+    res = run_inproc("paper-line", ["world.duration=1.2", "graph.drop_probability=0.3"], tmp_path, lockstep=False,
+                     timeout_s=60)  # fmt: skip
+    missing = sum(e["missing"] for i in res.events for e in res.events[i] if e["event"] == "done")
+    rounds = sum(e["rounds"] for i in res.events for e in res.events[i] if e["event"] == "done")
+    assert rounds > 0
+    assert missing > 0.1 * rounds  # ~0.3 of the neighbour messages, counted per round with any missing
