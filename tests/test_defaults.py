@@ -36,10 +36,9 @@ def test_schema_defaults_are_the_paper_builtins_values() -> None:
                 f"{section}.{key}: default differs from {REFERENCE}"
             )
             compared += 1
-    # the values the README names: PI step, agreement rounds, communication range, gradient bound
-    assert {"step", "agreement_rounds", "rounds"} <= set(_set_values(raw, "optimizer"))
+    # the tuning values the README discusses: step rule, rounds, agreement rounds, communication range
+    assert {"step_rule", "agreement_rounds", "rounds"} <= set(_set_values(raw, "optimizer"))
     assert "range" in _set_values(raw, "graph")
-    assert "gradient_clip" in _set_values(raw, "mpc")
     assert compared >= 10
 
 

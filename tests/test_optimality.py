@@ -16,7 +16,8 @@ from formation_mpc.obstacles import FieldParams
 from formation_mpc.optimality import cycle_gap
 from formation_mpc.rollout import CostParams, RolloutProblem
 from formation_mpc.scenario import load_scenario
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
+from formation_mpc.sim import simulate
 
 
 def _problem(robust: float, w: np.ndarray, n: int = 8, seed: int = 1) -> tuple[RolloutProblem, np.ndarray]:
@@ -74,35 +75,37 @@ def test_pseudo_huber_is_quadratic_near_the_target_and_linear_far_from_it() -> N
 
 
 def test_jacobi_steps_follow_curvature_and_degree() -> None:
-    gains = PIGains(step_rule="jacobi", damping=0.5)
+    gains = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="jacobi", damping=0.5)
     curv = np.array([[2.0, 10.0, 0.0, 200.0], [2.0, 10.0, 0.0, 200.0]])
     steps = jacobi_steps(curv, np.array([0, 4]), gains)
     np.testing.assert_allclose(steps[0], 0.5 / (curv[0] + 2.5 * 1))  # a lone agent counts one neighbour
     np.testing.assert_allclose(steps[1], 0.5 / (curv[1] + 2.5 * 4))
     assert gains.integral_step == pytest.approx(0.3 * 2.5 / (0.5 * 1.5))
     with pytest.raises(ValueError, match="step_rule"):
-        PIGains(step_rule="newton")
+        PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="newton", damping=0.5)
 
 
 def _frozen_cycle(name: str, cycle: int) -> tuple[mpc_module.TeamMPC, dict]:
     """The team and the optimize() arguments of a built-in run's cycle (everything the rounds see, frozen)."""
+    from formation_mpc import controller as controller_module
+
     caught: dict = {}
-    orig = mpc_module.TeamMPC.optimize
+    orig = controller_module.FormationController._begin
 
-    def spy(self, x0, t0, tau, limits, goal, obstacles, graph, rng, alive=None):
-        if len(caught) == 0 and spy.count == cycle:  # type: ignore[attr-defined]
-            caught.update(team=self, state=(self.theta.copy(), self.z.copy(), self.leader_est.copy()),
-                          args=(x0.copy(), t0, tau, limits, np.array(goal), obstacles, graph))  # fmt: skip
-        spy.count += 1  # type: ignore[attr-defined]
-        return orig(self, x0, t0, tau, limits, goal, obstacles, graph, rng, alive)
+    def spy(self, t, poses):
+        orig(self, t, poses)
+        if not caught and self.cycle == cycle:  # the cycle has begun; its rounds have not run
+            team, su = self.team, self.setup
+            caught.update(team=team, state=(team.theta.copy(), team.z.copy(), team.leader_est.copy()),
+                          args=(team.problem.x0.copy(), self.t0, su.tau, su.limits, np.array(self._goal),
+                                su.obstacles, self._graph))  # fmt: skip
 
-    spy.count = 0  # type: ignore[attr-defined]
     setup = TeamSetup.from_scenario(load_scenario(name, [f"world.duration={0.4 * (cycle + 1):g}"]))
-    mpc_module.TeamMPC.optimize = spy  # type: ignore[method-assign]
+    controller_module.FormationController._begin = spy  # type: ignore[method-assign]
     try:
         simulate(setup)
     finally:
-        mpc_module.TeamMPC.optimize = orig  # type: ignore[method-assign]
+        controller_module.FormationController._begin = orig  # type: ignore[method-assign]
     return caught["team"], caught
 
 
