@@ -22,7 +22,8 @@ from formation_mpc.runtime.keys import generate_key
 from formation_mpc.runtime.launch import _stop, free_ports, peer_endpoints, read_events, read_launch, warm_up
 from formation_mpc.runtime.zenoh_transport import zenoh_config
 from formation_mpc.scenario import load_scenario
-from formation_mpc.sim import TeamSetup, simulate
+from formation_mpc.setup import TeamSetup
+from formation_mpc.sim import simulate
 
 OV = ["agents.count=2", "formation.count=2", "world.duration=2.0"]
 
