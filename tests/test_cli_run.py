@@ -139,3 +139,12 @@ def test_scenario_texts_a_user_reads_have_no_development_history(capsys: pytest.
     for text in texts:
         for word in ("issue", "for now", "ALGORITHM.md", "shared/"):
             assert word not in text, word
+
+
+def test_what_commands_print_fits_100_columns(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    for cmd in (["scenarios"], ["analyze", "heading", "--v-fd", "0.5", "--eps", "0.1", "--omega-fd", "5"],
+                ["run", "paper-line", *SHORT, "--out", "r"]):  # fmt: skip
+        capsys.readouterr()
+        assert main(cmd if cmd[0] != "run" else [*cmd[:-1], str(tmp_path / "r")]) == 0
+        out = capsys.readouterr().out
+        assert max(len(line) for line in out.splitlines() if not line.startswith("wrote ")) <= 100, cmd

@@ -12,6 +12,7 @@ import argparse
 import json
 import math
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -213,10 +214,11 @@ def _cmd_analyze_heading(args: argparse.Namespace) -> int:
     print(f"Vdot <= 0 on {left}{lo:.9f}, {hi:.9f}{right} rad (the end at +-pi is where V is largest, Vdot = 0)")
     print(f"  numerically from a grid of Vdot: [{nlo:.9f}, {nhi:.9f}] rad")
     print(
-        f"convergence to {result.fraction:g} of V(e_0) from {times.size} starts on [-pi, pi]: "
-        f"{finite.size} converged, max {finite.max():.4f} s, median {float(sorted(finite)[finite.size // 2]):.4f} s"
-        + (f"; {times.size - finite.size} start(s) at e* never converge" if finite.size < times.size else "")
+        f"convergence to {result.fraction:g} of V(e_0) from {times.size} starts on [-pi, pi]: {finite.size} converged"
     )
+    print(f"  in at most {finite.max():.4f} s, median {float(sorted(finite)[finite.size // 2]):.4f} s")
+    if finite.size < times.size:
+        print(f"  {times.size - finite.size} start(s) at e* never converge")
     print(f"  integrated vs closed form: max |difference| {result.closed_form_max_abs_diff:.2e} s")
     if args.out is not None:
         print("wrote " + ", ".join([*summary["figures"], summary["json"]]))
@@ -321,7 +323,11 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
         return 0
     for name in builtin_names():
         scn = load_scenario(name)
-        print(f"{name:14s} {scn.n_agents:5d} agents  {scn.description}")
+        head = f"{name:14s} {scn.n_agents:5d} agents  "
+        lines = textwrap.wrap(scn.description, width=100 - len(head)) or [""]
+        print(head + lines[0])
+        for more in lines[1:]:
+            print(" " * len(head) + more)
     return 0
 
 
@@ -387,8 +393,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     clear = summary["min_obstacle_clearance_m"]
     print(f"closest obstacle clearance: {'no obstacles' if clear is None else f'{clear:.3f} m'}; closest agent pair "
           f"{summary['closest_pair']} at {summary['min_agent_separation_m']:.3f} m")  # fmt: skip
-    print("max disagreement at switch: theta " + ", ".join(f"{x:.2e}" for x in th)
-          + f"; leader {lead[0]:.2e} m, {lead[1]:.2e} rad")  # fmt: skip
+    print("max disagreement at switch: theta " + ", ".join(f"{x:.2e}" for x in th))
+    print(f"  leader position {lead[0]:.2e} m, heading {lead[1]:.2e} rad")
     print(f"formation error (robust): mean {summary['formation_mean_distance_m']:.4f} m, "
           f"max {summary['formation_max_distance_m']:.4f} m")  # fmt: skip
     print(f"wrote {out / 'run.npz'}, {out / 'run.json'}, {out / 'summary.json'}")

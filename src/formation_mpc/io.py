@@ -32,7 +32,7 @@ from formation_mpc.metrics import closest_pair, formation_error, min_clearance, 
 from formation_mpc.result import RunResult
 
 #: Distributions whose versions can change a run's numbers (run.json "versions"; missing ones are left out).
-RESULT_DEPENDENCIES = ("numpy", "numba", "llvmlite", "scipy", "pyyaml", "eclipse-zenoh")
+RESULT_DEPENDENCIES = ("numpy", "numba", "llvmlite", "scipy", "pyyaml", "eclipse-zenoh", "rosbags")
 
 #: agent-samples (logged steps × agents) the robust formation measure of a summary uses at most
 MAX_FIT_SAMPLES = 200_000
