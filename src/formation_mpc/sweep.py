@@ -467,7 +467,8 @@ def run_sweep(
     keys = list(dict.fromkeys(k for p in pts for k, _ in p.values))
     todo = [i for i, name in enumerate(names) if _complete(runs / name) is None]
     result = SweepResult(out, [], out / TABLE, None, out / MANIFEST)
-    result.skipped = [names[i] for i in range(len(pts)) if i not in set(todo)]
+    pending = set(todo)
+    result.skipped = [names[i] for i in range(len(pts)) if i not in pending]
     say = report or (lambda _line: None)
     where = f"the Dask scheduler {scheduler}" if scheduler else f"{min(jobs, max(1, len(todo)))} local process(es)"
     say(f"sweep {scenario}: {len(pts)} runs, {len(result.skipped)} already done, {len(todo)} to run on {where}")
@@ -509,7 +510,7 @@ def run_sweep(
                 say(f"[{n}/{len(todo)}] {names[i]}: FAILED {result.failed[names[i]]}")
                 continue
             result.ran.append(names[i])
-            say(f"[{n}/{len(todo)}] {names[i]}: {_brief(summary)} ({time.perf_counter() - t0:.0f} s)")
+            say(f"[{n}/{len(todo)}] {names[i]}: {_brief(summary)} (elapsed {time.perf_counter() - t0:.0f} s)")
             refresh()
     except KeyboardInterrupt:
         for fut in futures:
