@@ -141,6 +141,30 @@ def test_headline_claim_all_ones_beats_leader_only_and_both_reach() -> None:
 
 
 @pytest.mark.slow
+def test_centralized_optimizer_reaches_the_last_waypoint_as_well_as_the_distributed_one() -> None:
+    # measured: line mean 0.0013 m (distributed 0.0033), max 0.080 m (0.058); GT mean 0.0049 (0.0056)
+    for name in ("paper-line", "paper-gt"):
+        scn = load_scenario(name, [])
+        central = summarize(simulate(TeamSetup.from_scenario(scn, optimizer="centralized")))
+        distributed = summarize(simulate(TeamSetup.from_scenario(scn)))
+        assert central["final_waypoint_reached"]
+        assert central["formation_mean_distance_m"] <= 1.1 * distributed["formation_mean_distance_m"]
+
+
+@pytest.mark.slow
+def test_a_grid_of_200_turns_toward_a_waypoint_45_degrees_off_and_reaches_it() -> None:
+    # measured: heading 0.34 rad after 10 s (25 robots: 0.77), reached at 94 s (25 robots: 92 s)
+    n = 200
+    ov = [f"agents.count={n}", f"formation.count={n}", "formation.shape=grid", "formation.spacing=0.5",
+          "waypoints.points=[[20.0,20.0]]", "mpc.speed_feasible=true", "world.duration=120", "world.log_every=10",
+          "mpc.free=[Psi,gamma,omega_l]", "leader.v_l=0.3", "graph.range=1.2"]  # fmt: skip
+    res = simulate(TeamSetup.from_scenario(load_scenario("open-field", ov)))
+    heading_10s = float(res.leader[np.searchsorted(res.cycle_time, 10.0), 0, 2])
+    assert heading_10s > 0.2
+    assert res.reached
+
+
+@pytest.mark.slow
 def test_check_optimality_fills_the_summary_with_the_gap() -> None:
     setup = dataclasses.replace(
         TeamSetup.from_scenario(load_scenario("paper-line", ["world.duration=8"])), check_optimality=True
@@ -153,3 +177,42 @@ def test_check_optimality_fills_the_summary_with_the_gap() -> None:
     # every gap is measured against a local optimum at least as good as the switched θ (up to disagreement)
     assert res.optimality_gap.min() > -1e-3
     assert s["optimality_gap_median"] <= 1e-2, s  # measured 2e-5
+
+
+@pytest.mark.slow
+def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
+    """The measurement behind graph.drop_model's default: PI rounds with 30 % of messages lost, on a static
+    problem with a known centralized optimum. Symmetric loss keeps Σ_i z_i = 0 (shift 2e-9 measured), one-sided
+    loss lets it drift and moves the agreed θ (0.008 with the fixed rule, 0.025 with jacobi)."""
+    from formation_mpc.centralized import solve_centralized
+    from formation_mpc.consensus import pi_step_batch
+    from formation_mpc.graph import graph_from_edges, round_mask
+
+    rng0 = np.random.default_rng(7)
+    n = 6
+    tau = np.c_[np.zeros(n), (np.arange(n) - (n - 1) / 2) * 0.5]
+    x0 = np.c_[tau + rng0.normal(scale=0.4, size=(n, 2)), rng0.normal(scale=0.4, size=n)]
+    free = np.array([True, True, False, True])
+    bounds = np.array([[-np.pi, np.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
+    cost = CostParams(1, 1, 1, 1, 0, 1, 20, 0.05)
+    problem = RolloutProblem(x0, [0.0, 0.0, 0.0], tau, limits_array(0.1, 0.3, 1.0, 4.0, n), [6.0, 2.0],
+                             np.array([[2.0, 0.6, 0.4]]), cost=cost, free=free)  # fmt: skip
+    star = solve_centralized(problem, [0.0, 1.0, 0.5, 0.0], bounds).theta
+    g = graph_from_edges(n, [(i, i + 1) for i in range(n - 1)] + [(0, 2), (3, 5)], drop_probability=0.3)
+    shift = {}
+    for symmetric in (True, False):
+        for gains in (PIGains(step=0.1, step_rule="fixed"), PIGains(step_rule="jacobi")):
+            rng = np.random.default_rng(0)
+            theta, z, steps = np.tile([0.0, 1.0, 0.5, 0.0], (n, 1)), np.zeros((n, 4)), None
+            for r in range(3000):
+                heard = round_mask(g, rng, symmetric=symmetric)
+                _, grad = problem.evaluate(theta)
+                if gains.step_rule == "jacobi" and r % 5 == 0:
+                    steps = jacobi_steps(problem.curvature(theta), g.deg, gains)
+                theta, z = pi_step_batch(theta, z, grad, g.nbr, g.deg, heard, gains, free, bounds, steps)
+            shift[symmetric, gains.step_rule] = float(np.abs(theta.mean(axis=0) - star).max())
+    assert shift[True, "fixed"] < 1e-7
+    assert shift[True, "jacobi"] < 1e-7
+    assert shift[False, "fixed"] > 1e-3
+    assert shift[False, "jacobi"] > 1e-3
+    assert load_scenario("paper-line").graph.drop_model == "symmetric"

@@ -303,7 +303,7 @@ class FormationController:
             return
         end = min(st.rounds, self._rounds_done + budget)
         for r in range(self._rounds_done, end):
-            team.round(r, graph, round_mask(graph, self.rng), self.alive)
+            team.round(r, graph, round_mask(graph, self.rng, symmetric=team.settings.symmetric_drops), self.alive)
         self._rounds_done = end
 
     def _centralized(self) -> None:

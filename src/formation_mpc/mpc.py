@@ -76,6 +76,8 @@ class MPCSettings:
     delta_execute: float
     change_weight: NDArray[np.float64]
     rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
+    #: lose both directions of a link together in a round (`graph.round_mask`), which keeps Σ_i z_i = 0
+    symmetric_drops: bool = True
 
     def __post_init__(self) -> None:
         # the one place an unknown option value is rejected (the scenario schema reports it with the field)
@@ -309,7 +311,7 @@ class TeamMPC:
         """Steps 1b–4 in one call: `begin_cycle`, then all rounds (messages dropped by `rng`); returns Σ_i J_i."""
         self.begin_cycle(x0, t0, tau, limits, goal, obstacles, graph.deg)
         for r in range(self.settings.rounds):
-            self.round(r, graph, round_mask(graph, rng), alive)
+            self.round(r, graph, round_mask(graph, rng, symmetric=self.settings.symmetric_drops), alive)
         return self.cost
 
     def cycle_bounds(self) -> NDArray[np.float64]:

@@ -129,6 +129,7 @@ class TeamSetup:
         settings = MPCSettings(
             cost=cost, field=scn.field_params(), free=scn.free_mask(), bounds=scn.bounds_array(),
             gradient_clip=clip, gains=gains, change_weight=scn.change_weight_array(),
+            symmetric_drops=scn.graph.drop_model == "symmetric",
             rounds=opt.rounds, agreement_rounds=opt.agreement_rounds, agreement=opt.agreement,
             consensus_gain=opt.consensus_gain, delta_execute=scn.mpc.delta_execute,
         )  # fmt: skip

@@ -37,6 +37,7 @@ RHO_NAMES = ("obstacle", "scale", "formation", "heading", "goal")
 #: Formation shapes: the built-ins of formation.py plus explicit offsets.
 SHAPE_NAMES = (*formation_shapes.SHAPES, "offsets")
 GRAPH_KINDS = ("range", "knn", "complete", "file")
+DROP_MODELS = ("symmetric", "asymmetric")
 
 #: Largest team a scenario may describe (the built-in scale-demo has 1,000 robots; every agent costs a rollout
 #: per round, and the logs grow with the team).
@@ -221,6 +222,10 @@ class GraphSettings:
     k: int = 6  #: neighbours per agent (kind = knn)
     file: str | None = None  #: edge-list file (kind = file); relative paths resolve from the scenario file
     drop_probability: float = 0.0  #: probability that one message is lost, in [0, 1)
+    #: how the simulator loses messages: symmetric (both directions of a link in a round together, which keeps
+    #: the PI integrals summing to zero and the fixed point on the team optimum) | asymmetric (each direction on
+    #: its own, as a real network does; measured: the agreed θ moves 0.008–0.025 off the optimum at p = 0.3)
+    drop_model: str = "symmetric"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -895,6 +900,7 @@ def _graph(raw: Any, base_dir: str | Path | None) -> GraphSettings:
         k=integer(s.get("k"), s.path_of("k"), ge=1),
         file=file,
         drop_probability=number(s.get("drop_probability"), s.path_of("drop_probability"), ge=0.0, lt=1.0),
+        drop_model=choice(s.get("drop_model"), s.path_of("drop_model"), DROP_MODELS),
     )
 
 

@@ -37,16 +37,13 @@ mpc:
   weights: {obstacle: 0.0, scale: 1.0, formation: 1.0, heading: 1.0, goal: 1.0}
   free: [Psi, gamma, v_l, omega_l]
   bounds: {Psi: [-3.14159, 3.14159], gamma: [0.3, 2.0], v_l: [0.0, 1.0], omega_l: [-1.0, 1.0]}
-  gradient_clip: 10.0
 optimizer:
   method: pi
   k_G: 1.0
   k_P: 2.5
   k_I: 1.5
-  step: 0.05              # alpha: PI integration step per round (the ODE's time step, not the round's wall time)
   rounds: 40              # per cycle: one round every 0.01 s of delta_execute = 0.4 s
-  agreement_rounds: 25    # the last 25 rounds only average theta and the leader pose: the disagreement at the
-                          # switch then stays below 1e-3 (measured: 1e-4 in paper-line); 15 PI rounds remain
+  agreement_rounds: 10
   consensus_gain: 1.0
 graph:
   kind: range

@@ -60,14 +60,12 @@ mpc:
   weights: {obstacle: 1.0, scale: 1.0, formation: 1.0, heading: 1.0, goal: 0.0}
   free: [Psi, gamma, omega_l]
   bounds: {Psi: [-0.5, 0.5], gamma: [0.5, 1.2], v_l: [0.0, 1.0], omega_l: [-1.0, 1.0]}
-  gradient_clip: 1.0
   speed_feasible: true
 optimizer:
   method: pi
   k_G: 1.0
   k_P: 2.5
   k_I: 1.5
-  step: 0.05
   rounds: 40
   agreement_rounds: 25
   agreement: average
