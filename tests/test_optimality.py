@@ -114,7 +114,8 @@ def _frozen_cycle(name: str, cycle: int) -> tuple[mpc_module.TeamMPC, dict]:
 def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_optimum(name: str, cycle: int) -> None:
     team, cap = _frozen_cycle(name, cycle)
     theta, z, _ = cap["state"]
-    team.theta, team.z = theta.copy(), z.copy()
+    team.theta = theta.copy()
+    team.state.z = z.copy()
     x0, t0, tau, limits, goal, obstacles, graph = cap["args"]
     rng = np.random.default_rng(0)
     t_switch = team.t_switch
