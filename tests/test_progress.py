@@ -104,13 +104,14 @@ def test_launch_status_reads_the_nodes_cycle_events(tmp_path: Path, monkeypatch,
     status(team)
     assert "3 processes ready, starting" in capsys.readouterr().err
     team.start_time = 1.0
-    logs[0].write_text("".join(json.dumps({"event": "cycle", "cycle": c, "missing": c}) + "\n" for c in range(5)))
-    logs[1].write_text(json.dumps({"event": "cycle", "cycle": 2, "missing": 1}) + "\n" + '{"event": "cyc')
+    logs[0].write_text("".join(json.dumps({"event": "cycle", "cycle": c, "missing": c, "nbrs": [1]}) + "\n"
+                               for c in range(5)))  # fmt: skip
+    logs[1].write_text(json.dumps({"event": "cycle", "cycle": 2, "missing": 1, "nbrs": []}) + "\n" + '{"event": "cyc')
     status(team)
     status.close()
     err = capsys.readouterr().err
     assert "3/10 cycles" in err  # node 1 finished cycle 2: three cycles
-    assert "nodes running 1/2, round messages missed 5" in err  # 4 + 1; the half-written line is not read yet
+    assert "nodes 1/2, neighbours 0-1, missed messages 5" in err  # 4 + 1; the half-written line is not read yet
 
 
 def test_the_bar_says_the_run_is_finishing_its_records(monkeypatch, capsys) -> None:

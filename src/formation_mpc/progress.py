@@ -130,8 +130,8 @@ def ticking(desc: str) -> Iterator[None]:
 
 class LaunchStatus:
     """Live status of a Zenoh launch, as `launch_zenoh(during=...)`: a bar over the cycles (the slowest node's),
-    with the nodes running and the round messages they missed so far, read from the nodes' event logs twice a
-    second. Nothing when stderr is not a terminal."""
+    with the nodes running, the neighbours they talk to and the round messages they missed so far, read from
+    the nodes' event logs twice a second. Nothing when stderr is not a terminal."""
 
     def __init__(self, n_cycles: int, every_s: float = 0.5) -> None:
         self.enabled = on_terminal()
@@ -140,6 +140,7 @@ class LaunchStatus:
         self.offsets: dict[int, int] = {}
         self.cycle: dict[int, int] = {}
         self.missing: dict[int, int] = {}
+        self.nbrs: dict[int, int] = {}  # neighbours each node talks to in its latest cycle
         self.bar = bar(n_cycles, "launch", unit=" cycles",
                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} cycles [{elapsed}<{remaining}]"
                        "{postfix}") if self.enabled else None  # fmt: skip
@@ -163,6 +164,7 @@ class LaunchStatus:
             if ev.get("event") == "cycle":
                 self.cycle[i] = int(ev.get("cycle", 0)) + 1
                 self.missing[i] = int(ev.get("missing", 0))
+                self.nbrs[i] = len(ev.get("nbrs") or [])
 
     def __call__(self, team: Any) -> None:
         if self.bar is None or time.monotonic() < self.next_at:
@@ -177,8 +179,9 @@ class LaunchStatus:
         running = len(team.running())
         done = min(self.cycle.values()) if self.cycle else 0
         self.bar.update(max(0, min(done, int(self.bar.total)) - self.bar.n))
-        self.bar.set_postfix_str(f"nodes running {running}/{team.n}, round messages missed "
-                                 f"{sum(self.missing.values())}", refresh=True)  # fmt: skip
+        heard = f", neighbours {min(self.nbrs.values())}-{max(self.nbrs.values())}" if self.nbrs else ""
+        missed = sum(self.missing.values())
+        self.bar.set_postfix_str(f"nodes {running}/{team.n}{heard}, missed messages {missed}", refresh=True)
 
     def close(self) -> None:
         if self.bar is not None:
