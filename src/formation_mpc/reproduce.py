@@ -125,7 +125,8 @@ def write_figures(formation_dir: Path, formation: str, fmt: str = "png", dpi: in
     """The figures of one formation from its trial runs in formation_dir/<trial>/, into formation_dir/figures:
     fig4_row (environment, two snapshots at 1/3 and 2/3 of the "all ones" run, bar chart with the paper's
     stated values), its panels (environment, snapshot_1, snapshot_2, bars), snapshots (both trials at those
-    times) and fig3_fit (at the largest distance to a commanded point in "all ones"); returns the paths."""
+    times), fig3_fit (at the largest distance to a commanded point in "all ones") and optimality_gap (both
+    trials' gap to the cycle's team optimum at every switch); returns the paths."""
     from formation_mpc.progress import bar
     from formation_mpc.viz import paper as vp
     from formation_mpc.viz import save_figure
@@ -153,7 +154,8 @@ def write_figures(formation_dir: Path, formation: str, fmt: str = "png", dpi: in
              for i, t in enumerate(times, start=1)]  # fmt: skip
     todo += [("snapshots", lambda: vp.snapshots_figure(both, times, r, comm_range=links)),
              ("bars", lambda: vp.bars_figure(bars, paper)),
-             ("fig3_fit", lambda: vp.fit_figure(arrays, vp.largest_naive_error_index(arrays)))]  # fmt: skip
+             ("fig3_fit", lambda: vp.fit_figure(arrays, vp.largest_naive_error_index(arrays))),
+             ("optimality_gap", lambda: vp.gap_figure(both))]  # fmt: skip
     files = []
     with bar(len(todo), f"{formation} figures", unit=" figures") as shown:
         for name, make in todo:

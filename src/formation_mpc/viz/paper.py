@@ -471,6 +471,27 @@ def snapshots_figure(
     return fig
 
 
+def gap_figure(runs: Mapping[str, Arrays]) -> Figure:
+    """The relative optimality gap of every switch over time (log scale), one line per run label, with the
+    1 % line; runs without a checked gap are left out."""
+    fig = Figure(figsize=(8.0, 3.2), layout="constrained")
+    ax = fig.subplots()
+    floor = 1e-12
+    for label, arrays in runs.items():
+        gap = np.asarray(arrays.get("optimality_gap", np.zeros(0)), dtype=float)
+        if gap.size == 0:
+            continue
+        t = np.asarray(arrays["cycle_time"], dtype=float)[: gap.size]
+        within = float(np.mean(gap <= 0.01))
+        ax.semilogy(t, np.maximum(gap, floor), lw=1.0, marker=".", ms=3, label=f"{label} ({within:.0%} within 1 %)")
+    ax.axhline(0.01, color="k", ls="--", lw=0.8, label="1 %")
+    ax.set_xlabel("switch time t_0 [s]")
+    ax.set_ylabel("(J(θ switched) − J*) / J*")
+    ax.set_title(f"optimality gap at each switch (values below {floor:g} drawn at {floor:g})")
+    legend_outside(ax)
+    return fig
+
+
 def snapshot_times(arrays: Arrays, fractions: Sequence[float] = (1.0 / 3.0, 2.0 / 3.0)) -> list[float]:
     """Times [s] at the given fractions of a run's logged span."""
     t = np.asarray(arrays["time"], dtype=float)
@@ -487,7 +508,8 @@ def largest_naive_error_index(arrays: Arrays) -> int:
 def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, fmt: str = "png", dpi: int = 150) -> list[Path]:
     """Redraw a run's figures from its files into out_dir (default RUN_DIR/figures): environment, snapshot_1,
     snapshot_2 (at 1/3 and 2/3 of the run), fit (Fig. 3 style, at the largest distance to a commanded point),
-    as fmt (png, pdf or svg) at dpi; returns the paths written. Raises ValueError for a missing or malformed
+    and optimality_gap when the run checked it, as fmt (png, pdf or svg) at dpi; returns the paths written.
+    Raises ValueError for a missing or malformed
     run or an unknown format."""
     from formation_mpc.inputs import check_output_dir
     from formation_mpc.viz import FORMATS, save_figure
@@ -505,4 +527,6 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, fmt: str = 
         fig = snapshot_figure(arrays, t, r, comm_range=comm_range(meta))
         files.append(save_figure(fig, out / f"snapshot_{i}.{fmt}", dpi))
     files.append(save_figure(fit_figure(arrays, largest_naive_error_index(arrays)), out / f"fit.{fmt}", dpi))
+    if np.asarray(arrays.get("optimality_gap", np.zeros(0))).size:
+        files.append(save_figure(gap_figure({"run": arrays}), out / f"optimality_gap.{fmt}", dpi))
     return files
