@@ -275,3 +275,17 @@ def test_dpi_sets_the_png_size(run_dir: Path, tmp_path: Path) -> None:
         assert main(["plot", str(run_dir), "--dpi", str(dpi), "--out", str(tmp_path / str(dpi))]) == 0
     with Image.open(tmp_path / "50" / "fit.png") as a, Image.open(tmp_path / "100" / "fit.png") as b:
         assert b.size[0] == pytest.approx(2 * a.size[0], abs=2)
+
+
+def test_gap_figure_draws_one_line_per_checked_run_and_the_one_percent_line() -> None:
+    from formation_mpc.viz.paper import gap_figure
+
+    t = np.arange(1, 6) * 0.4
+    checked = {"cycle_time": t, "optimality_gap": np.array([0.0, 1e-5, 0.02, 1e-3, 0.5])}
+    unchecked = {"cycle_time": t, "optimality_gap": np.zeros(0)}
+    fig = gap_figure({"a": checked, "b": unchecked})
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log"
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert labels == ["a (60% within 1 %)", "1 %"]
+    np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), [1e-12, 1e-5, 0.02, 1e-3, 0.5])
