@@ -148,3 +148,17 @@ def test_what_commands_print_fits_100_columns(tmp_path: Path, capsys: pytest.Cap
         assert main(cmd if cmd[0] != "run" else [*cmd[:-1], str(tmp_path / "r")]) == 0
         out = capsys.readouterr().out
         assert max(len(line) for line in out.splitlines() if not line.startswith("wrote ")) <= 100, cmd
+
+
+def test_demo_is_the_papers_experiment_and_section_two(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "demo"
+    assert main(["demo", "--duration", "0.4", "--out", str(out)]) == 0
+    with (out / "results.csv").open() as f:
+        assert len(f.read().strip().splitlines()) == 1 + 4  # the four trials
+    for formation in ("paper-line", "paper-gt"):
+        assert (out / formation / "figures" / "fig4_row.png").is_file()
+        assert (out / formation / "figures" / "snapshots.png").is_file()
+    sec2 = json.loads((out / "section2" / "summary.json").read_text())
+    assert [h["omega_fd"] for h in sec2["heading"]] == [5.0, 100.0]
+    assert (out / "section2" / "heading_omega_fd_5.png").is_file()
+    assert "wrote 4 files into" in capsys.readouterr().out
