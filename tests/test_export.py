@@ -178,3 +178,25 @@ def test_export_refuses_to_overwrite_and_names_the_missing_extra(
     assert err.count("\n") == 1
     assert "pip install 'formation-mpc[export]'" in err
     assert not (tmp_path / "p").exists()
+
+
+def test_a_partial_run_exports_too(run_dir: Path, arrays: dict, tmp_path: Path) -> None:
+    """A run cut before its first switch (as a recorder stopped early leaves it): no cycles, a few steps."""
+    import shutil
+
+    part = tmp_path / "partial"
+    part.mkdir()
+    shutil.copy(run_dir / "run.json", part / "run.json")
+    cut = dict(arrays)
+    for k in ("time", "poses", "inputs", "desired", "min_clearance", "min_separation"):
+        cut[k] = arrays[k][:3]
+    for k in ("cycle_time", "theta", "leader", "theta_spread", "leader_spread", "team_cost", "goal", "waypoint_index"):
+        cut[k] = arrays[k][:0]
+    np.savez(part / "run.npz", **cut)
+    msgs = _mcap(part, tmp_path / "p.mcap")
+    topics = {c.topic for _, c, _, _ in msgs}
+    assert "/robot_0/pose" in topics
+    assert "/robot_0/theta" not in topics  # no cycle switched
+    assert main(["export", str(part), "--format", "csv", "--out", str(tmp_path / "csv")]) == 0
+    assert len((tmp_path / "csv" / "steps.csv").read_text().splitlines()) == 1 + 3 * arrays["poses"].shape[1]
+    assert len((tmp_path / "csv" / "cycles.csv").read_text().splitlines()) == 1  # the header only

@@ -523,6 +523,7 @@ def _add_animate(sub: Any) -> None:
     p.add_argument("--out", type=Path, default=None, help="output file (default RUN_DIR/run.gif or run.mp4)")
     p.add_argument("--fps", type=count_at_least_1, default=20, help="frames per second (default 20)")
     p.add_argument("--max-frames", type=count_at_least_1, default=300, help="at most this many frames (default 300)")
+    p.add_argument("--dpi", type=count_at_least_1, default=100, help="resolution of the frames (default 100)")
     p.set_defaults(func=_cmd_animate, fmt="gif")
 
 
@@ -530,7 +531,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     from formation_mpc.viz.animate import animate_run
 
     out = args.out if args.out is not None else args.run_dir / f"run.{args.fmt}"
-    path, n = animate_run(args.run_dir, out, fmt=args.fmt, fps=args.fps, max_frames=args.max_frames)
+    path, n = animate_run(args.run_dir, out, fmt=args.fmt, fps=args.fps, max_frames=args.max_frames, dpi=args.dpi)
     print(f"wrote {path} ({n} frames at {args.fps} fps)")
     return 0
 
