@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import json
 import math
+import select
 import struct
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +24,8 @@ from zenoh.ext import Int64, z_serialize
 
 from formation_mpc.runtime import ros2
 from formation_mpc.runtime.zenoh_transport import free_loopback_ports
+from formation_mpc.scenario import load_scenario
+from formation_mpc.sim import TeamSetup, simulate
 
 STRING = "std_msgs/msg/String"
 # ROS 2 Jazzy type hashes (RIHS01) as `ros2 topic info -v` reports them; String's is the one in rmw_zenoh's docs
@@ -277,3 +283,151 @@ def test_ros_zenoh_config_rejects_bad_endpoints(tmp_path) -> None:
     conf = ros2.ros_zenoh_config(["tcp/127.0.0.1:1"], config_file=good)
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+# --------------------------------------------------------------------------------------------- the test robot
+
+ROBOT = Path(__file__).resolve().parents[1] / "examples" / "ros2_robot.py"
+
+
+def spawn_robot(out: Path, ns: str, pose: str, *args: str) -> subprocess.Popen:
+    """Start examples/ros2_robot.py (trajectory to `out`, stderr beside it); returns once it printed READY."""
+    cmd = [sys.executable, str(ROBOT), "--namespace", ns, "--pose", pose, "--out", str(out), *args]
+    with open(out.with_suffix(".err"), "w") as err:
+        p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err, text=True)
+    assert p.stdout is not None
+    ready, _, _ = select.select([p.stdout], [], [], 30.0)
+    assert ready, f"the test robot printed nothing within 30 s (see {out.with_suffix('.err')})"
+    assert p.stdout.readline().strip() == "READY"
+    return p
+
+
+@pytest.mark.network
+def test_example_robot_is_a_ros2_robot_on_rmw_zenoh(tmp_path: Path) -> None:
+    """examples/ros2_robot.py (its own code: zenoh + rosbags only) announces the tokens rmw_zenoh would, publishes
+    Odometry on its odom key, and drives its unicycle on cmd_vel: under a constant (v, ω) it moves on the
+    circle of radius v/ω exactly, as far as the commands lasted, and stops when they stop."""
+    port = free_loopback_ports(1)[0]
+    robot = spawn_robot(tmp_path / "traj.csv", "/robot_2", "1.0,-0.5,0.3", "--listen", f"tcp/127.0.0.1:{port}",
+                        "--rate", "100", "--cmd-timeout", "0.2", "--duration", "30")  # fmt: skip
+    node = ros2.RosNode("formation_node", "/robot_2", 0, ros2.ros_zenoh_config([f"tcp/127.0.0.1:{port}"]))
+    iface = ros2.Ros2Robot(node)
+    try:
+        assert iface.wait_pose(10.0)
+        np.testing.assert_allclose(iface.pose(), [1.0, -0.5, 0.3], atol=1e-12)
+        tokens: list[str] = []
+        for reply in node.session.liveliness().get("@ros2_lv/0/**", timeout=2.0):
+            if reply.ok is not None and "robot_base" in str(reply.ok.key_expr):
+                tokens.append(str(reply.ok.key_expr))
+        zid = next(t.split("/")[2] for t in tokens)
+        want = {ros2.node_token(0, zid, 0, "/robot_2", "robot_base"),
+                ros2.entity_token(0, zid, 0, 1, "MP", "/robot_2", "robot_base", "/robot_2/odom", ros2.ODOMETRY,
+                                  ros2.QoS()),
+                ros2.entity_token(0, zid, 0, 2, "MS", "/robot_2", "robot_base", "/robot_2/cmd_vel", ros2.TWIST,
+                                  ros2.QoS())}  # fmt: skip
+        assert set(tokens) == want
+        v, w, n = 0.4, 0.8, 80
+        t0 = time.monotonic()
+        for _ in range(n):
+            iface.apply(v, w)
+            time.sleep(0.01)
+        commanded = time.monotonic() - t0
+        time.sleep(0.5)  # past the command timeout: it stops
+        end_pose = iface.pose()
+    finally:
+        iface.close()
+        robot.terminate()
+        robot.wait(10)
+    assert robot.returncode == 0
+    rows = np.loadtxt(tmp_path / "traj.csv", delimiter=",", skiprows=1)
+    x, y, psi = rows[:, 1], rows[:, 2], rows[:, 3]
+    r = v / w
+    cx, cy = 1.0 - r * math.sin(0.3), -0.5 + r * math.cos(0.3)
+    np.testing.assert_allclose(np.hypot(x - cx, y - cy), r, atol=1e-9)  # exact arcs under each command
+    turned = psi[-1] - 0.3
+    # it drove while commanded plus the 0.2 s timeout after the last command (measured 0.016 s less: latency)
+    assert abs(turned / w - (commanded + 0.2)) < 0.06, (turned / w, commanded)
+    np.testing.assert_allclose(end_pose, rows[-1, 1:4], atol=1e-9)  # odometry = its own pose
+    np.testing.assert_allclose(rows[-20:, 4:], 0.0)  # stopped
+
+
+# --------------------------------------------------------------------------------------------- the team
+
+# 3 robots abreast through gate A to a second waypoint: the simulator arrives after 8.4 s (21 cycles)
+TEAM3 = ["agents.count=3", "formation.count=3", "waypoints.points=[[3.0,0.0],[5.0,0.5]]", "world.duration=15.0"]
+
+
+def _router(port: int) -> zenoh.Session:
+    """A Zenoh router on loopback, as rmw_zenoh's `rmw_zenohd` is on a ROS 2 computer."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("connect/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+@pytest.mark.network
+def test_three_ros2_robots_and_nodes_reach_the_waypoints_like_the_simulator(tmp_path: Path) -> None:
+    """Three examples/ros2_robot.py robots and three `node --ros2` processes (plus the recorder), meeting at a
+    Zenoh router as on a ROS 2 computer: the team reaches both waypoints, and the recorded poses (the robots'
+    odometry) equal `simulate` of the same scenario within ε/2 = 0.05 m and 0.1 rad at every sample. Why not
+    equal: real time on 2 shared cores (some round messages miss their deadline) and the robots' own clocks
+    (odometry at 100 Hz, command latency); a real-time run without ROS 2 deviates by about as much (measured:
+    0.016-0.025 m and 0.019-0.027 rad with ROS 2, 0.010-0.016 m and 0.014-0.022 rad without). The robots' own
+    trajectories agree with what the nodes heard, and every node published its status each cycle."""
+    from formation_mpc.runtime.launch import launch_zenoh
+
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", TEAM3))
+    ref = simulate(setup)
+    assert ref.reached
+    port = free_loopback_ports(1)[0]
+    router = _router(port)
+    status: dict[int, list[np.ndarray]] = {0: [], 1: [], 2: []}
+
+    def on_status(s: zenoh.Sample) -> None:
+        i = int(str(s.key_expr).split("/")[1].removeprefix("robot_"))
+        status[i].append(np.array(ros2.deserialize(s.payload.to_bytes(), ros2.FLOAT64_ARRAY).data))
+
+    sub = router.declare_subscriber("0/*/formation/status/**", on_status)
+    robots: list[subprocess.Popen] = []
+    try:
+        for i in range(3):
+            pose = ",".join(repr(float(v)) for v in setup.poses0[i])
+            robots.append(spawn_robot(tmp_path / f"robot-{i}.csv", f"/robot_{i}", pose, "--connect",
+                                      f"tcp/127.0.0.1:{port}", "--duration", "300"))  # fmt: skip
+        res = launch_zenoh("paper-line", TEAM3, tmp_path / "run", ready_timeout_s=180, timeout_s=120,
+                           node_args=lambda i: ["--ros2", "--ros-connect", f"tcp/127.0.0.1:{port}"])  # fmt: skip
+    finally:
+        for p in robots:
+            p.terminate()
+        for p in robots:
+            p.wait(10)
+        sub.undeclare()
+        router.close()
+    assert all(p.returncode == 0 for p in robots)
+    got = res.result
+    assert res.summary["final_waypoint_reached"]
+    assert got.waypoint_index.max() == 1
+    k = np.rint(got.time / setup.plant_dt).astype(int)
+    spc = round(setup.mpc.delta_execute / setup.plant_dt)
+    assert abs(k[-1] - (len(ref.time) - 1)) <= spc  # arrived within a cycle of the simulator (measured: the same)
+    both = k < len(ref.time)
+    gp, rp = got.poses[both], ref.poses[k[both]]
+    dev = np.hypot(gp[..., 0] - rp[..., 0], gp[..., 1] - rp[..., 1])
+    heading = np.abs(np.remainder(gp[..., 2] - rp[..., 2] + np.pi, 2 * np.pi) - np.pi)
+    assert dev.max() < 0.05, dev.max()
+    assert heading.max() < 0.1, heading.max()
+    for i in range(3):
+        # the robot's own trajectory (its clock: epoch seconds) at the recorded instants = what the node measured
+        start = next(e["start_time"] for e in res.events[i] if e["event"] == "start")
+        traj = np.loadtxt(tmp_path / f"robot-{i}.csv", delimiter=",", skiprows=1)
+        t = traj[:, 0] - start
+        own = np.column_stack([np.interp(got.time[:-1], t, traj[:, c]) for c in (1, 2)])
+        assert np.hypot(*(own - got.poses[:-1, i, :2]).T).max() < 0.02  # odometry is ≤ 10 ms old (≤ 5 mm)
+        # the status of each cycle: the θ and leader pose executed in it (those switched to at the cycle before)
+        cycles = {int(s[0]): s for s in status[i]}
+        assert sorted(cycles) == list(range(len(got.cycle_time)))
+        for c in range(1, len(got.cycle_time)):
+            np.testing.assert_allclose(cycles[c][1:5], got.theta[c - 1, i], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(cycles[c][5:8], got.leader[c - 1, i], rtol=0, atol=1e-12)

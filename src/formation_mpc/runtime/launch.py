@@ -602,7 +602,7 @@ def node_main(args: Any) -> int:
         if args.initial_pose is not None:
             robot = SimulatedRobot(setup, args.id, np.array(args.initial_pose, dtype=float))
         if getattr(args, "ros2", False):
-            ros, robot = _ros2_robot(args, setup)
+            ros = robot = _ros2_robot(args)
             log_event = _with_status(log, ros, lambda: node)
         node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every,
                     log=log_event, wait_s=args.wait, robot=robot, log_poses=True)  # fmt: skip
@@ -637,9 +637,8 @@ def node_main(args: Any) -> int:
             log_f.close()
 
 
-def _ros2_robot(args: Any, setup: TeamSetup) -> tuple[Any, Any]:
-    """`--ros2`: the node's ROS 2 robot (`ros2.Ros2Robot`) and the plant interface the node drives it through;
-    waits (bounded by --wait) for the robot's first pose."""
+def _ros2_robot(args: Any) -> Any:
+    """`--ros2`: the node's robot, a `ros2.Ros2Robot` (waits, bounded by --wait, for the robot's first pose)."""
     from formation_mpc.runtime import ros2
 
     ns = args.namespace or f"/robot_{args.id}"
@@ -654,7 +653,7 @@ def _ros2_robot(args: Any, setup: TeamSetup) -> tuple[Any, Any]:
     except BaseException:
         node.close()
         raise
-    return ros, ros2.CommandedRobot(setup, args.id, ros)
+    return ros
 
 
 def _with_status(log: Callable[[dict], None], ros: Any, node: Callable[[], Any]) -> Callable[[dict], None]:
@@ -663,7 +662,7 @@ def _with_status(log: Callable[[dict], None], ros: Any, node: Callable[[], Any])
     def _log(event: dict) -> None:
         log(event)
         if event.get("event") == "cycle":
-            a = node().agent
-            ros.publish_status(event["cycle"], a.theta_exec, a.leader_exec)
+            a = node().agent  # one robot's row of the team arrays
+            ros.publish_status(event["cycle"], a.theta_exec.reshape(-1), a.leader_exec.reshape(-1))
 
     return _log

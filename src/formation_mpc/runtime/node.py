@@ -181,6 +181,8 @@ class Node:
         self.wait_s = wait_s
         self.clock = clock
         self.robot: RobotInterface = robot or SimulatedRobot(setup, agent_id)
+        # a real robot's steps are paced in wall-clock time (each command sent when its step begins)
+        self.paced = bool(getattr(self.robot, "realtime", False)) and not lockstep
         self.controller = RobotController(setup, agent_id)
         self.agent = self.controller.agent
         self.n_cycles = n_cycles if n_cycles is not None else setup.n_cycles
@@ -425,6 +427,8 @@ class Node:
         k0 = round(t / su.plant_dt)
         for k in range(step, to):
             tk = t + k * su.plant_dt
+            if self.paced:
+                self._sleep_until(tk)
             pose = self.robot.pose()
             self.u = self.controller.command(tk, pose)
             self.robot.apply(float(self.u[0]), float(self.u[1]))

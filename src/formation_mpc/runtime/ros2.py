@@ -53,7 +53,6 @@ from numpy.typing import NDArray
 from rosbags.typesys import Stores, get_typestore
 
 from formation_mpc.errors import RunError, UsageError
-from formation_mpc.setup import TeamSetup
 
 #: The ROS 2 distribution whose message definitions (and so type hashes) are used.
 DISTRO = "jazzy"
@@ -411,7 +410,8 @@ class RosNode:
 
 
 class Ros2Robot:
-    """A robot reached over ROS 2: `pose()` is its latest pose message, `apply(v, ω)` publishes ``cmd_vel``.
+    """A robot reached over ROS 2: `pose()` is its latest pose message, `apply(v, ω)` publishes ``cmd_vel`` (a
+    node's `RobotInterface`; the node paces its plant steps in wall-clock time for it, `realtime`).
 
     node: the `RosNode` to use; pose_type: `ODOMETRY` or `POSE_STAMPED`; pose_topic, cmd_topic, status_topic:
     topic names (relative: in the node's namespace); origin: the pose (x, y, ψ) of the pose messages' frame in
@@ -420,6 +420,8 @@ class Ros2Robot:
     (counted in `stale`) so a robot whose odometry stopped does not drive blind.
     Headings are unwrapped from one message to the next (the world frame's ψ is continuous).
     """
+
+    realtime = True
 
     def __init__(self, node: RosNode, *, pose_type: str = ODOMETRY, pose_topic: str = "odom",
                  cmd_topic: str = "cmd_vel", status_topic: str = "formation/status",
@@ -441,6 +443,9 @@ class Ros2Robot:
         self._status = node.publisher(status_topic, FLOAT64_ARRAY)
         self._sub = node.subscription(pose_topic, pose_type, self._on_pose)
         self.pose_key = self._sub.key
+        # rosbags builds each type's serializer on first use: build them now, not in the first control cycle
+        serialize(twist(0.0, 0.0), TWIST)
+        serialize(status_message(0, (0.0,) * 4, (0.0,) * 3), FLOAT64_ARRAY)
 
     def _on_pose(self, msg: Any, att: Any) -> None:
         x, y, psi, _ = pose_of(msg)
@@ -486,24 +491,3 @@ class Ros2Robot:
         with contextlib.suppress(Exception):
             self._cmd.publish(twist(0.0, 0.0))
         self.node.close()
-
-
-class CommandedRobot:
-    """A node's robot over one that offers only ``pose()`` and ``apply(v, ω)`` (e.g. `Ros2Robot`).
-
-    The node's controller computes every command from the measured pose (the control law stays in the
-    controller), so this only passes the measured pose in and the command out. The node paces its steps in
-    wall-clock time (`realtime`), so each command goes out when its step begins.
-    """
-
-    realtime = True
-
-    def __init__(self, setup: TeamSetup, agent_id: int, robot: Any) -> None:
-        self.robot = robot
-        self.agent_id = agent_id
-
-    def pose(self) -> NDArray[np.float64]:
-        return np.asarray(self.robot.pose(), dtype=float).reshape(3).copy()
-
-    def apply(self, v: float, omega: float) -> None:
-        self.robot.apply(float(v), float(omega))
