@@ -110,7 +110,9 @@ def _frozen_cycle(name: str, cycle: int) -> tuple[mpc_module.TeamMPC, dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("name", "cycle"), [("paper-line", 40), ("paper-gt", 60), ("paper-gt", 110)])
+@pytest.mark.parametrize(
+    ("name", "cycle"), [("paper-line", 40), ("paper-line", 80), ("paper-gt", 5), ("paper-gt", 60), ("paper-gt", 110)]
+)
 def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_optimum(name: str, cycle: int) -> None:
     team, cap = _frozen_cycle(name, cycle)
     theta, z, _ = cap["state"]
@@ -124,7 +126,8 @@ def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_opti
         team.optimize(x0, t0, tau, limits, goal, obstacles, graph, rng)
     assert team.last_problem is not None
     gap, j_sw, j_star = cycle_gap(team.last_problem, team.theta, team.cycle_bounds())
-    # measured: |gap| < 1e-12 on these cycles; the bound is the 1e-3
+    # measured: |gap| < 1e-9 on these cycles (one cycle's rounds: 5e-5 to 7e-2); the bound is 1e-3. Not all
+    # cycles settle: paper-line's cycle 5 (the line shrinking before gate A) stays at 7e-2 after 30 cycles
     assert gap <= 1e-3, (gap, j_sw, j_star)
 
 
