@@ -748,10 +748,12 @@ def _add_ros2(p: argparse.ArgumentParser, one_robot: bool) -> None:
 
 
 def _cmd_node(args: argparse.Namespace) -> int:
-    from formation_mpc.runtime.launch import node_main
-
     if args.transport == "zenoh":
         _require_extra("zenoh", "runtime", "node --transport zenoh")
+    if getattr(args, "ros2", False):
+        _require_extra("rosbags", "runtime", "node --ros2")
+    from formation_mpc.runtime.launch import node_main
+
     return node_main(args)
 
 
