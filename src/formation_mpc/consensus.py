@@ -30,10 +30,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc.graph import laplacian_apply_masked
+from formation_mpc.jit import njit
 
 STEP_RULES = ("jacobi", "fixed")
 

@@ -34,15 +34,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
 from numpy.typing import ArrayLike, NDArray
 
+from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.centralized import solve_centralized
 from formation_mpc.errors import UsageError
 from formation_mpc.follower import closed_loop_step
 from formation_mpc.formation import desired_points
 from formation_mpc.graph import Graph, build_graph, graph_from_edges, load_edge_list, round_mask
+from formation_mpc.jit import njit, prange
 from formation_mpc.mpc import AgentMPC, CycleLog, TeamMPC
 from formation_mpc.obstacles import reachable
 from formation_mpc.optimality import cycle_gap
@@ -89,8 +90,12 @@ def commands(
     poses (K, 3) measured; team: their MPC state (row k is robot rows[k]); active, count: their culled
     obstacles. Each robot follows its own executed values (its leader arc since its last switch).
     """
-    out = np.empty((rows.shape[0], 2))
     s = t - np.full(rows.shape[0], team.t_switch)
+    if backend.current() == "numpy":
+        return numpy_kernels.closed_loop_step(np.asarray(poses, dtype=float), team.leader_exec, team.theta_exec, s, 0.0,
+                                              setup.tau[rows], setup.limits[rows], setup.obstacles, active, count,
+                                              setup.mpc.field)[1]  # fmt: skip
+    out = np.empty((rows.shape[0], 2))
     _command_batch(np.ascontiguousarray(poses, dtype=float), team.leader_exec, team.theta_exec, s, setup.tau[rows],
                    setup.limits[rows], setup.obstacles, active, count, setup.mpc.field, out)  # fmt: skip
     return out

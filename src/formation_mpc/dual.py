@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from formation_mpc.jit import njit
 
 #: Number of derivative slots: one per component of θ = (Ψ, γ, v_l, ω_l).
 N_PARAMS = 4

@@ -18,10 +18,10 @@ plant simulation and the MPC rollout both call it, so the prediction is the plan
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
+from formation_mpc.jit import njit, prange
 from formation_mpc.leader import desired_motion_h
 from formation_mpc.obstacles import FieldParams, as_obstacles, avoid
 from formation_mpc.unicycle import arc, arc_h

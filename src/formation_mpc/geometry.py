@@ -8,8 +8,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
+
+from formation_mpc.jit import njit
 
 #: J = [[0, −1], [1, 0]]: rotation by +90°, so that d/dt h(ψ) = ψ̇ J h(ψ).
 J: NDArray[np.float64] = np.array([[0.0, -1.0], [1.0, 0.0]])

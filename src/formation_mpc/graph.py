@@ -45,7 +45,6 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
@@ -53,6 +52,7 @@ from scipy.spatial import cKDTree
 
 from formation_mpc.errors import UsageError
 from formation_mpc.inputs import check_yaml_limits, read_user_file
+from formation_mpc.jit import njit
 
 KINDS = ("range", "knn", "complete", "file")
 

@@ -11,11 +11,11 @@ eq. (5) kept as the reference it is tested against.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
 from formation_mpc.geometry import J, h, rot
+from formation_mpc.jit import njit
 
 #: Regularization of v_fd = sqrt(‖q̇_fd‖² + δ²) [m/s] for a desired point at the arc centre.
 V_FD_DELTA = 1e-9

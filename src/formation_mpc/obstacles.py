@@ -27,11 +27,11 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from formation_mpc import dual as d
+from formation_mpc.jit import njit
 
 
 class FieldParams(NamedTuple):

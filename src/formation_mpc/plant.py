@@ -14,11 +14,12 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-from numba import njit, prange
 from numpy.typing import ArrayLike, NDArray
 
+from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import closed_loop_step
+from formation_mpc.jit import njit, prange
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.unicycle import arc_h
 
@@ -64,6 +65,9 @@ def plant_step(
     theta (N, 4): each agent's executed (Ψ, γ, v_l, ω_l); s (N,): time since that switch [s];
     tau (N, 2); limits (N, 4); obstacles (M, 3) with per-agent active lists (N, K) and counts (N,).
     """
+    if backend.current() == "numpy":
+        return numpy_kernels.closed_loop_step(poses, leader0, theta, s, float(dt), tau, limits, obstacles, active,
+                                              count, field)  # fmt: skip
     out_poses = np.empty_like(poses)
     out_inputs = np.empty((poses.shape[0], 2))
     _step_batch(poses, leader0, theta, s, float(dt), tau, limits, obstacles, active, count, field, out_poses,
@@ -114,6 +118,8 @@ class Unicycle:
     """
 
     def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
+        if backend.current() == "numpy":
+            return numpy_kernels.arc_step(np.asarray(poses, dtype=float), np.asarray(inputs, dtype=float), float(dt))
         out = np.empty_like(poses)
         _arc_batch(np.ascontiguousarray(poses, dtype=float), np.ascontiguousarray(inputs, dtype=float), float(dt),
                    out)  # fmt: skip

@@ -44,11 +44,12 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
 from numpy.typing import ArrayLike, NDArray
 
+from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import EPS, V_MAX, follower_step
+from formation_mpc.jit import njit, prange
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
 
 #: Names of the components of θ, in order.
@@ -269,6 +270,19 @@ class RolloutProblem:
         """
         th = _rows(theta, self.n_agents, 4)
         lead = self.leader0 if leader0 is None else _rows(leader0, self.n_agents, 3)
+        if backend.current() == "numpy":
+            out_j, out_g = numpy_kernels.rollout_batch(self.x0, lead, th, self.tau, self.limits, self.goal,
+                                                       self.obstacles, self.active, self.count, self.field,
+                                                       self.cost)  # fmt: skip
+        else:
+            out_j, out_g = self._evaluate_numba(th, lead)
+        diff = th - self.theta_ref
+        out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=1)
+        out_g += self.change_weight * diff
+        out_g[:, ~self.free] = 0.0
+        return out_j, out_g
+
+    def _evaluate_numba(self, th: NDArray[np.float64], lead: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
         out_j = np.empty(self.n_agents)
         out_g = np.empty((self.n_agents, 4))
         rollout_batch(
@@ -286,10 +300,6 @@ class RolloutProblem:
             out_j,
             out_g,
         )
-        diff = th - self.theta_ref
-        out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=1)
-        out_g += self.change_weight * diff
-        out_g[:, ~self.free] = 0.0
         return out_j, out_g
 
     def curvature(self, theta: ArrayLike, leader0: ArrayLike | None = None, rel_step: float = 1e-3) -> NDArray:

@@ -8,10 +8,10 @@ that rollouts can differentiate through it. It is smooth through ω → 0 (see `
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
+from formation_mpc.jit import njit
 
 
 @njit(cache=True, inline="always")

@@ -1,0 +1,33 @@
+"""numba's `njit` and `prange`, or plain-Python stand-ins where numba is not installed.
+
+The kernels are written so that they also run as ordinary Python functions (tuples of floats, `range`
+loops): without numba the package still imports and runs, with the NumPy backend (`formation_mpc.backend`)
+doing the heavy work. This is how an exported Robotarium experiment runs on servers that offer NumPy but not
+numba. With numba installed, nothing changes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+try:
+    from numba import njit, prange
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised by the exported experiment's test in a numba-free venv
+    HAVE_NUMBA = False
+    prange = range  # type: ignore[misc]
+
+    def njit(*args: Any, **kwargs: Any) -> Any:  # type: ignore[no-redef]
+        """Without numba: the function itself (`@njit` and `@njit(...)` both)."""
+        if len(args) == 1 and callable(args[0]) and not kwargs:
+            return args[0]
+
+        def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
+            return fn
+
+        return wrap
+
+
+__all__ = ["HAVE_NUMBA", "njit", "prange"]
