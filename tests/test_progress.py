@@ -52,6 +52,9 @@ def test_a_run_that_reaches_its_last_waypoint_shows_a_full_bar_and_says_so(tmp_p
 
 
 def test_no_progress_in_a_pipe(tmp_path: Path) -> None:
+    from formation_mpc.warmup import compile_kernels
+
+    compile_kernels()  # a fresh checkout would first print the (one-line) compile notice
     proc = subprocess.run([*CLI, "run", "paper-line", "--set", "world.duration=2", "--out", str(tmp_path / "r")],
                           capture_output=True, text=True, env=_env(), timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
