@@ -50,6 +50,7 @@ from formation_mpc.optimality import cycle_gap
 from formation_mpc.plant import plant_step
 from formation_mpc.scenario import Scenario
 from formation_mpc.setup import TeamSetup
+from formation_mpc.unicycle import step_exact
 
 _T_TOL = 1e-9  # [s] a step at t0 − 1e-9 counts as t0 (times are sums of plant steps)
 
@@ -247,7 +248,8 @@ class FormationController:
         self.cycle = -1  # the cycle in progress (−1: not started)
         self.t0 = 0.0  # its switch time
         self.done = False
-        self._faults = sorted(setup.faults, key=lambda f: f.time)
+        self._faults = list(setup.faults)  # in time order
+        self._t_exec = np.zeros(n)  # [s] when each agent last switched (a dead agent's values stop there)
         self._goal = self.goal_rule.goal
         self._waypoint = 0
         self._graph: Graph | None = None
@@ -268,7 +270,6 @@ class FormationController:
         if not self.done and self.cycle >= 0 and t >= self.t0 - _T_TOL:
             self._switch()
         if not self.done and (self.cycle < 0 or self._rounds_done < 0):
-            self._apply_faults(t)
             self._begin(t, x)
         if not self.done:
             self._run_rounds(self.rounds_per_step)
@@ -280,7 +281,7 @@ class FormationController:
     def desired_points(self, t: float) -> NDArray[np.float64]:
         """The desired points q_fd (N, 2) [m] each robot's executed values command at time t [s]."""
         team = self.team
-        lead = team.leader_at(t)
+        lead = step_exact(team.leader_exec, team.theta_exec[:, 2], team.theta_exec[:, 3], t - self._t_exec)
         return desired_points(self.setup.tau, lead[:, :2], lead[:, 2], team.theta_exec[:, 0], team.theta_exec[:, 1])
 
     # -- one cycle -----------------------------------------------------------------------------------------
@@ -289,6 +290,7 @@ class FormationController:
         su = self.setup
         c = max(self.cycle + 1, math.floor(t / su.mpc.delta_execute + 1e-9))
         self.cycle = c
+        self._apply_faults(c)
         self.t0 = su.cycle_start(c + 1)
         self._active, self._count = cull(su, self.rows, poses)
         x0 = predict(su, self.team, self.rows, t, poses, self.t0, self._active, self._count)
@@ -330,6 +332,10 @@ class FormationController:
         alive = None if self.alive.all() else self.alive
         box = self.team.bounds
         log = self.team.switch(t0, alive)
+        self._t_exec[self.alive] = t0
+        if alive is not None:  # a dead agent reports nothing (as a node that is not running)
+            log.theta[~alive] = np.nan
+            log.leader[~alive] = np.nan
         gap = None
         if self.setup.check_optimality and self.team.last_problem is not None:
             gap = cycle_gap(self.team.last_problem, self.team.theta_exec, box)[0]
@@ -347,22 +353,20 @@ class FormationController:
 
     # -- faults --------------------------------------------------------------------------------------------
 
-    def _apply_faults(self, t: float) -> None:
-        """Kills and restarts due by the cycle starting at t take effect at its start."""
-        while self._faults and self._faults[0].time <= t + _T_TOL:
+    def _apply_faults(self, c: int) -> None:
+        """Kills and rejoins due by the start of cycle c take effect (`setup.Fault`): who runs first, then each
+        rejoining agent adopts the executed values of the lowest-id agent alive in cycles c − 1 and c."""
+        joined = []
+        while self._faults and self._faults[0].cycle <= c:
             f = self._faults.pop(0)
-            if f.kind == "kill":
-                self.alive[f.agent] = False
-            else:
-                self._rejoin(f.agent)
-
-    def _rejoin(self, i: int) -> None:
-        """Agent i restarts: zero integral, the executed values of the lowest-id alive agent (its SWITCH report)."""
-        others = np.flatnonzero(self.alive & (self.rows != i))
-        self.alive[i] = True
-        if others.size:
-            j = int(others[0])
-            self.team.join(i, self.team.theta_exec[j], self.team.leader_exec[j])
+            self.alive[f.agent] = f.action == "rejoin"
+            if f.action == "rejoin":
+                joined.append(f.agent)
+        src = self.setup.adopt_source(c) if joined else None
+        for i in joined:
+            if src is not None and self.alive[i]:
+                self.team.join(i, self.team.theta_exec[src], self.team.leader_exec[src])
+                self._t_exec[i] = self._t_exec[src]
 
 
 class RobotController:

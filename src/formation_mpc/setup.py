@@ -26,16 +26,20 @@ from formation_mpc.graph import GraphSpec
 from formation_mpc.mpc import OPTIMIZER_METHODS, MPCSettings
 from formation_mpc.rollout import CostParams
 from formation_mpc.scenario import Scenario
+from formation_mpc.scenario.schema import fault_cycle
 
 
 @dataclass(frozen=True)
 class Fault:
-    """One scheduled fault: at time `time` [s] agent `agent` is killed (`kind` "kill": its controller stops, the
-    robot stands) or restarted (`kind` "rejoin": zero integral, it adopts its neighbours' executed values)."""
+    """One scheduled fault (the scenario's `faults`): at the start of cycle `cycle` (the first at or after `time`
+    [s]) agent `agent` is killed (`action` "kill": its controller stops, the robot stands, nobody hears it) or
+    restarted (`action` "rejoin": zero integral, the executed values of the lowest-id agent alive in the cycle
+    before and this one)."""
 
     time: float
     agent: int
-    kind: str
+    action: str
+    cycle: int
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,19 @@ class TeamSetup:
         c, j = divmod(k, self.steps_per_cycle)
         return self.cycle_start(c) + j * self.plant_dt
 
+    def alive_in(self, c: int) -> NDArray[np.bool_]:
+        """(N,) which agents run in cycle c under the fault schedule (all of them without faults)."""
+        alive = np.ones(self.n_agents, dtype=bool)
+        for f in self.faults:
+            if f.cycle <= c:
+                alive[f.agent] = f.action == "rejoin"
+        return alive
+
+    def adopt_source(self, c: int) -> int | None:
+        """The agent a rejoin at the start of cycle c adopts from: the lowest id alive in cycles c − 1 and c."""
+        both = np.flatnonzero(self.alive_in(c - 1) & self.alive_in(c))
+        return int(both[0]) if both.size else None
+
     @property
     def reach(self) -> NDArray[np.float64]:
         """(N,) how far [m] each agent can get within two cycles and a horizon: obstacles beyond are culled."""
@@ -139,7 +156,9 @@ class TeamSetup:
                                                  v_l_max)  # fmt: skip
             settings = dataclasses.replace(settings, bounds=bounds, rate_limit=rate)
         g = scn.graph
-        faults = tuple(Fault(f.time, f.agent, f.kind) for f in getattr(scn, "faults", ()))
+        delta = scn.mpc.delta_execute
+        order = sorted(scn.faults, key=lambda f: f.time)  # stable: list order among equal times
+        faults = tuple(Fault(f.time, f.agent, f.action, fault_cycle(f.time, delta)) for f in order)
         return cls(
             tau=scn.offsets(), limits=scn.limits(), poses0=scn.initial_poses(), leader0=scn.leader_pose0(),
             theta0=scn.theta0(), obstacles=scn.obstacles_array(), waypoints=scn.waypoints_array(),

@@ -67,6 +67,14 @@ def _setup(scenario: str, overrides: list[str], duration: float | None, lockstep
     return scn, setup
 
 
+def zenoh_support(setup: TeamSetup) -> None:
+    """UsageError (one line) for what node processes over Zenoh cannot follow: a scenario's `faults` (its
+    schedule is kept by in-process lock-step nodes, which stop and restart at exact cycle starts)."""
+    if setup.faults:
+        raise UsageError("faults: are followed by in-process lock-step launches (`launch --transport inproc "
+                         "--lockstep`); over Zenoh kill and restart node processes (`node --rejoin`)")  # fmt: skip
+
+
 def _drop(drop_p: float, setup: TeamSetup) -> float:
     """The drop probability of received messages: the flag's if given (> 0), else the scenario's."""
     return drop_p if drop_p > 0 else setup.graph.drop_probability
@@ -109,10 +117,20 @@ def run_inproc(
     nodes = [Node(setup, i, transports[i], key, TEAM, lockstep=lockstep, start_time=start, pose_every=pose_every,
                   log=events[i].append) for i in range(setup.n_agents)]  # fmt: skip
     errors: list[BaseException] = []
+    rejoins = {i: [f.cycle for f in setup.faults if f.agent == i and f.action == "rejoin"]
+               for i in range(setup.n_agents)}  # fmt: skip
 
     def _run(node: Node) -> None:
         try:
             node.run()
+            # the scenario's faults (lock-step): a killed node stops; at its rejoin a fresh node (zero state,
+            # the same robot, standing where it stopped) takes over, connected at once so it hears the reports
+            while node.killed and (later := [c for c in rejoins[node.i] if c > node.cycle]):
+                node.transport.close()
+                node = Node(setup, node.i, bus.connect(node.i), key, TEAM, lockstep=lockstep, start_time=start,
+                            pose_every=pose_every, log=events[node.i].append, robot=node.robot)  # fmt: skip
+                node.rejoin_lockstep(later[0])
+                node.run()
         except BaseException as exc:  # reported by the launcher
             errors.append(exc)
         finally:
@@ -376,6 +394,7 @@ def launch_zenoh(
     """
     ov = list(overrides) + ([f"world.duration={duration}"] if duration else [])
     scn, setup = _setup(scenario, ov, None, lockstep)
+    zenoh_support(setup)
     drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
@@ -581,6 +600,7 @@ def node_main(args: Any) -> int:
     if args.id >= setup.n_agents:
         raise UsageError(f"--id {args.id} is outside 0..{setup.n_agents - 1} for this scenario")
     runtime_support(setup, lockstep=args.lockstep)
+    zenoh_support(setup)
     key = load_team_key(args.key_file)
     log_f = open(args.log, "a") if args.log else None  # noqa: SIM115 - closed in finally
 

@@ -76,9 +76,9 @@ def runtime_support(setup: TeamSetup, *, lockstep: bool = False) -> None:
     if setup.optimizer != "pi":
         raise UsageError(f"optimizer.method {setup.optimizer!r} has no per-robot form; nodes run 'pi' (or simulate "
                          "it with `formation-mpc run`)")  # fmt: skip
-    if setup.faults:
-        raise UsageError("faults: are simulator events; in the runtime kill and restart nodes instead "
-                         "(`formation-mpc node --rejoin`), or remove faults from the scenario")  # fmt: skip
+    if setup.faults and not lockstep:
+        raise UsageError("faults: are followed in simulated time: launch with --lockstep --transport inproc (in "
+                         "wall-clock time kill and restart nodes instead: `formation-mpc node --rejoin`)")  # fmt: skip
 
 
 def team_decoder(setup: TeamSetup, team: str, key: bytes, *, lockstep: bool, max_age_cycles: float) -> Decoder:
@@ -202,6 +202,7 @@ class Node:
         # transports that can block until a message arrives (ZenohTransport.wait); FaultyTransport has no `wait`
         self._waiter: Callable[[float], None] | None = getattr(transport, "wait", None)
         self.joining = False  # set by `rejoin`: adopt the neighbours' fresh SWITCH at the first cycle's start
+        self.killed = False  # lock-step: stopped by a scheduled kill (the scenario's faults)
 
     # -- time and messages -------------------------------------------------------------------------------------
 
@@ -220,6 +221,8 @@ class Node:
             self.log({"event": "peer_leave", "peer": j, "wall": self.clock()})
             self.decoder.forget(j)
         self._known_peers = peers
+        if self.lockstep:  # the team of this cycle under the fault schedule: the same for every node
+            return set(np.flatnonzero(self.setup.alive_in(self.cycle)).tolist()) - {self.i}
         return peers
 
     def pump(self, t_sim: float) -> None:
@@ -292,6 +295,39 @@ class Node:
                 return True
             time.sleep(0.01)
         return False
+
+    def rejoin_lockstep(self, c: int) -> None:
+        """A scheduled rejoin at the start of cycle c (lock-step): as the simulator's rejoined agent, adopt the
+        SWITCH report of cycle c − 1 of the lowest-id agent alive in cycles c − 1 and c (`TeamSetup.adopt_source`)
+        with a zero integral, take the GOAL of cycle c, and negotiate from cycle c on.
+
+        Waits while the team runs towards cycle c: NodeError if no new SWITCH report arrives within wait_s.
+        """
+        src = self.setup.adopt_source(c)
+        if src is None:
+            raise NodeError(f"agent {self.i}: nobody to adopt from at cycle {c}")
+        self.cycle = c  # older ROUND and POSE messages are not filed
+
+        def ready() -> bool:
+            m = self.switches.get(src)
+            return m is not None and m.cycle == c - 1 and self.goal.cycle >= c
+
+        seen, limit = -1, time.monotonic() + self.wait_s
+        while not ready():
+            self.pump(self.setup.cycle_start(c))
+            latest = max((m.cycle for m in self.switches.values()), default=-1)
+            if latest > seen:  # the team goes on: keep waiting
+                seen, limit = latest, time.monotonic() + self.wait_s
+            if time.monotonic() >= limit:
+                raise NodeError(f"agent {self.i}: no SWITCH of cycle {c - 1} from agent {src} within {self.wait_s} s "
+                                "(lock-step rejoin)")  # fmt: skip
+            if self._waiter is not None:
+                self._waiter(_WAIT_S)
+            else:
+                time.sleep(_POLL_S)
+        self._adopt(self.switches[src])  # (keeps the broadcaster's GOAL of cycle c)
+        self.log({"event": "rejoined", "from": src, "cycle": c, "wall": self.clock(),
+                  "theta": list(self.switches[src].theta)})  # fmt: skip
 
     def _latest_switch(self, cycle: int | None = None) -> SwitchMessage | None:
         peers = self.alive()
@@ -366,6 +402,10 @@ class Node:
         su, st, a, c = self.setup, self.setup.mpc, self.agent, self.cycle
         t = su.cycle_start(c)
         t0 = su.cycle_start(c + 1)
+        if self.lockstep and not su.alive_in(c)[self.i]:  # a scheduled kill: stop before cycle c
+            self.killed = True
+            self.log({"event": "killed", "cycle": c, "wall": self.clock()})
+            return False
         if not self.lockstep:
             self._sleep_until(t)
             if self.joining:

@@ -34,8 +34,9 @@ from formation_mpc.unicycle import step_exact
 class Recorder:
     """Listens to team `team` on `transport` (authenticating with `key`) and decides the goals.
 
-    lockstep: decide a goal only when every agent of `expected` reported; grace_s: in wall-clock mode, how long
-    after the first report of a cycle to wait for the rest [s]; start_time: epoch of cycle 0 (wall mode).
+    lockstep: decide a goal only when every agent that runs in the cycle (the fault schedule) reported;
+    grace_s: in wall-clock mode, how long after the first report of a cycle to wait for the rest [s];
+    start_time: epoch of cycle 0 (wall mode).
     """
 
     def __init__(
@@ -94,8 +95,8 @@ class Recorder:
             if c <= b.decided:  # after the last waypoint, too: a node that missed `reached` hears it again
                 continue
             reports = self.switches[c]
-            if self.lockstep:
-                ready = self.expected <= set(reports)
+            if self.lockstep:  # every agent the fault schedule runs in cycle c
+                ready = set(np.flatnonzero(self.setup.alive_in(c)).tolist()) <= set(reports)
             else:
                 alive = {j for j in self.transport.alive_peers() if j < self.setup.n_agents}
                 ready = alive <= set(reports) or time.monotonic() - self.first_report[c] >= self.grace_s

@@ -2,7 +2,7 @@
 
 A scenario is what one run needs: the world, the agents and their limits, the formation, the virtual
 leader's initial parameters, obstacles, waypoints, the MPC, the distributed optimizer, the communication
-graph and a seed. Every field has a documented default (docs/math.md §7) except `waypoints.points`.
+graph, a seed, and optionally scheduled faults (agents killed and rejoining, `FaultEvent`). Every field has a documented default (docs/math.md §7) except `waypoints.points`.
 Numbers are SI: m, s, rad, m/s, rad/s. `parse_scenario` turns a mapping (from YAML) into a `Scenario`,
 raising `ScenarioError` with one line that names the field (dotted path, list indices), the bad value and
 what is allowed. The `Scenario` methods give the arrays the simulator uses (offsets τ, limits, ρ, ...).
@@ -37,6 +37,8 @@ RHO_NAMES = ("obstacle", "scale", "formation", "heading", "goal")
 #: Formation shapes: the built-ins of formation.py plus explicit offsets.
 SHAPE_NAMES = (*formation_shapes.SHAPES, "offsets")
 GRAPH_KINDS = ("range", "knn", "complete", "file")
+#: What a scheduled fault does to its agent.
+FAULT_ACTIONS = ("kill", "rejoin")
 DROP_MODELS = ("symmetric", "asymmetric")
 
 #: Largest team a scenario may describe (the built-in scale-demo has 1,000 robots; every agent costs a rollout
@@ -228,6 +230,22 @@ class GraphSettings:
     drop_model: str = "symmetric"
 
 
+@dataclass(frozen=True)
+class FaultEvent:
+    """One entry of `faults`: at `time` agent `agent` is killed or rejoins.
+
+    A fault takes effect at the first cycle start (t = c · mpc.delta_execute) at or after `time`. A killed agent
+    stops planning and moving (its robot stands where it is, still an obstacle to the others) and is no longer
+    heard; a rejoining one restarts with a zero integral and the executed θ and leader pose of the lowest-id
+    agent that runs on from the cycle before (what `formation-mpc node --rejoin` adopts), then negotiates
+    again. Events apply in the order of their times (list order among equal times).
+    """
+
+    time: float  #: [s], >= 0 and at most the last cycle start of the run
+    agent: int  #: the agent's index, 0 .. agents.count − 1
+    action: str  #: kill | rejoin
+
+
 @dataclass(frozen=True, kw_only=True)
 class Scenario:
     """A fully resolved, validated scenario. Build with `parse_scenario` / `load_scenario`, change with `replace`."""
@@ -246,6 +264,8 @@ class Scenario:
     mpc: MPC = dataclasses.field(default_factory=MPC)
     optimizer: Optimizer = dataclasses.field(default_factory=Optimizer)
     graph: GraphSettings = dataclasses.field(default_factory=GraphSettings)
+    #: scheduled kills and rejoins of agents, e.g. [{time: 2.0, agent: 3, action: kill}] (see `FaultEvent`)
+    faults: tuple[FaultEvent, ...] = ()
 
     @property
     def n_agents(self) -> int:
@@ -445,6 +465,7 @@ def _sections() -> dict[str, type]:
         "mpc.bounds": ParamBounds,
         "optimizer": Optimizer,
         "graph": GraphSettings,
+        "faults[i]": FaultEvent,
     }
 
 
@@ -643,6 +664,7 @@ def parse_scenario(raw: Any, *, name: str | None = None, base_dir: str | Path | 
     mpc = _mpc(top.raw.get("mpc"), world)
     optimizer = _optimizer(top.raw.get("optimizer"))
     graph = _graph(top.raw.get("graph"), base_dir)
+    faults = _faults(top.raw.get("faults"), agents.count, world, mpc)
 
     scenario = Scenario(
         schema_version=SCHEMA_VERSION,
@@ -659,6 +681,7 @@ def parse_scenario(raw: Any, *, name: str | None = None, base_dir: str | Path | 
         mpc=mpc,
         optimizer=optimizer,
         graph=graph,
+        faults=faults,
     )
     _check_together(scenario)
     return scenario
@@ -902,6 +925,73 @@ def _graph(raw: Any, base_dir: str | Path | None) -> GraphSettings:
         drop_probability=number(s.get("drop_probability"), s.path_of("drop_probability"), ge=0.0, lt=1.0),
         drop_model=choice(s.get("drop_model"), s.path_of("drop_model"), DROP_MODELS),
     )
+
+
+def fault_cycle(time: float, delta_execute: float) -> int:
+    """The cycle at whose start a fault at `time` [s] takes effect: the first c with c δ_execute >= time."""
+    return max(0, math.ceil(time / delta_execute - 1e-9))
+
+
+def _faults(raw: Any, n: int, world: World, mpc: MPC) -> tuple[FaultEvent, ...]:
+    """The fault schedule, checked as a whole: every agent in range, no kill of a dead agent or rejoin of a live
+    one, no two events of one agent at the same cycle start, someone left alive and someone to adopt from."""
+    if raw is None:
+        return ()
+    rows = a_list(raw, "faults", "{time: s, agent: i, action: kill|rejoin}")
+    last = math.ceil(world.duration / mpc.delta_execute - 1e-9) - 1  # the last cycle that starts
+    t_last = last * mpc.delta_execute
+    events = []
+    for k, row in enumerate(rows):
+        s = _Section(row, f"faults[{k}]", FaultEvent)
+        for key in ("time", "agent", "action"):
+            if not s.has(key):
+                raise ScenarioError(f"{s.path_of(key)} is required: give {{time: s, agent: i, action: kill|rejoin}}",
+                                    s.path_of(key))  # fmt: skip
+        t = s.number("time", ge=0.0)
+        if fault_cycle(t, mpc.delta_execute) > last:
+            raise _fail(s.path_of("time"), s.raw["time"],
+                        f"must be at most {t_last:g} s, the last cycle start of the run (world.duration = "
+                        f"{world.duration:g} s, cycles of mpc.delta_execute = {mpc.delta_execute:g} s)")  # fmt: skip
+        agent = integer(s.raw["agent"], s.path_of("agent"), ge=0)
+        if agent >= n:
+            raise _fail(s.path_of("agent"), agent, f"must be an agent index 0..{n - 1} (agents.count = {n})")
+        events.append(FaultEvent(t, agent, choice(s.raw["action"], s.path_of("action"), FAULT_ACTIONS)))
+    order = sorted(range(len(events)), key=lambda k: events[k].time)
+    alive = [True] * n
+    since: dict[int, tuple[int, int]] = {}  # agent → (index of its last event, its cycle)
+    by_cycle: dict[int, list[int]] = {}
+    for k in order:
+        e = events[k]
+        c = fault_cycle(e.time, mpc.delta_execute)
+        path = f"faults[{k}]"
+        if e.agent in since and since[e.agent][1] == c:
+            j = since[e.agent][0]
+            raise _fail(f"{path}.time", e.time, f"agent {e.agent}'s {e.action} takes effect at the same cycle start "
+                        f"({c * mpc.delta_execute:g} s) as faults[{j}]; move it to a later cycle")  # fmt: skip
+        if e.action == "kill" and not alive[e.agent]:
+            raise _fail(f"{path}.action", e.action, f"agent {e.agent} is already dead at {e.time:g} s (killed by "
+                        f"faults[{since[e.agent][0]}]); rejoin it first")  # fmt: skip
+        if e.action == "rejoin" and alive[e.agent]:
+            how = f"rejoined by faults[{since[e.agent][0]}]" if e.agent in since else "never killed"
+            raise _fail(f"{path}.action", e.action, f"agent {e.agent} is alive at {e.time:g} s ({how}); kill it "
+                        "first")  # fmt: skip
+        alive[e.agent] = e.action == "rejoin"
+        since[e.agent] = (k, c)
+        by_cycle.setdefault(c, []).append(k)
+    # someone runs in every cycle; a rejoining agent adopts the values of one that runs on from the cycle before
+    alive = [True] * n
+    for c in sorted(by_cycle):
+        before = list(alive)
+        for k in by_cycle[c]:
+            alive[events[k].agent] = events[k].action == "rejoin"
+        if not any(alive):
+            k = by_cycle[c][-1]
+            raise _fail(f"faults[{k}]", _plain(events[k]), "leaves no agent alive; keep at least one agent running")
+        for k in by_cycle[c]:
+            if events[k].action == "rejoin" and not any(a and b for a, b in zip(before, alive, strict=True)):
+                raise _fail(f"faults[{k}]", _plain(events[k]), "no agent runs on from the cycle before to adopt "
+                            "values from; keep one agent alive across it")  # fmt: skip
+    return tuple(events)
 
 
 def _check_obstacle_gaps(obstacles: NDArray[np.float64], margin: float) -> None:
