@@ -2,7 +2,8 @@
 
 A scenario is what one run needs: the world, the agents and their limits, the formation, the virtual
 leader's initial parameters, obstacles, waypoints, the MPC, the distributed optimizer, the communication
-graph, a seed, and optionally scheduled faults (agents killed and rejoining, `FaultEvent`). Every field has a documented default (docs/math.md §7) except `waypoints.points`.
+graph, a seed, and optionally scheduled faults (agents killed and rejoining, `FaultEvent`). Every field has
+a documented default (docs/math.md §7) except `waypoints.points` and the three fields of each fault.
 Numbers are SI: m, s, rad, m/s, rad/s. `parse_scenario` turns a mapping (from YAML) into a `Scenario`,
 raising `ScenarioError` with one line that names the field (dotted path, list indices), the bad value and
 what is allowed. The `Scenario` methods give the arrays the simulator uses (offsets τ, limits, ρ, ...).
