@@ -111,6 +111,18 @@ def test_bad_names_and_domains_are_one_line_errors() -> None:
         ros2.resolve_domain(None, {"ROS_DOMAIN_ID": "x"})
 
 
+def test_node_ros2_flags_bad_names_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    from formation_mpc.cli import main
+
+    base = ["node", "--scenario", "paper-line", "--id", "0", "--listen", "tcp/127.0.0.1:1", "--ros2"]
+    for extra, word in ((["--namespace", "robot-1"], "--namespace"), (["--ros-domain", "300"], "--ros-domain"),
+                        (["--ros-pose-topic", "odom topic"], "topic name")):  # fmt: skip
+        assert main([*base, *extra]) == 2
+        err = capsys.readouterr().err
+        assert word in err
+        assert len(err.strip().splitlines()) == 1
+
+
 def test_status_and_twist_messages_round_trip_through_cdr() -> None:
     tw = ros2.deserialize(ros2.serialize(ros2.twist(0.25, -0.5), ros2.TWIST), ros2.TWIST)
     assert (tw.linear.x, tw.linear.y, tw.angular.z) == (0.25, 0.0, -0.5)

@@ -594,6 +594,11 @@ def node_main(args: Any) -> int:
         raise UsageError("--transport inproc runs nodes as threads of one process: use `formation-mpc launch "
                          "SCENARIO --transport inproc`")  # fmt: skip
     peer_endpoints(args)  # bad endpoint flags fail before anything starts
+    if getattr(args, "ros2", False):  # so do bad ROS 2 names
+        from formation_mpc.runtime import ros2
+
+        ros2.qualified_name(args.namespace or f"/robot_{args.id}", args.ros_pose_topic)
+        ros2.resolve_domain(args.ros_domain)
     scn = load_scenario(args.scenario, list(args.overrides))
     start = resolve_start(args.start_at, scn.world.start_time)
     setup = TeamSetup.from_scenario(scn)
