@@ -343,11 +343,13 @@ def export_run(run_dir: str | Path, fmt: str, out: str | Path | None = None, for
         return [dest]
     dest.mkdir(parents=True, exist_ok=True)
     files = []
-    for name, columns in tables(arrays).items():
-        path = dest / f"{name}.{'csv' if fmt == 'csv' else 'parquet'}"
-        if fmt == "csv":
-            _write_csv(path, columns)
-        else:
-            _write_parquet(path, columns, meta)
-        files.append(path)
+    with bar(3, f"export {fmt}", unit=" tables") as shown:
+        for name, columns in tables(arrays).items():
+            path = dest / f"{name}.{'csv' if fmt == 'csv' else 'parquet'}"
+            if fmt == "csv":
+                _write_csv(path, columns)
+            else:
+                _write_parquet(path, columns, meta)
+            files.append(path)
+            shown.update(1)
     return files
