@@ -97,10 +97,10 @@ def _need(module: str, what: str) -> Any:
 def read(run_dir: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """(arrays, metadata) of a run directory, checked for the arrays an export uses (RunFileError otherwise)."""
     from formation_mpc.errors import RunFileError
-    from formation_mpc.io import check_run, load_run
+    from formation_mpc.io import check_run, is_run_dir, load_run
 
     path = Path(run_dir)
-    if not (path / "run.npz").is_file() or not (path / "run.json").is_file():
+    if not is_run_dir(path):
         raise RunFileError(f"{str(path)!r} is not a run directory: it needs run.npz and run.json (write one with "
                            "`formation-mpc run SCENARIO --out DIR`)")  # fmt: skip
     arrays, meta = load_run(path)

@@ -28,8 +28,9 @@ import numpy as np
 
 from formation_mpc import __version__
 from formation_mpc.errors import UsageError
-from formation_mpc.metrics import closest_pair, formation_error, min_clearance, min_separation, naive_error
+from formation_mpc.metrics import closest_pair, formation_error, min_clearance
 from formation_mpc.result import RunResult
+from formation_mpc.runlog import RunView, memory_view
 
 #: Distributions whose versions can change a run's numbers (run.json "versions"; missing ones are left out).
 RESULT_DEPENDENCIES = ("numpy", "numba", "llvmlite", "scipy", "pyyaml", "eclipse-zenoh", "rosbags")
@@ -63,76 +64,118 @@ SUMMARY_KEYS = {
     "post_time_s": "wall-clock time of the post-processing: clearances, separations, the formation measure and "
     "writing the files [s]",
     "real_time_factor": "simulated seconds per wall second of the control loop",
+    "partial": "true if the run did not end (interrupted, killed, a full disk, a failed recorder): the numbers "
+    "cover the part that was logged",
+    "dead_robots": "robots whose node died (no pose heard for the last cycles of a launch): the formation and "
+    "naive measures leave their frozen poses out",
 }
 
 #: Agent-samples per chunk of the robust formation measure (one progress step).
 _FIT_CHUNK = 20_000
 
 
+def _time_average(x: np.ndarray, times: np.ndarray) -> float:
+    if times.shape[0] < 2:
+        return float(x.mean())
+    return float(np.sum(0.5 * (x[1:] + x[:-1]) * np.diff(times)) / (times[-1] - times[0]))
+
+
 def _robust_summary(
-    pos: np.ndarray, tau: np.ndarray, times: np.ndarray, progress: Callable[[int, int], None] | None
+    view: RunView, keep: np.ndarray, stride: int, progress: Callable[[int, int], None] | None
 ) -> dict[str, float]:
-    """`formation_error(pos, tau, times).summary()`, computed in chunks of logged steps (each step's fit is
-    independent of the others) so that progress(done, total) can be reported in between."""
-    n_t = pos.shape[0]
-    step = max(1, _FIT_CHUNK // max(1, pos.shape[1]))
-    dist = []
-    for a in range(0, n_t, step):
-        dist.append(formation_error(pos[a : a + step], tau).distance)
-        if progress is not None:
-            progress(min(a + step, n_t), n_t)
-    d = np.concatenate(dist)
-    series = {"mean_distance": d.mean(axis=1), "mean_sq_error": (d**2).mean(axis=1)}
-    if n_t >= 2:
-        avg = {k: float(np.sum(0.5 * (x[1:] + x[:-1]) * np.diff(times)) / (times[-1] - times[0]))
-               for k, x in series.items()}  # fmt: skip
-    else:
-        avg = {k: float(x.mean()) for k, x in series.items()}
-    return {"mean_distance": avg["mean_distance"], "max_distance": float(d.max()),
-            "mean_sq_error": avg["mean_sq_error"], "max_sq_error": float((d**2).max())}  # fmt: skip
+    """`formation_error(positions, tau, times).summary()` of the agents `keep` at every stride-th logged step,
+    computed in chunks of logged steps (each step's fit is independent of the others, so memory stays bounded
+    and progress(done, total) can be reported in between)."""
+    times = view.time[::stride]
+    n_t = times.shape[0]
+    tau = view.tau[keep]
+    step = max(1, _FIT_CHUNK // max(1, keep.size))
+    mean_d, mean_sq, max_d, max_sq, done = [], [], -np.inf, -np.inf, 0
+    for block in view.steps(["poses"], stride):
+        pos = block["poses"][:, keep, :2]
+        for a in range(0, pos.shape[0], step):
+            d = formation_error(pos[a : a + step], tau).distance
+            mean_d.append(d.mean(axis=1))
+            mean_sq.append((d**2).mean(axis=1))
+            max_d, max_sq = max(max_d, float(d.max())), max(max_sq, float((d**2).max()))
+            done += d.shape[0]
+            if progress is not None:
+                progress(done, n_t)
+    return {"mean_distance": _time_average(np.concatenate(mean_d), times), "max_distance": max_d,
+            "mean_sq_error": _time_average(np.concatenate(mean_sq), times), "max_sq_error": max_sq}  # fmt: skip
+
+
+def _naive_summary(view: RunView, keep: np.ndarray) -> dict[str, float]:
+    """`naive_error(positions, desired, times).summary()` of the agents `keep`, chunk by chunk."""
+    mean_d, max_d = [], -np.inf
+    for block in view.steps(["poses", "desired"], 1):
+        d = np.linalg.norm(block["poses"][:, keep, :2] - block["desired"][:, keep], axis=-1)
+        mean_d.append(d.mean(axis=1))
+        max_d = max(max_d, float(d.max()))
+    return {"mean_distance": _time_average(np.concatenate(mean_d), view.time), "max_distance": max_d}
+
+
+def _min_clearance(view: RunView) -> float:
+    out = math.inf
+    for block in view.steps(["poses"], 1):
+        out = min(out, min_clearance(block["poses"][:, :, :2], view.obstacles))
+    return out
 
 
 def summarize(
-    result: RunResult, loop_time: float | None = None, progress: Callable[[int, int], None] | None = None
+    result: RunResult | RunView,
+    loop_time: float | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    exclude: Sequence[int] = (),
 ) -> dict[str, Any]:
-    """The end-of-run numbers (keys and meanings in `SUMMARY_KEYS`).
+    """The end-of-run numbers (keys and meanings in `SUMMARY_KEYS`), in bounded memory (chunks of logged steps).
 
-    loop_time [s]: wall time of the control loop alone (default: the result's wall_time); progress(done, total)
-    is called while the robust formation measure runs over the logged steps.
+    result: a `RunResult` or a folder's chunks (`runlog.run_view`); loop_time [s]: wall time of the control loop
+    alone (default: the result's wall_time); progress(done, total) is called while the robust formation measure
+    runs over the logged steps; exclude: agents left out of the formation measures (robots that died: their
+    frozen poses are not the team's formation), listed as dead_robots.
     """
-    pos = result.poses[:, :, :2]
+    view = result if isinstance(result, RunView) else memory_view(result)
+    n = view.n_agents
+    dead = sorted({int(i) for i in exclude if 0 <= int(i) < n})
+    keep = np.setdiff1d(np.arange(n), dead)
+    if keep.size < min(2, n):  # too few survivors for a formation: measure everyone
+        keep = np.arange(n)
     # the robust fit costs O(pairs × N) per logged step: for big teams use evenly spaced steps only
-    stride = max(1, -(-pos.shape[0] * pos.shape[1] // MAX_FIT_SAMPLES))
-    fe = _robust_summary(pos[::stride], result.tau, result.time[::stride], progress)
-    ne = naive_error(pos, result.desired, times=result.time).summary()
-    sep = result.min_separation if result.min_separation.shape == result.time.shape else min_separation(pos)
+    stride = max(1, -(-view.time.shape[0] * keep.size // MAX_FIT_SAMPLES))
+    fe = _robust_summary(view, keep, stride, progress)
+    ne = _naive_summary(view, keep)
+    sep = view.min_separation
     k = int(np.argmin(sep))
-    d, i, j = closest_pair(pos[k])
-    t_end = float(result.time[-1])
-    n_cycles = int(result.cycle_time.shape[0])
-    wp_reached = int(result.waypoint_index[-1]) + (1 if result.reached else 0) if n_cycles else 0
-    wall = float(loop_time) if loop_time is not None else float(result.wall_time)
+    d, i, j = closest_pair(view.row(k, "poses")[:, :2])
+    t_end = float(view.time[-1])
+    cyc = view.cycles
+    n_cycles = int(cyc["cycle_time"].shape[0])
+    wp_reached = int(cyc["waypoint_index"][-1]) + (1 if view.reached else 0) if n_cycles else 0
+    wall = float(loop_time) if loop_time is not None else float(view.wall_time)
     out = {
         "simulated_time_s": t_end,
         "cycles": n_cycles,
-        "final_waypoint_reached": bool(result.reached),
+        "final_waypoint_reached": bool(view.reached),
         "waypoints_reached": wp_reached,
-        "min_obstacle_clearance_m": min_clearance(pos, result.obstacles),
+        "min_obstacle_clearance_m": _min_clearance(view),
         "min_agent_separation_m": float(d),
         "closest_pair": [int(i), int(j)],
-        "closest_pair_time_s": float(result.time[k]),
-        "max_disagreement_theta": result.theta_spread.max(axis=0).tolist() if n_cycles else [0.0] * 4,
-        "max_disagreement_leader": result.leader_spread.max(axis=0).tolist() if n_cycles else [0.0, 0.0],
+        "closest_pair_time_s": float(view.time[k]),
+        "max_disagreement_theta": cyc["theta_spread"].max(axis=0).tolist() if n_cycles else [0.0] * 4,
+        "max_disagreement_leader": cyc["leader_spread"].max(axis=0).tolist() if n_cycles else [0.0, 0.0],
         "formation_mean_distance_m": fe["mean_distance"],
         "formation_max_distance_m": fe["max_distance"],
         "formation_mean_sq_error_m2": fe["mean_sq_error"],
         "formation_max_sq_error_m2": fe["max_sq_error"],
         "naive_mean_distance_m": ne["mean_distance"],
         "naive_max_distance_m": ne["max_distance"],
-        **_gap_summary(result.optimality_gap),
+        **_gap_summary(cyc["optimality_gap"]),
         "wall_time_s": wall,
         "post_time_s": None,
         "real_time_factor": t_end / wall if wall > 0 else math.inf,
+        "partial": bool(view.partial),
+        "dead_robots": [int(x) for x in dead],
     }
     return {k: _jsonable(v) for k, v in out.items()}
 
@@ -248,35 +291,71 @@ def write_run(
     loop_end: float | None = None,
     command: Sequence[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    exclude: Sequence[int] = (),
 ) -> dict:
-    """Write run.npz, run.json and summary.json into out (created), each atomically; returns the summary.
+    """Write run.npz, run.json, summary.json and last manifest.json into out (created), each atomically; returns
+    the summary.
 
     loop_time [s]: wall time of the control loop (for the real-time factor; default the result's own);
     loop_end: time.perf_counter() when the loop ended (post_time_s counts from there, else from this call);
-    command: the command line recorded in run.json (default sys.argv); progress(done, total): see `summarize`.
+    command: the command line recorded in run.json (default sys.argv); progress(done, total), exclude: see
+    `summarize`. A result whose meta says "partial" is written as a partial run.
     """
+    from formation_mpc.runlog import CHUNK_DIR, MANIFEST, write_manifest
+
     t_post = loop_end if loop_end is not None else time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST).unlink(missing_ok=True)  # no manifest names a mix of this run's files and another's
+    partial = bool(result.meta.get("partial", False) or (extra or {}).get("partial", False))
     write_atomic(out / "run.npz", lambda f: np.savez_compressed(f, **result.arrays()), binary=True)  # type: ignore[arg-type]
     meta = {
         **run_metadata(command),
         "seed": seed,
         "scenario": scenario,
-        "files": {"arrays": "run.npz", "summary": "summary.json"},
+        "files": {"arrays": "run.npz", "summary": "summary.json", "manifest": MANIFEST},
         **(extra or {}),
+        "partial": partial,
     }
     write_json(out / "run.json", meta)
-    summary = summarize(result, loop_time=loop_time, progress=progress)
+    summary = summarize(result, loop_time=loop_time, progress=progress, exclude=exclude)
+    summary["partial"] = partial
     summary["post_time_s"] = time.perf_counter() - t_post
     write_json(out / "summary.json", summary)
+    write_manifest(out, complete=not partial)
+    import shutil
+
+    shutil.rmtree(out / CHUNK_DIR, ignore_errors=True)
     return summary
 
 
+def is_run_dir(run_dir: Path) -> bool:
+    """Whether run_dir holds a run: final files (run.npz and run.json) or the chunks of one (partial)."""
+    from formation_mpc.runlog import has_chunks
+
+    p = Path(run_dir)
+    return has_chunks(p) or ((p / "run.npz").is_file() and (p / "run.json").is_file())
+
+
 def load_run(run_dir: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """(arrays of run.npz, metadata of run.json) of a run directory."""
+    """(arrays of run.npz, metadata of run.json) of a run directory; meta["partial"] is True for a run that did
+    not end. A folder with a manifest is read from its final files (RunFileError if they do not match it), one
+    with chunks (a run going on, or killed) from its chunks, an older folder from run.npz and run.json."""
+    from formation_mpc.runlog import ChunkedRun, has_chunks, read_manifest
+
+    run_dir = Path(run_dir)
+    manifest = read_manifest(run_dir)
+    if manifest is None and has_chunks(run_dir):
+        run = ChunkedRun(run_dir)
+        if run.time.shape[0] == 0:
+            from formation_mpc.errors import RunFileError
+
+            raise RunFileError(f"{str(run_dir)!r}: the run's log holds no logged step yet")
+        return run.arrays(), {**run.meta, "partial": not run.complete}
     with np.load(run_dir / "run.npz") as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads((run_dir / "run.json").read_text())
+    if isinstance(meta, dict):
+        meta["partial"] = bool(meta.get("partial", False) or (manifest is not None and not manifest["complete"]))
     return arrays, meta
 
 

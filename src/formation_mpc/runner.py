@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from formation_mpc.errors import RunFileError
 from formation_mpc.inputs import check_output_dir
-from formation_mpc.io import check_out_dir, default_out_dir, write_run
+from formation_mpc.io import check_out_dir, default_out_dir, run_metadata
 from formation_mpc.progress import SimProgress, bar
+from formation_mpc.runlog import ChunkLog, clear_run_files, finalize
 from formation_mpc.scenario import check_run_plan, load_scenario
 from formation_mpc.setup import TeamSetup
-from formation_mpc.sim import simulate
+from formation_mpc.sim import simulate_to_log
 
 
 def run_scenario(
@@ -47,26 +51,52 @@ def run_scenario(
     check_out_dir(out, force)
     check_output_dir(out)
     ensure_compiled()
+    clear_run_files(out)  # --force: the old run's files go before the new run's first chunk
+    meta = {**run_metadata(command), "seed": scn.seed, "scenario": scn.to_dict(), "optimizer": setup.optimizer,
+            "log_every": setup.log_every}  # fmt: skip
+    log = ChunkLog(out, setup.n_agents, tau=setup.tau, obstacles=setup.obstacles, waypoints=setup.waypoints,
+                   meta=meta)  # fmt: skip
     progress = SimProgress(label or scn.name, setup.duration)
     t_start = time.perf_counter()
     try:
-        result = simulate(setup, progress=progress)
+        reached = simulate_to_log(setup, log, progress=progress)
+    except KeyboardInterrupt:
+        progress.close()
+        _end_partial(log, out)
+        raise
+    except OSError:
+        progress.close()
+        with contextlib.suppress(OSError):
+            log.close(complete=False)
+        raise
     except BaseException:
         progress.close()
+        with contextlib.suppress(OSError):
+            log.close(complete=False)
         raise
     loop_end = progress.last_call if progress.last_call is not None else time.perf_counter()
-    ended = progress.finish(bool(result.reached), float(result.time[-1]))
+    ended = progress.finish(reached, log.last_time)
+    log.close(complete=True, reached=reached, ended=ended)
     post = bar(100, "post-processing", unit="%", bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]")
 
     def _post(done: int, total: int) -> None:
         post.update(round(100 * done / max(total, 1)) - post.n)
 
     try:
-        summary = write_run(out, result, scn.to_dict(), scn.seed,
-                            {"optimizer": setup.optimizer, "log_every": setup.log_every},
-                            loop_time=loop_end - t_start, loop_end=loop_end, command=command,
-                            progress=_post)  # fmt: skip
+        summary = finalize(out, loop_time=loop_end - t_start, loop_end=loop_end, progress=_post)
     finally:
         post.close()
     summary = {**summary, "ended": ended}
     return summary, out
+
+
+def _end_partial(log: ChunkLog, out: Path) -> None:
+    """After Ctrl-C: the log closed as partial and, if anything was logged, the final files of the partial run."""
+    try:
+        log.close(complete=False, ended="interrupted")
+        if log.rows["steps"]:
+            finalize(out)
+            print(f"formation-mpc run: interrupted at t = {log.last_time:.2f} s; partial run written to {out}",
+                  file=sys.stderr)  # fmt: skip
+    except (OSError, RunFileError) as err:
+        print(f"formation-mpc run: interrupted; {err}", file=sys.stderr)

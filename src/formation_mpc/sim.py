@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,7 +26,10 @@ from formation_mpc.result import RunResult
 from formation_mpc.scenario import Scenario
 from formation_mpc.setup import TeamSetup, speed_feasible_limits
 
-__all__ = ["RunResult", "TeamSetup", "simulate", "speed_feasible_limits"]
+if TYPE_CHECKING:
+    from formation_mpc.runlog import ChunkLog
+
+__all__ = ["RunResult", "TeamSetup", "simulate", "simulate_to_log", "speed_feasible_limits"]
 
 
 def simulate(
@@ -50,7 +54,6 @@ def simulate(
     ctrl = controller or FormationController(task, rounds_per_step=rounds_per_step)
     setup = ctrl.setup
     plant = plant or Unicycle()
-    n = setup.n_agents
     switches: list[SwitchEvent] = []
 
     def on_event(event: Event) -> None:
@@ -60,26 +63,18 @@ def simulate(
             progress(event.time, setup.duration)
 
     ctrl.listeners.append(on_event)
-    poses = setup.poses0.copy()
     rec_t, rec_p, rec_u, rec_d = [], [], [], []
-    k = 0
-    while True:
-        t = setup.step_time(k)
-        u = ctrl.step(t, poses)
-        if ctrl.done:
-            break
-        if k % setup.log_every == 0:
-            rec_t.append(t)
-            rec_p.append(poses)
-            rec_u.append(u)
-            rec_d.append(ctrl.desired_points(t))
-        poses = plant.step(poses, u, setup.plant_dt)
-        k += 1
-    ctrl.listeners.remove(on_event)
-    rec_t.append(t)
-    rec_p.append(poses)
-    rec_u.append(np.full((n, 2), np.nan))
-    rec_d.append(ctrl.desired_points(t))
+
+    def add_step(t: float, p: np.ndarray, u: np.ndarray, d: np.ndarray) -> None:
+        rec_t.append(t)
+        rec_p.append(p)
+        rec_u.append(u)
+        rec_d.append(d)
+
+    try:
+        _plant_loop(ctrl, plant, add_step)
+    finally:
+        ctrl.listeners.remove(on_event)
     poses_log = np.array(rec_p)
     logs = [e.log for e in switches]
     return RunResult(
@@ -96,3 +91,57 @@ def simulate(
         meta={"scenario": setup.source, "seed": setup.seed, "optimizer": setup.optimizer,
               "log_every": setup.log_every},
     )  # fmt: skip
+
+
+def _plant_loop(ctrl: FormationController, plant: Plant, add_step: Callable[..., None]) -> float:
+    """Step controller and plant to the end; add_step(t, poses, inputs, desired) per logged step and once at the
+    end (inputs NaN: none applied from there). Returns the end time [s]."""
+    setup = ctrl.setup
+    poses = setup.poses0.copy()
+    k = 0
+    while True:
+        t = setup.step_time(k)
+        u = ctrl.step(t, poses)
+        if ctrl.done:
+            break
+        if k % setup.log_every == 0:
+            add_step(t, poses, u, ctrl.desired_points(t))
+        poses = plant.step(poses, u, setup.plant_dt)
+        k += 1
+    add_step(t, poses, np.full((setup.n_agents, 2), np.nan), ctrl.desired_points(t))
+    return t
+
+
+def simulate_to_log(
+    task: TeamSetup | Scenario,
+    log: ChunkLog,
+    progress: Callable[[float, float], None] | None = None,
+    *,
+    plant: Plant | None = None,
+    rounds_per_step: int | None = None,
+    controller: FormationController | None = None,
+) -> bool:
+    """`simulate`, with the records streamed into `log` (`runlog.ChunkLog`) instead of kept in memory: memory
+    stays bounded whatever the duration. Returns whether the last waypoint was reached; the caller closes the
+    log (complete, or partial when this raised)."""
+    ctrl = controller or FormationController(task, rounds_per_step=rounds_per_step)
+    setup = ctrl.setup
+
+    def on_event(event: Event) -> None:
+        if isinstance(event, SwitchEvent):
+            lg = event.log
+            log.add_cycle(cycle_time=event.time, theta=lg.theta, leader=lg.leader, theta_spread=lg.theta_spread,
+                          leader_spread=lg.leader_spread, team_cost=lg.cost, goal=event.goal,
+                          waypoint_index=event.waypoint, optimality_gap=event.optimality_gap)  # fmt: skip
+            if progress is not None:
+                progress(event.time, setup.duration)
+
+    def add_step(t: float, p: np.ndarray, u: np.ndarray, d: np.ndarray) -> None:
+        log.add_step(time=t, poses=p, inputs=u, desired=d)
+
+    ctrl.listeners.append(on_event)
+    try:
+        _plant_loop(ctrl, plant or Unicycle(), add_step)
+    finally:
+        ctrl.listeners.remove(on_event)
+    return bool(ctrl.goal_rule.reached)

@@ -38,15 +38,15 @@ def read_run(run_dir: str | Path) -> tuple[dict[str, NDArray[Any]], dict[str, An
     """
     import zipfile
 
-    from formation_mpc.io import check_run, load_run
+    from formation_mpc.io import check_run, is_run_dir, load_run
 
     path = Path(run_dir)
     hint = "(make one with `formation-mpc run SCENARIO --out DIR`)"
     if not path.is_dir():
         raise RunFileError(f"run directory {str(path)!r} does not exist {hint}")
-    for name in ("run.npz", "run.json"):
-        if not (path / name).is_file():
-            raise RunFileError(f"{str(path)!r} is not a run directory: no {name} {hint}")
+    if not is_run_dir(path):
+        name = "run.json" if (path / "run.npz").is_file() else "run.npz"
+        raise RunFileError(f"{str(path)!r} is not a run directory: no {name} {hint}")
     try:
         arrays, meta = load_run(path)
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, RecursionError) as err:
