@@ -27,6 +27,14 @@ from formation_mpc.sim import simulate
 SHORT = ["--set", "agents.count=3", "--set", "formation.count=3"]
 
 
+@pytest.fixture(autouse=True)
+def _compiled() -> None:
+    """The kernels compiled (cached) before a subprocess is timed: a cold cache takes minutes on 2 cores."""
+    from formation_mpc.warmup import ensure_compiled
+
+    ensure_compiled()
+
+
 def _run_cmd(out: Path, duration: float, *extra: str) -> list[str]:
     return [sys.executable, "-m", "formation_mpc.cli", "run", "paper-line", *SHORT, "--set",
             f"world.duration={duration}", "--out", str(out), *extra]  # fmt: skip
