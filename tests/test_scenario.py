@@ -271,7 +271,7 @@ def builtin(request) -> Scenario:
 
 
 def test_builtin_list():
-    assert builtin_names() == ["open-field", "paper-gt", "paper-line", "scale-demo"]
+    assert builtin_names() == ["open-field", "paper-gt", "paper-line", "robotarium-line", "scale-demo"]
 
 
 def test_builtin_resolves(builtin):

@@ -33,10 +33,11 @@ def test_same_seed_gives_bit_identical_runs() -> None:
 
 @pytest.mark.parametrize("name", builtin_names())
 def test_every_builtin_runs_a_few_cycles_with_finite_values(name: str) -> None:
-    setup = _setup(name, "world.duration=1.2")
+    delta = load_scenario(name).mpc.delta_execute  # 0.4 s; robotarium-line's 0.33 s is 10 Robotarium steps
+    setup = _setup(name, f"world.duration={3 * delta}")
     r = simulate(setup)
     assert r.cycle_time.shape == (3,)
-    assert r.poses.shape == (-(-120 // setup.log_every) + 1, setup.n_agents, 3)
+    assert r.poses.shape == (-(-3 * setup.steps_per_cycle // setup.log_every) + 1, setup.n_agents, 3)
     for k, v in r.arrays().items():
         if v.dtype.kind == "f" and k not in ("inputs", "min_clearance"):
             assert np.all(np.isfinite(v)), k

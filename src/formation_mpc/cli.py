@@ -358,7 +358,21 @@ def _add_run(sub: Any) -> None:
                    help="compare every switch with the centralized optimum of its cycle problem "
                    "(summary: optimality_gap_*; slower)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    _add_backend(p)
     p.set_defaults(func=_cmd_run)
+
+
+def _add_backend(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=["numba", "numpy"], default=None,
+                   help="the controller's kernels: compiled numba (default where installed) or NumPy "
+                   "(needs no numba; same results to 1e-9, slower)")  # fmt: skip
+
+
+def _select_backend(args: argparse.Namespace) -> None:
+    if getattr(args, "backend", None) is not None:
+        from formation_mpc import backend
+
+        backend.set_backend(args.backend)
 
 
 def count_at_least_1(text: str) -> int:
@@ -375,6 +389,7 @@ def count_at_least_1(text: str) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from formation_mpc.runner import run_scenario
 
+    _select_backend(args)
     overrides = list(args.overrides) + ([f"seed={args.seed}"] if args.seed is not None else [])
     summary, out = run_scenario(args.scenario, overrides, args.out, optimizer=args.optimizer,
                                 log_every=args.log_every, force=args.force, command=_command_line(),
@@ -420,6 +435,54 @@ _ARGV: list[str] = []
 def _command_line() -> list[str]:
     """The command line of this invocation, as recorded in run.json."""
     return ["formation-mpc", *_ARGV]
+
+
+def _add_robotarium(sub: Any) -> None:
+    p = sub.add_parser(
+        "robotarium",
+        help="run a scenario on the Robotarium's API, or export it as a Robotarium experiment",
+        description="Run a scenario's controller against the Robotarium simulator's API (a built-in test double "
+        "of it: start-up drive onto the start poses, 0.033 s steps, collision, boundary and wheel-speed checks) and "
+        "write the run files of `run`; or, with --export, write a Robotarium experiment (main.py, scenario.yaml and "
+        "the package modules it imports; it needs numpy, scipy and PyYAML, not numba).",
+        epilog=examples(
+            "formation-mpc robotarium robotarium-line --out results/rob   # run against the test double",
+            "formation-mpc robotarium robotarium-line --export experiment # main.py etc. to submit",
+        ),
+    )
+    p.add_argument("scenario", metavar="SCENARIO_OR_FILE", help="a built-in name (see `scenarios`) or a .yaml path")
+    _add_overrides(p)
+    p.add_argument("--out", type=Path, default=None, help="output directory of the run (default "
+                   "results/<name>-<date>-<time>; not written with --export alone)")  # fmt: skip
+    p.add_argument("--export", type=Path, default=None, metavar="DIR", help="write the experiment into DIR")
+    _add_force(p)
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    _add_backend(p)
+    p.set_defaults(func=_cmd_robotarium)
+
+
+def _cmd_robotarium(args: argparse.Namespace) -> int:
+    from formation_mpc import robotarium
+    from formation_mpc.scenario import load_scenario
+
+    _select_backend(args)
+    scn = load_scenario(args.scenario, args.overrides)
+    if args.export is not None:
+        files = robotarium.export_experiment(scn, args.export, force=args.force)
+        print(f"wrote {files[0]} and {len(files) - 1} files it needs into {args.export}")
+        if args.out is None:
+            return 0
+    summary, out, errors = robotarium.run_command(scn, args.out, force=args.force, command=_command_line())
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"robotarium: {summary['robotarium_startup_steps']} start-up steps, then {summary['cycles']} cycles "
+          f"({summary['simulated_time_s']:.1f} s); final waypoint reached: "
+          f"{'yes' if summary['final_waypoint_reached'] else 'NO'}")  # fmt: skip
+    print(f"violations (steps): collisions {errors['collision']}, boundary {errors['boundary']}, "
+          f"actuator limits {errors['actuator']}; closest pair {summary['min_agent_separation_m']:.3f} m")  # fmt: skip
+    print(f"wrote {out / 'run.npz'}, {out / 'run.json'}, {out / 'summary.json'}")
+    return 0 if not (errors["collision"] or errors["boundary"]) else 1
 
 
 # --- reproduce, plot, animate ---------------------------------------------------------------------------
@@ -576,6 +639,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_scenarios,
     _add_run,
+    _add_robotarium,
     _add_demo,
     _add_reproduce,
     _add_plot,
