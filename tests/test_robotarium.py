@@ -156,7 +156,9 @@ def test_cli_robotarium_writes_the_run_files_of_run(tmp_path: Path, capsys: pyte
     assert main(["robotarium", "robotarium-line", "--set", "world.duration=3.3", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "collisions 0, boundary 0, actuator limits 0" in text
-    assert {p.name for p in out.iterdir()} == {"run.npz", "run.json", "summary.json"}
+    assert main(["run", "robotarium-line", "--set", "world.duration=0.66", "--out", str(tmp_path / "sim")]) == 0
+    assert {p.name for p in out.iterdir()} == {p.name for p in (tmp_path / "sim").iterdir()}
+    assert {"run.npz", "run.json", "summary.json"} <= {p.name for p in out.iterdir()}
     res = RunResult.load(out)
     assert res.poses.shape[1:] == (5, 3)
     meta = json.loads((out / "run.json").read_text())
