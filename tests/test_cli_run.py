@@ -162,3 +162,17 @@ def test_demo_is_the_papers_experiment_and_section_two(tmp_path: Path, capsys: p
     assert [h["omega_fd"] for h in sec2["heading"]] == [5.0, 100.0]
     assert (out / "section2" / "heading_omega_fd_5.png").is_file()
     assert "wrote 4 files into" in capsys.readouterr().out
+
+
+def test_check_optimality_flag_reports_the_gap(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert (
+        main(["run", "paper-line", "--set", "world.duration=1.2", "--check-optimality", "--out", str(tmp_path / "g")])
+        == 0
+    )
+    summary = json.loads((tmp_path / "g" / "summary.json").read_text())
+    gap = np.load(tmp_path / "g" / "run.npz")["optimality_gap"]
+    assert gap.shape == (3,)
+    assert summary["optimality_gap_max"] == pytest.approx(float(gap.max()))
+    assert "optimality gap at switch" in capsys.readouterr().out
+    assert main(["run", "paper-line", "--set", "world.duration=0.8", "--out", str(tmp_path / "n")]) == 0
+    assert json.loads((tmp_path / "n" / "summary.json").read_text())["optimality_gap_max"] is None

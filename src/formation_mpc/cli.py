@@ -412,6 +412,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"  leader position {lead[0]:.2e} m, heading {lead[1]:.2e} rad")
     print(f"formation error (robust): mean {summary['formation_mean_distance_m']:.4f} m, "
           f"max {summary['formation_max_distance_m']:.4f} m")  # fmt: skip
+    if summary.get("optimality_gap_median") is not None:
+        print(f"optimality gap at switch: median {summary['optimality_gap_median']:.1e}, max "
+              f"{summary['optimality_gap_max']:.1e}; {summary['optimality_gap_within_1pct']:.0%} of the cycles within "
+              "1 % of the team optimum")  # fmt: skip
     print(f"wrote {out / 'run.npz'}, {out / 'run.json'}, {out / 'summary.json'}")
     return 0
 
