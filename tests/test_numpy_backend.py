@@ -57,7 +57,7 @@ def test_rollout_value_and_gradient_equal_the_kernel(kind: str) -> None:
         j_ref, g_ref = problem.evaluate(theta)
     with backend.use("numpy"):
         j, g = problem.evaluate(theta)
-    # measured: at most ~1e-13 apart (the kernels' fast-math rounding)
+    # measured: at most 8e-13 apart, relative (the kernels' fast-math rounding); 1e-9 is the promise
     np.testing.assert_allclose(j, j_ref, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-9)
     assert np.abs(g_ref).max() > 1e-3  # a gradient that is there, not all zero

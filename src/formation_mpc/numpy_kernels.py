@@ -50,9 +50,8 @@ def scale(a: Array, c: Array | float) -> Array:
 
 
 def mul(a: Array, b: Array) -> Array:
-    out = np.empty_like(a)
-    out[0] = a[0] * b[0]
-    out[1:] = a[1:] * b[0] + a[0] * b[1:]
+    out = a * b[0]  # value a b, and a' b: then + a b' (the kernel's order of the two terms)
+    out[1:] += a[0] * b[1:]
     return out
 
 
