@@ -173,17 +173,42 @@ def test_inproc_lockstep_nodes_follow_the_faults_like_the_simulator(tmp_path: Pa
     assert all(5 not in e["nbrs"] for i in (4, 6) for e in res.events[i] if e["event"] == "cycle" and e["cycle"] >= 4)
 
 
-def test_faults_need_simulated_time_and_the_inproc_transport(tmp_path: Path, capsys) -> None:
+def test_faults_need_simulated_time(tmp_path: Path, capsys) -> None:
     from formation_mpc.cli import main
 
     with pytest.raises(UsageError, match="faults: are followed in simulated time"):
         run_inproc("paper-line", OV, tmp_path / "a", lockstep=False)
-    args = ["launch", "paper-line", "--lockstep", "--out", str(tmp_path / "run"), "--set", OV[0], "--set", FAULTS]
+    args = ["launch", "paper-line", "--out", str(tmp_path / "run"), "--set", OV[0], "--set", FAULTS]
     assert main(args) == 2
     lines = [ln for ln in capsys.readouterr().err.strip().splitlines() if "compil" not in ln]
     assert len(lines) == 1, lines
-    assert "faults: are followed by in-process lock-step launches" in lines[0]
+    assert "faults: are followed in simulated time: launch with --lockstep" in lines[0]
     assert not (tmp_path / "run").exists()
+    node = ["node", "--scenario", "paper-line", "--id", "2", "--listen-port", "1", "--lockstep", "--rejoin",
+            "--set", OV[0], "--set", FAULTS]  # fmt: skip
+    assert main(node) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "--lockstep --rejoin needs --rejoin-cycle C" in err[0]
+
+
+@pytest.mark.network
+def test_zenoh_lockstep_processes_follow_the_faults_like_the_simulator(tmp_path: Path) -> None:
+    """The same faults over Zenoh: node processes 2 and 5 exit at their kills, the launcher starts a fresh
+    `node --lockstep --rejoin --rejoin-cycle 7` for robot 2 from the pose where it stood; survivors repeat their
+    SWITCH report and cycle-start POSE (the recorder its GOAL) while they wait for it, since the new process may
+    subscribe after those were sent. Equal to `simulate` as the in-process nodes are (~25 s)."""
+    from formation_mpc.runtime.launch import launch_zenoh, read_events
+
+    res = launch_zenoh("paper-line", OV, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=120, timeout_s=300)
+    ref = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV)))
+    _compare(res.result, ref, (2.8, 3.2))
+    assert sum(res.recorder_drops.values()) == 0
+    first = read_events(tmp_path / "nodes" / "node-2.jsonl")
+    assert [e["cycle"] for e in first if e["event"] == "killed"] == [3]
+    assert [(e["cycle"], e["from"]) for e in res.events[2] if e["event"] == "rejoined"] == [(7, 0)]
+    assert [e["cycle"] for e in res.events[5] if e["event"] == "killed"] == [4]
+    assert not (tmp_path / "nodes" / "node-5-r1.jsonl").exists()
 
 
 @pytest.mark.slow

@@ -783,6 +783,8 @@ def _add_node(sub: Any) -> None:
     p.add_argument("--wait", type=positive_float, default=60.0, help="bound of every wait [s] (default 60)")
     p.add_argument("--lease-ms", type=lease_ms, default=500, help="Zenoh link lease [ms], 100..60000 (default 500)")
     p.add_argument("--rejoin", action="store_true", help="join a running team (adopt a neighbour's values)")
+    p.add_argument("--rejoin-cycle", type=int, default=None, metavar="C",
+                   help="with --lockstep --rejoin: the cycle of the scenario's faults it rejoins at")  # fmt: skip
     p.add_argument("--initial-pose", type=pose_triple, default=None, metavar="X,Y,PSI",
                    help="start the simulated robot here [m, m, rad] instead of the scenario's start pose")  # fmt: skip
     p.add_argument("--log", type=Path, default=None, help="JSON-lines event log file")

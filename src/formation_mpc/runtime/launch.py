@@ -67,14 +67,6 @@ def _setup(scenario: str, overrides: list[str], duration: float | None, lockstep
     return scn, setup
 
 
-def zenoh_support(setup: TeamSetup) -> None:
-    """UsageError (one line) for what node processes over Zenoh cannot follow: a scenario's `faults` (its
-    schedule is kept by in-process lock-step nodes, which stop and restart at exact cycle starts)."""
-    if setup.faults:
-        raise UsageError("faults: are followed by in-process lock-step launches (`launch --transport inproc "
-                         "--lockstep`); over Zenoh kill and restart node processes (`node --rejoin`)")  # fmt: skip
-
-
 def _drop(drop_p: float, setup: TeamSetup) -> float:
     """The drop probability of received messages: the flag's if given (> 0), else the scenario's."""
     return drop_p if drop_p > 0 else setup.graph.drop_probability
@@ -185,7 +177,7 @@ def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
 def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports: list[int], *, lockstep: bool,
               drop_p: float, seed: int, pose_every: int | None, start_at: str, log_file: Path,
               lease_ms: int, rejoin: bool = False, initial_pose: Any = None, host: str = "127.0.0.1",
-              zenoh_args: Sequence[str] = ()) -> list[str]:  # fmt: skip
+              zenoh_args: Sequence[str] = (), rejoin_cycle: int | None = None) -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "formation_mpc.cli", "node", "--scenario", scenario, "--id", str(i),
            "--transport", "zenoh", "--key-file", str(key_file), "--listen", _endpoint(host, ports[i]),
            "--connect", ",".join(_endpoint(host, p) for j, p in enumerate(ports) if j != i),
@@ -199,6 +191,8 @@ def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports
         cmd += ["--pose-every", str(pose_every)]
     if rejoin:
         cmd.append("--rejoin")
+    if rejoin_cycle is not None:
+        cmd += ["--rejoin-cycle", str(rejoin_cycle)]
     if initial_pose is not None:
         cmd += ["--initial-pose", ",".join(repr(float(v)) for v in initial_pose)]
     return cmd
@@ -245,7 +239,8 @@ class ProcessTeam:
         self.logs: dict[int, Path] = {}
         self.restarts: dict[int, int] = {}
 
-    def spawn(self, i: int, start_at: str = "stdin", restart: int = 0, initial_pose: Any = None) -> subprocess.Popen:
+    def spawn(self, i: int, start_at: str = "stdin", restart: int = 0, initial_pose: Any = None,
+              rejoin_cycle: int | None = None) -> subprocess.Popen:  # fmt: skip
         log = self.out / "nodes" / f"node-{i}{'-r' + str(restart) if restart else ''}.jsonl"
         log.parent.mkdir(parents=True, exist_ok=True)
         log.unlink(missing_ok=True)  # the node appends: a previous launch into the same --out must not mix in
@@ -253,7 +248,8 @@ class ProcessTeam:
         cmd = _node_cmd(self.scenario, self.overrides, i, self.key_file, self.ports, lockstep=self.lockstep,
                         drop_p=self.drop_p, seed=self.seed + 1000 * restart, pose_every=self.pose_every,
                         start_at=start_at, log_file=log, lease_ms=self.lease_ms, rejoin=restart > 0,
-                        initial_pose=initial_pose, host=self.host, zenoh_args=self.zenoh_args)  # fmt: skip
+                        initial_pose=initial_pose, host=self.host, zenoh_args=self.zenoh_args,
+                        rejoin_cycle=rejoin_cycle)  # fmt: skip
         if self.node_args is not None:
             cmd += self.node_args(i)
         env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -340,7 +336,7 @@ class ProcessTeam:
                 return [float(v) for v in event["pose"]]
         return None
 
-    def restart(self, i: int) -> subprocess.Popen:
+    def restart(self, i: int, rejoin_cycle: int | None = None) -> subprocess.Popen:
         """Start node i again after a crash: `--rejoin`, from the pose where its robot stopped, at once.
 
         The robot of a dead controller stands where it last was: the restarted simulated robot resumes from
@@ -349,7 +345,8 @@ class ProcessTeam:
         if self.start_time is None:
             raise RunError("restart(i) needs a started team (call start first)")
         self.restarts[i] = self.restarts.get(i, 0) + 1
-        return self.spawn(i, start_at=repr(self.start_time), restart=self.restarts[i], initial_pose=self.last_pose(i))
+        return self.spawn(i, start_at=repr(self.start_time), restart=self.restarts[i], initial_pose=self.last_pose(i),
+                          rejoin_cycle=rejoin_cycle)  # fmt: skip
 
     def running(self) -> list[int]:
         """The ids of the robot nodes still running (the recorder not counted)."""
@@ -394,7 +391,6 @@ def launch_zenoh(
     """
     ov = list(overrides) + ([f"world.duration={duration}"] if duration else [])
     scn, setup = _setup(scenario, ov, None, lockstep)
-    zenoh_support(setup)
     drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
@@ -412,9 +408,17 @@ def launch_zenoh(
             during(team)  # once before the start (team.start_time is None), e.g. to connect a rogue peer
         team.start([*nodes, BROADCASTER_ID])
         end = time.monotonic() + timeout_s
+        pending = {i: [f.cycle for f in setup.faults if f.agent == i and f.action == "rejoin"] for i in nodes}
         while time.monotonic() < end:
             if during is not None:
                 during(team)
+            for i in nodes:  # the scenario's faults (lock-step): a node stopped by its kill restarts for its rejoin
+                if pending[i] and team.procs[i].poll() == 0:
+                    killed = [e["cycle"] for e in read_events(team.logs[i]) if e["event"] == "killed"]
+                    later = [c for c in pending[i] if killed and c > killed[-1]]
+                    if later:
+                        pending[i].remove(later[0])
+                        team.restart(i, rejoin_cycle=later[0])
             if not team.running():
                 break
             if team.procs[BROADCASTER_ID].poll() is not None:
@@ -605,7 +609,8 @@ def node_main(args: Any) -> int:
     if args.id >= setup.n_agents:
         raise UsageError(f"--id {args.id} is outside 0..{setup.n_agents - 1} for this scenario")
     runtime_support(setup, lockstep=args.lockstep)
-    zenoh_support(setup)
+    if args.rejoin and args.lockstep and args.rejoin_cycle is None:
+        raise UsageError("--lockstep --rejoin needs --rejoin-cycle C: the cycle of the scenario's faults it rejoins at")
     key = load_team_key(args.key_file)
     log_f = open(args.log, "a") if args.log else None  # noqa: SIM115 - closed in finally
 
@@ -646,7 +651,9 @@ def node_main(args: Any) -> int:
                 raise RunError(f"agent {args.id}: no START line on stdin within {args.wait} s")
             start = float(line.split()[1])
         node.start_time = start
-        if args.rejoin:
+        if args.rejoin and args.lockstep:
+            node.rejoin_lockstep(args.rejoin_cycle)
+        elif args.rejoin:
             node.rejoin()
         log({"event": "start", "wall": time.time(), "start_time": node.start_time, "cpu_s": time.process_time()})
         node.run()

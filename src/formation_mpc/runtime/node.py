@@ -24,6 +24,7 @@ publishes the waypoint index of the next cycle.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from collections.abc import Callable
@@ -77,8 +78,8 @@ def runtime_support(setup: TeamSetup, *, lockstep: bool = False) -> None:
         raise UsageError(f"optimizer.method {setup.optimizer!r} has no per-robot form; nodes run 'pi' (or simulate "
                          "it with `formation-mpc run`)")  # fmt: skip
     if setup.faults and not lockstep:
-        raise UsageError("faults: are followed in simulated time: launch with --lockstep --transport inproc (in "
-                         "wall-clock time kill and restart nodes instead: `formation-mpc node --rejoin`)")  # fmt: skip
+        raise UsageError("faults: are followed in simulated time: launch with --lockstep (in wall-clock time kill "
+                         "and restart nodes instead: `formation-mpc node --rejoin`)")  # fmt: skip
 
 
 def team_decoder(setup: TeamSetup, team: str, key: bytes, *, lockstep: bool, max_age_cycles: float) -> Decoder:
@@ -203,6 +204,11 @@ class Node:
         self._waiter: Callable[[float], None] | None = getattr(transport, "wait", None)
         self.joining = False  # set by `rejoin`: adopt the neighbours' fresh SWITCH at the first cycle's start
         self.killed = False  # lock-step: stopped by a scheduled kill (the scenario's faults)
+        # lock-step, in a cycle some node rejoins: this node's last SWITCH and cycle-start POSE are repeated
+        self._repeating = False
+        self._last_switch: SwitchMessage | None = None
+        self._start_pose: PoseMessage | None = None
+        self._repeat_at = 0.0
 
     # -- time and messages -------------------------------------------------------------------------------------
 
@@ -252,6 +258,8 @@ class Node:
         """Pump until done() or the deadline (team clock, wall mode) / wait_s (lock-step); returns done()."""
         limit = time.monotonic() + self.wait_s
         while True:
+            if self._repeating:
+                self._repeat()
             self.pump(t_sim)
             if done():
                 return True
@@ -270,6 +278,8 @@ class Node:
     def _publish_pose(self, t: float, pose: NDArray[np.float64], u: NDArray[np.float64]) -> None:
         msg = PoseMessage(self.team, self.i, self.seq.next(), t, tuple(pose), tuple(u))
         self.transport.publish_pose(encode(msg, self.key))
+        if t == self.setup.cycle_start(self.cycle):
+            self._start_pose = msg
         if self.log_poses:
             self.log({"event": "pose", "t": t, "pose": [float(v) for v in pose], "wall": self.clock()})
 
@@ -397,6 +407,18 @@ class Node:
         me = self.robot.pose() if me is None else me
         return self.controller.neighbours(me, {j: poses[j].pose for j in peers if j in poses})
 
+    def _repeat(self) -> None:
+        """Lock-step, in a cycle a node rejoins: publish the last SWITCH report and the POSE of the cycle start
+        again (fresh sequence numbers; at most every 0.25 s). A restarted process may have subscribed after they
+        were sent, and the team cannot finish the cycle without it; receivers file repeats like the original."""
+        if time.monotonic() < self._repeat_at:
+            return
+        self._repeat_at = time.monotonic() + 0.25
+        if self._last_switch is not None:
+            self.transport.publish_round(encode(dataclasses.replace(self._last_switch, seq=self.seq.next()), self.key))
+        if self._start_pose is not None:
+            self.transport.publish_pose(encode(dataclasses.replace(self._start_pose, seq=self.seq.next()), self.key))
+
     def run_cycle(self) -> bool:
         """One cycle of Algorithm 1; returns False when the run is over (last waypoint reached or duration)."""
         su, st, a, c = self.setup, self.setup.mpc, self.agent, self.cycle
@@ -406,6 +428,7 @@ class Node:
             self.killed = True
             self.log({"event": "killed", "cycle": c, "wall": self.clock()})
             return False
+        self._repeating = self.lockstep and any(f.action == "rejoin" and f.cycle == c for f in su.faults)
         if not self.lockstep:
             self._sleep_until(t)
             if self.joining:
@@ -447,6 +470,7 @@ class Node:
         sw = SwitchMessage(self.team, self.i, self.seq.next(), self.now(t0), tuple(a.theta_exec[0]),
                            tuple(a.leader_exec[0]), a.cost, c, self.goal.waypoint)  # fmt: skip
         self.transport.publish_round(encode(sw, self.key))
+        self._last_switch = sw
         self.cycle = c + 1
         # the goal of the next cycle: broadcast once the leader estimates of this switch are in
         if self.lockstep:

@@ -13,6 +13,7 @@ agent's SWITCH reports with `formation.desired_points`; the inputs of the final 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -24,7 +25,7 @@ from formation_mpc.formation import desired_points
 from formation_mpc.metrics import min_separation
 from formation_mpc.obstacles import clearance
 from formation_mpc.result import RunResult
-from formation_mpc.runtime.messages import Drop, GoalMessage, PoseMessage, SwitchMessage
+from formation_mpc.runtime.messages import Drop, GoalMessage, PoseMessage, SwitchMessage, encode
 from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster, team_decoder
 from formation_mpc.runtime.transport import Transport
 from formation_mpc.setup import TeamSetup
@@ -68,6 +69,7 @@ class Recorder:
         self.reached_cycle: int | None = None  # the cycle at whose switch the last waypoint was reached
         self.heard = np.zeros((0, setup.n_agents), dtype=bool)
         self._times = np.zeros(0)
+        self._repeat_at = 0.0
 
     def now(self) -> float:
         if self.lockstep or self.start_time is None:
@@ -88,6 +90,20 @@ class Recorder:
                 self.switches.setdefault(msg.cycle, {})[msg.sender] = msg
                 self.first_report.setdefault(msg.cycle, time.monotonic())
         self._decide()
+        self._repeat_goal()
+
+    def _repeat_goal(self) -> None:
+        """Lock-step: while the team waits for a rejoining node, repeat the goal of its cycle (every 0.25 s): a
+        restarted process may have missed it."""
+        if not self.lockstep or not self.goals:
+            return
+        c = max(self.goals)
+        if time.monotonic() < self._repeat_at or not any(f.action == "rejoin" and f.cycle == c
+                                                         for f in self.setup.faults):  # fmt: skip
+            return
+        self._repeat_at = time.monotonic() + 0.25
+        b = self.broadcaster
+        b.transport.publish_round(encode(dataclasses.replace(self.goals[c], seq=b.seq.next()), b.key))
 
     def _decide(self) -> None:
         b = self.broadcaster
