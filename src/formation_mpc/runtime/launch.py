@@ -12,6 +12,9 @@ Transports:
 * ``inproc``: the nodes run as *threads* of the launcher's process on one `InProcBus` (tests, single host);
   the same Node code, the GIL serializes them, so use it for lock-step runs.
 
+A scenario's `faults` need lock-step mode: a node stops at its kill (exits, over Zenoh), and for its rejoin
+a fresh node takes over the robot where it stood (`node --lockstep --rejoin --rejoin-cycle C`, or a new thread).
+
 A team key is generated per run (``OUT/team.key``, mode 0600) and handed to the nodes as a key file.
 """
 
@@ -341,6 +344,7 @@ class ProcessTeam:
 
         The robot of a dead controller stands where it last was: the restarted simulated robot resumes from
         the last pose its predecessor published. The node joins the running team (it does not wait for START).
+        rejoin_cycle: in lock-step mode, the cycle of the scenario's faults at which it rejoins.
         """
         if self.start_time is None:
             raise RunError("restart(i) needs a started team (call start first)")

@@ -14,6 +14,10 @@ controller's code for one row): the node moves messages, the controller does the
 4. at every plant step applies the controller's command for the measured pose (`robot.apply(v, ω)`) until t_0,
    switches, publishes SWITCH, and takes the goal of the next cycle from the goal broadcaster's GOAL message.
 
+In lock-step mode the team of each cycle is the scenario's fault schedule (`TeamSetup.alive_in`), the same for
+every node: a node stops before a cycle it is killed in, and a restarted one adopts the SWITCH report of the
+agent the simulator's rejoin adopts from (`rejoin_lockstep`).
+
 Timing: in lock-step mode (`lockstep=True`) time is the simulated t and every wait is for the full set of
 expected messages (the messages are the tick barrier), bounded by `wait_s`; in wall-clock mode cycle c starts
 at `start_time + c δ_execute` (epoch seconds) and round r ends at a deadline spread over 80 % of the cycle.
