@@ -23,6 +23,7 @@ from formation_mpc.robotarium import (
     go_to_pose,
     initial_conditions,
     run_on_robotarium,
+    spread_rounds,
 )
 from formation_mpc.robotarium_fake import (
     COLLISION_DIAMETER,
@@ -145,7 +146,7 @@ def test_robotarium_line_reaches_every_waypoint_without_a_flag_and_sends_the_con
     # the commands the Robotarium got are the controller's: replay the poses it read into a fresh controller
     control = sent[run.startup_steps :]
     assert len(control) == len(seen) == run.steps
-    ctrl = FormationController(setup)
+    ctrl = FormationController(setup, rounds_per_step=spread_rounds(setup))
     for (t, x), u in zip(seen, control, strict=True):
         np.testing.assert_array_equal(ctrl.step(t, x).T, u)
     np.testing.assert_array_equal(res.inputs[:-1], np.array([u.T for u in control])[:: setup.log_every])
@@ -164,6 +165,8 @@ def test_cli_robotarium_writes_the_run_files_of_run(tmp_path: Path, capsys: pyte
     meta = json.loads((out / "run.json").read_text())
     assert meta["robotarium"]["violations"] == {"collision": 0, "boundary": 0, "actuator": 0}
     assert meta["backend"] in ("numba", "numpy")
+    times = meta["robotarium"]["step_time_s"]
+    assert 0 < times["p50"] <= times["p99"] <= times["max"]
     assert main(["robotarium", "robotarium-line", "--out", str(out)]) == 2  # not silently overwritten
     assert "--force" in capsys.readouterr().err
     assert main(["robotarium", "paper-line", "--out", str(tmp_path / "p")]) == 2

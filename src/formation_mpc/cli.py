@@ -485,6 +485,9 @@ def _cmd_robotarium(args: argparse.Namespace) -> int:
           f"{'yes' if summary['final_waypoint_reached'] else 'NO'}")  # fmt: skip
     print(f"violations (steps): collisions {errors['collision']}, boundary {errors['boundary']}, "
           f"actuator limits {errors['actuator']}; closest pair {summary['min_agent_separation_m']:.3f} m")  # fmt: skip
+    p99 = summary["robotarium_step_time_s"]["p99"]
+    if p99 is not None:
+        print(f"controller step time p99 {1e3 * p99:.1f} ms (a Robotarium step is 33 ms)")
     print(f"wrote {out / 'run.npz'}, {out / 'run.json'}, {out / 'summary.json'}")
     return 0 if not (errors["collision"] or errors["boundary"]) else 1
 

@@ -152,17 +152,25 @@ def initial_conditions(setup: TeamSetup, offset: float = 0.04, heading: float = 
     return np.ascontiguousarray(ic.T, dtype=float)
 
 
+def spread_rounds(setup: TeamSetup) -> int:
+    """Rounds per Robotarium step that spread a cycle's rounds over its steps (no step does a cycle's work)."""
+    steps = max(1, round(setup.mpc.delta_execute / TIME_STEP))
+    return max(1, math.ceil(setup.mpc.rounds / steps))
+
+
 @dataclass
 class RobotariumRun:
     """A run on the Robotarium: its records (`result`), the start-up's length and the violations counted.
 
-    errors: the Robotarium object's counts if it keeps them (`FakeRobotarium.errors`), else {}.
+    errors: the Robotarium object's counts if it keeps them (`FakeRobotarium.errors`), else {}; step_time:
+    the controller's compute time of each control step [s] (on the testbed a step has TIME_STEP for it).
     """
 
     result: RunResult
     startup_steps: int
     steps: int
     errors: dict[str, int] = field(default_factory=dict)
+    step_time: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
 
 def run_on_robotarium(
@@ -176,6 +184,8 @@ def run_on_robotarium(
 ) -> RobotariumRun:
     """Drive the robots onto the start poses (unless not `startup`), then run the team task to its end.
 
+    rounds_per_step: default `spread_rounds` (the result does not depend on it, the longest step does).
+
     on_step(t, poses (N, 3), commands (N, 2)): called with what each control step read and sent. Does not call
     `call_at_scripts_end()` (the experiment's script does, once, at its very end).
     """
@@ -187,7 +197,7 @@ def run_on_robotarium(
         startup_steps, x = drive_to_poses(r, setup.poses0)
     else:
         startup_steps, x = 0, np.asarray(r.get_poses(), dtype=float).T.copy()
-    ctrl = controller or FormationController(setup, rounds_per_step=rounds_per_step)
+    ctrl = controller or FormationController(setup, rounds_per_step=rounds_per_step or spread_rounds(setup))
     switches: list[SwitchEvent] = []
 
     def on_event(event: Event) -> None:
@@ -199,9 +209,12 @@ def run_on_robotarium(
     max_steps = math.ceil(setup.duration / TIME_STEP) + 1
     k = 0
     t = 0.0
+    step_time = []
     while True:
         t = k * TIME_STEP
+        tic = _time.perf_counter()
         u = ctrl.step(t, x)
+        step_time.append(_time.perf_counter() - tic)
         if ctrl.done or k >= max_steps:
             break
         if on_step is not None:
@@ -236,7 +249,7 @@ def run_on_robotarium(
         meta={"scenario": setup.source, "seed": setup.seed, "optimizer": setup.optimizer,
               "log_every": setup.log_every},
     )  # fmt: skip
-    return RobotariumRun(result, startup_steps, k, errors)
+    return RobotariumRun(result, startup_steps, k, errors, np.array(step_time[:k]))
 
 
 def run_command(scn: Scenario, out: Path | None, *, force: bool = False,
@@ -259,11 +272,24 @@ def run_command(scn: Scenario, out: Path | None, *, force: bool = False,
     loop_end = _time.perf_counter()
     extra = {"optimizer": setup.optimizer, "log_every": setup.log_every, "backend": backend.current(),
              "robotarium": {"simulator": "formation_mpc.robotarium_fake", "time_step_s": TIME_STEP,
-                            "startup_steps": run.startup_steps, "violations": run.errors}}  # fmt: skip
+                            "startup_steps": run.startup_steps, "violations": run.errors,
+                            "step_time_s": _percentiles(run.step_time)}}  # fmt: skip
     summary = write_run(out, run.result, scn.to_dict(), scn.seed, extra, loop_time=loop_end - t0,
                         loop_end=loop_end, command=command)  # fmt: skip
-    summary = {**summary, "robotarium_startup_steps": run.startup_steps, "robotarium_violations": run.errors}
+    summary = {
+        **summary,
+        "robotarium_startup_steps": run.startup_steps,
+        "robotarium_violations": run.errors,
+        "robotarium_step_time_s": _percentiles(run.step_time),
+    }
     return summary, out, run.errors
+
+
+def _percentiles(x: NDArray[np.float64]) -> dict[str, float | None]:
+    """Median, p99 and max of the step times [s] (None without steps)."""
+    if not x.size:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max())}
 
 
 # ------------------------------------------------------------------------------------------ the experiment
@@ -285,6 +311,8 @@ Robotarium's step until it reaches the last waypoint or the scenario's duration 
 import os
 import sys
 
+import numpy as np
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
@@ -302,7 +330,8 @@ r = robotarium.Robotarium(number_of_robots=setup.n_agents, show_figure=True,
 run = run_on_robotarium(r, setup)
 result = run.result
 print(f"start-up {{run.startup_steps}} steps, then {{run.steps}} control steps; last waypoint reached: "
-      f"{{'yes' if result.reached else 'no'}}; closest pair of robot centres {{result.min_separation.min():.3f}} m")
+      f"{{'yes' if result.reached else 'no'}}; closest pair of robot centres {{result.min_separation.min():.3f}} m; "
+      f"controller step time p99 {{1e3 * float(np.percentile(run.step_time, 99)):.0f}} ms")
 r.call_at_scripts_end()
 """
 
