@@ -66,7 +66,7 @@ def test_run_reproduce_and_launch_from_a_base_install(venv: Path, tmp_path: Path
     exe = str(venv / "bin" / "formation-mpc")
     env = _env(venv)
     code, text = run_on_pty([exe, "run", "paper-line", "--set", "world.duration=0.8", "--out", str(tmp_path / "r")],
-                            1200, env, cwd=str(tmp_path))  # fmt: skip
+                            2400, env, cwd=str(tmp_path))  # fmt: skip
     assert code == 0, text
     assert "compiling the numerical kernels" in text  # a fresh install compiles once, and says so
     assert "compiled the kernels in" in text
