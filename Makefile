@@ -1,6 +1,7 @@
 # The two commands of the README: `make demo` and `make test`. Both create .venv if missing.
 # `make demo` installs the package with its base dependencies only; `make test` adds the `test` extra
-# (which pulls in every other extra, so that all of the package is tested).
+# (which pulls in every other extra, so that all of the package is tested, and builds the docs site);
+# `make docs` builds the site into site/.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -10,7 +11,7 @@ TEST_STAMP := $(VENV)/.test-stamp
 BENCH_STAMP := $(VENV)/.bench-stamp
 export MPLBACKEND := Agg
 
-.PHONY: demo test lint bench setup dist clean
+.PHONY: demo test lint bench setup dist docs clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -40,6 +41,10 @@ lint: $(TEST_STAMP)
 test: lint
 	$(BIN)/python -m pytest -q
 
+# the documentation site into site/ (the test suite builds it with --strict too)
+docs: $(TEST_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict
+
 bench: $(BENCH_STAMP)
 	$(BIN)/python benchmarks/run_all.py
 
@@ -48,4 +53,4 @@ dist: $(TEST_STAMP)
 	$(BIN)/python -m build
 
 clean:
-	rm -rf $(VENV) results dist build .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) results site dist build .pytest_cache .mypy_cache .ruff_cache

@@ -312,6 +312,8 @@ def _add_scenarios(sub: Any) -> None:
         epilog=examples("formation-mpc scenarios", "formation-mpc scenarios --show paper-line > my.yaml  # a template"),
     )
     p.add_argument("--show", metavar="NAME", help="print one built-in scenario's YAML")
+    p.add_argument("--json-schema", action="store_true",
+                   help="print the JSON Schema of scenario files (editor completion and checking)")  # fmt: skip
     p.set_defaults(func=_cmd_scenarios)
 
 
@@ -320,6 +322,11 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
 
     if args.show:
         print(builtin_text(args.show), end="")
+        return 0
+    if args.json_schema:
+        from formation_mpc.scenario.reference import json_schema_text
+
+        print(json_schema_text(), end="")
         return 0
     for name in builtin_names():
         scn = load_scenario(name)
