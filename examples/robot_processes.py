@@ -23,7 +23,7 @@ parser.add_argument("--real-time", action="store_true", help="run in wall-clock 
 args = parser.parse_args()
 
 overrides = ["agents.count=3", "formation.count=3", *args.overrides]
-launched = launch_zenoh("paper-line", overrides, args.out, lockstep=not args.real_time)
+launched = launch_zenoh("paper-line", overrides, args.out, lockstep=not args.real_time, pose_every=1)
 alone = simulate(load_scenario("paper-line", overrides))
 gap = float(np.abs(launched.result.poses - alone.poses).max())
 print(f"3 robot processes, {launched.result.time[-1]:.1f} s: largest pose difference from simulate {gap:.2e} m")

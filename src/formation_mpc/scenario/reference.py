@@ -35,6 +35,7 @@ CHOICES: dict[tuple[type, str], tuple[str, ...]] = {
     (schema.GraphSettings, "kind"): schema.GRAPH_KINDS,
     (schema.GraphSettings, "drop_model"): schema.DROP_MODELS,
     (schema.MPC, "free"): schema.THETA_NAMES,  # the items of the list
+    (schema.FaultEvent, "action"): schema.FAULT_ACTIONS,
 }
 #: the top-level fields that carry no ``#:`` comment in the schema
 _TOP_LEVEL_TEXT = {
@@ -42,24 +43,22 @@ _TOP_LEVEL_TEXT = {
     "name": "the scenario's name (default: the file's stem); names the default output folder",
     "description": "one line shown by `formation-mpc scenarios`",
 }
-#: the sections in the order the reference lists them, by their dotted path
-SECTIONS: tuple[tuple[str, type], ...] = (
-    ("", schema.Scenario),
-    ("world", schema.World),
-    ("agents", schema.Agents),
-    ("agents.limits", schema.Limits),
-    ("formation", schema.Formation),
-    ("leader", schema.Leader),
-    ("obstacles[i]", schema.Obstacle),
-    ("field", schema.ObstacleField),
-    ("waypoints", schema.Waypoints),
-    ("mpc", schema.MPC),
-    ("mpc.weights", schema.Weights),
-    ("mpc.bounds", schema.ParamBounds),
-    ("mpc.change_weights", schema.ChangeWeights),
-    ("optimizer", schema.Optimizer),
-    ("graph", schema.GraphSettings),
-)
+
+
+def _walk_sections(cls: type, path: str) -> list[tuple[str, type]]:
+    out = [(path, cls)]
+    for name, hint in typing.get_type_hints(cls, vars(schema)).items():
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if dataclasses.is_dataclass(hint):
+            out += _walk_sections(hint, f"{path}.{name}" if path else name)  # type: ignore[arg-type]
+        elif origin is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
+            out += _walk_sections(args[0], f"{path}.{name}[i]" if path else f"{name}[i]")
+    return out
+
+
+#: every section of a scenario by its dotted path ("" the top level, "obstacles[i]" an entry of a list), in the
+#: order of the fields
+SECTIONS: tuple[tuple[str, type], ...] = tuple(_walk_sections(schema.Scenario, ""))
 
 
 @cache
