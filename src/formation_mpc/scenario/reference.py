@@ -52,7 +52,7 @@ def _walk_sections(cls: type, path: str) -> list[tuple[str, type]]:
         if dataclasses.is_dataclass(hint):
             out += _walk_sections(hint, f"{path}.{name}" if path else name)  # type: ignore[arg-type]
         elif origin is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
-            out += _walk_sections(args[0], f"{path}.{name}[i]" if path else f"{name}[i]")
+            out += _walk_sections(args[0], f"{path}.{name}[i]" if path else f"{name}[i]")  # type: ignore[arg-type]
     return out
 
 
