@@ -130,18 +130,23 @@ def test_zenoh_20_percent_drop_still_reaches_the_waypoint(tmp_path: Path) -> Non
 
 @pytest.mark.network
 def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
-    """A rogue peer with another key floods forged θ on the team's keys: lock-step result == simulate, and the
-    nodes count the forgeries as bad_mac."""
-    from formation_mpc.runtime.messages import RoundMessage, encode, team_id
+    """A rogue peer that has the team's link credentials (so it can reach the members) but other message keys
+    floods forged θ on the team's key expressions: lock-step result == simulate, and every member's gate counts
+    the forgeries as bad_mac before they take an inbox slot (so the decoders never see them)."""
+    from formation_mpc.runtime.keys import link_credentials
+    from formation_mpc.runtime.messages import MemberKeys, RoundMessage, encode, team_id
     from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
 
     ov = ["agents.count=3", "formation.count=3", "world.duration=1.2"]
     rogue: list[ZenohTransport] = []
+    wrong: list[MemberKeys] = []
     sent = [0]
 
     def during(team) -> None:
         if not rogue:  # dial every node and the recorder; flood only once connected (bounded wait)
-            rogue.append(ZenohTransport("team", 1, None, [loopback_endpoint(p) for p in team.ports], announce=False))
+            rogue.append(ZenohTransport("team", 1, None, [loopback_endpoint(p) for p in team.ports], announce=False,
+                                        credentials=link_credentials(team.key_files[1])))  # fmt: skip
+            wrong.append(MemberKeys.derive(b"not-the-team-secret-at-all", 1, team.members))
             end = time.monotonic() + 5.0
             while rogue[0].alive_peers() != {0, 1, 2} and time.monotonic() < end:
                 time.sleep(0.001)
@@ -150,7 +155,7 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
                 for r in range(40):
                     msg = RoundMessage(team_id("team"), 1, 10**18 + sent[0], 0.0, (2.0, 0.5, 0.5, 0.9),
                                        (5.0, 5.0, 1.0), (0.0, 0.0, 0.0), c, r)  # fmt: skip
-                    rogue[0].publish_round(encode(msg, b"not-the-team-key-at-all"))
+                    rogue[0].publish_round(encode(msg, wrong[0]))
                     sent[0] += 1
                     if sent[0] % 1000 == 0:
                         return
@@ -165,8 +170,14 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
     assert res.heard.mean() > 0.5  # most samples compared (0.895 seen on a busy host; only arrivals count)
     np.testing.assert_allclose(res.result.poses[res.heard], ref.poses[res.heard], rtol=0, atol=1e-9)
     np.testing.assert_allclose(res.result.theta, ref.theta, rtol=0, atol=1e-9)
-    assert sum(_done(res, i)["drops"]["bad_mac"] for i in range(3)) > 0
-    assert res.recorder_drops["bad_mac"] > 0
+    gates = res.security["members"]
+    # the rogue poses as robot 1 (a transport ignores its own key expressions): robots 0 and 2 see its forgeries
+    assert all(gates[str(i)]["rejected"]["bad_mac"] == sent[0] for i in (0, 2))
+    assert gates["recorder"]["rejected"] == {}  # the recorder takes no ROUND: ignored unchecked, not rejected
+    assert gates["recorder"]["ignored"] > sent[0]
+    assert res.security["rejected"] == 2 * sent[0]
+    assert res.security["floods"] >= 2
+    assert sum(_done(res, i)["drops"]["bad_mac"] for i in range(3)) == 0  # none reached a decoder
 
 
 @pytest.mark.parametrize(

@@ -966,6 +966,11 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
     s = res.summary
+    sec = res.security
+    if sec.get("rejected"):
+        print(f"formation-mpc launch: warning: the team's transports rejected {sec['rejected']} messages that failed "
+              f"authentication or the rate limit (flood seconds: {sec['floods']}, at most "
+              f"{sec['peak_rejected_per_s']:.0f}/s); see run.json and the node logs", file=sys.stderr)  # fmt: skip
     if args.json:
         print(json.dumps(s))
         return 0

@@ -15,7 +15,10 @@ Transports:
 A scenario's `faults` need lock-step mode: a node stops at its kill (exits, over Zenoh), and for its rejoin
 a fresh node takes over the robot where it stood (`node --lockstep --rejoin --rejoin-cycle C`, or a new thread).
 
-A team key is generated per run (``OUT/team.key``, mode 0600) and handed to the nodes as a key file.
+A team secret is drawn per run and kept in the launcher's memory; each member (robot, recorder) gets its own key
+file derived from it (``OUT/keys/member-<id>.json``, mode 0600: its pair keys and its Zenoh link credentials,
+see `keys.write_member_files`), so no member can sign as another and a process without a key file cannot
+link to the team (docs/security.md).
 """
 
 from __future__ import annotations
@@ -39,7 +42,8 @@ from formation_mpc.errors import RunError, UsageError
 from formation_mpc.inputs import check_output_dir
 from formation_mpc.io import write_run
 from formation_mpc.result import RunResult
-from formation_mpc.runtime.keys import generate_key
+from formation_mpc.runtime.keys import write_member_files
+from formation_mpc.runtime.messages import Gate, Kind, MemberKeys
 from formation_mpc.runtime.node import BROADCASTER_ID, Node, SimulatedRobot, runtime_support
 from formation_mpc.runtime.recorder import Recorder
 from formation_mpc.runtime.transport import InProcBus
@@ -59,6 +63,25 @@ class LaunchResult:
     events: dict[int, list[dict]] = field(default_factory=dict)
     recorder_drops: dict[str, int] = field(default_factory=dict)
     heard: Any = None  # (T, N) bool: pose samples the recorder received (the rest carried forward)
+    security: dict[str, Any] = field(default_factory=dict)  # what the members' gates rejected (`security_report`)
+
+
+def security_report(events: dict[int, list[dict]], recorder_gate: dict | None) -> dict[str, Any]:
+    """What every member's transport rejected before queueing: per member (robot ids, "recorder") its gate's
+    counters, and in total the messages rejected, the flood seconds and the highest rejection rate."""
+    members: dict[str, dict] = {}
+    for i, evs in events.items():
+        gate = next((e for e in reversed(evs) if e.get("event") == "gate"), None)
+        if gate is not None:
+            members[str(i)] = {k: v for k, v in gate.items() if k not in ("event", "wall")}
+    if recorder_gate:
+        members["recorder"] = recorder_gate
+    return {
+        "rejected": sum(sum(m.get("rejected", {}).values()) for m in members.values()),
+        "floods": sum(int(m.get("floods", 0)) for m in members.values()),
+        "peak_rejected_per_s": max((float(m.get("peak_rejected_per_s", 0.0)) for m in members.values()), default=0.0),
+        "members": members,
+    }
 
 
 def _setup(scenario: str, overrides: list[str], duration: float | None, lockstep: bool) -> tuple[Any, TeamSetup]:
@@ -92,16 +115,18 @@ def run_inproc(
     drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
-    key = os.urandom(32)
+    secret = os.urandom(32)
+    members = [*range(setup.n_agents), BROADCASTER_ID]
+    keys = {m: MemberKeys.derive(secret, m, members) for m in members}
+    del secret
     bus = InProcBus(drop_p=0.0)
-    faulty = InProcBus(drop_p=drop_p, seed=seed) if drop_p > 0 else bus
-    del faulty  # drops act on what each node receives: wrap per node below
     start = time.time() + 1.0
-    rec = Recorder(setup, bus.connect(BROADCASTER_ID), key, TEAM, lockstep=lockstep, start_time=start)
+    rec = Recorder(setup, bus.connect(BROADCASTER_ID, member_gate(keys[BROADCASTER_ID], recorder=True)),
+                   keys[BROADCASTER_ID], TEAM, lockstep=lockstep, start_time=start)  # fmt: skip
     events: dict[int, list[dict]] = {i: [] for i in range(setup.n_agents)}
     transports = []
     for i in range(setup.n_agents):
-        tr = bus.connect(i)
+        tr = bus.connect(i, member_gate(keys[i]))
         if drop_p > 0:
             import random
 
@@ -109,8 +134,8 @@ def run_inproc(
 
             tr = FaultyTransport(tr, drop_p, 0.0, random.Random(f"{seed}/{i}"))
         transports.append(tr)
-    nodes = [Node(setup, i, transports[i], key, TEAM, lockstep=lockstep, start_time=start, pose_every=pose_every,
-                  log=events[i].append) for i in range(setup.n_agents)]  # fmt: skip
+    nodes = [Node(setup, i, transports[i], keys[i], TEAM, lockstep=lockstep, start_time=start,
+                  pose_every=pose_every, log=events[i].append) for i in range(setup.n_agents)]  # fmt: skip
     errors: list[BaseException] = []
     rejoins = {i: [f.cycle for f in setup.faults if f.agent == i and f.action == "rejoin"]
                for i in range(setup.n_agents)}  # fmt: skip
@@ -122,8 +147,9 @@ def run_inproc(
             # the same robot, standing where it stopped) takes over, connected at once so it hears the reports
             while node.killed and (later := [c for c in rejoins[node.i] if c > node.cycle]):
                 node.transport.close()
-                node = Node(setup, node.i, bus.connect(node.i), key, TEAM, lockstep=lockstep, start_time=start,
-                            pose_every=pose_every, log=events[node.i].append, robot=node.robot)  # fmt: skip
+                node = Node(setup, node.i, bus.connect(node.i, member_gate(keys[node.i])), keys[node.i], TEAM,
+                            lockstep=lockstep, start_time=start, pose_every=pose_every, log=events[node.i].append,
+                            robot=node.robot)  # fmt: skip
                 node.rejoin_lockstep(later[0])
                 node.run()
         except BaseException as exc:  # reported by the launcher
@@ -145,9 +171,17 @@ def run_inproc(
     if any(th.is_alive() for th in threads):
         raise RunError(f"in-process launch did not finish within {timeout_s} s")
     result = rec.result(wall_time=time.perf_counter() - wall0)
-    summary = write_run(out, result, scn.to_dict(), scn.seed,
-                        {"transport": "inproc", "lockstep": lockstep, "recorder": rec.meta()})  # fmt: skip
-    return LaunchResult(result, summary, out, events, {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard)
+    rec_gate = bus_gate.report() if (bus_gate := getattr(rec.transport, "gate", None)) is not None else None
+    summary = write_run(
+        out,
+        result,
+        scn.to_dict(),
+        scn.seed,
+        {"transport": "inproc", "lockstep": lockstep, "recorder": {**rec.meta(), "gate": rec_gate}},
+    )
+    security = security_report(events, rec_gate)
+    return LaunchResult(result, {**summary, "rejected_messages": security["rejected"]}, out, events,
+                        {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard, security)  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------- processes
@@ -229,10 +263,10 @@ class ProcessTeam:
         self.n = n_agents
         self.lease_ms = lease_ms
         out.mkdir(parents=True, exist_ok=True)
-        self.key_file = out / "team.key"
-        if self.key_file.exists():
-            self.key_file.unlink()
-        self.key = generate_key(self.key_file)
+        secret = os.urandom(32)  # the team secret: only in this process's memory
+        self.members = [*range(n_agents), BROADCASTER_ID]
+        self.key_files = write_member_files(out / "keys", secret, self.members)
+        del secret
         self.host = host
         self.zenoh_args = list(zenoh_args)  # e.g. --connect ENDPOINT, --zenoh-mode, --zenoh-config (every process)
         self.node_args = node_args  # extra flags of node i (e.g. its ROS 2 interface)
@@ -248,7 +282,7 @@ class ProcessTeam:
         log.parent.mkdir(parents=True, exist_ok=True)
         log.unlink(missing_ok=True)  # the node appends: a previous launch into the same --out must not mix in
         self.logs[i] = log
-        cmd = _node_cmd(self.scenario, self.overrides, i, self.key_file, self.ports, lockstep=self.lockstep,
+        cmd = _node_cmd(self.scenario, self.overrides, i, self.key_files[i], self.ports, lockstep=self.lockstep,
                         drop_p=self.drop_p, seed=self.seed + 1000 * restart, pose_every=self.pose_every,
                         start_at=start_at, log_file=log, lease_ms=self.lease_ms, rejoin=restart > 0,
                         initial_pose=initial_pose, host=self.host, zenoh_args=self.zenoh_args,
@@ -268,7 +302,7 @@ class ProcessTeam:
         log.parent.mkdir(parents=True, exist_ok=True)
         self.logs[BROADCASTER_ID] = log
         cmd = [sys.executable, "-m", "formation_mpc.cli", "record", "--scenario", self.scenario, "--out", str(self.out),
-               "--key-file", str(self.key_file), "--listen", _endpoint(self.host, self.ports[-1]),
+               "--key-file", str(self.key_files[BROADCASTER_ID]), "--listen", _endpoint(self.host, self.ports[-1]),
                "--connect", ",".join(_endpoint(self.host, p) for p in self.ports[:-1]), "--meta", json.dumps(meta),
                *self.zenoh_args]  # fmt: skip
         for o in self.overrides:
@@ -462,7 +496,9 @@ def read_launch(out: Path, events: dict[int, list[dict]] | None = None) -> Launc
     rec = meta.get("recorder", {})
     heard = np.array([[c == "1" for c in row] for row in rec.get("heard", [])], dtype=bool)
     heard = heard.reshape(-1, int(arrays["poses"].shape[1]))
-    return LaunchResult(RunResult(**kw), summary, out, events or {}, dict(rec.get("drops", {})), heard)
+    security = security_report(events or {}, rec.get("gate"))
+    return LaunchResult(RunResult(**kw), {**summary, "rejected_messages": security["rejected"]}, out, events or {},
+                        dict(rec.get("drops", {})), heard, security)  # fmt: skip
 
 
 def warm_up(setup: TeamSetup, i: int = 0, robot: Any = None) -> None:
@@ -505,11 +541,33 @@ def peer_endpoints(args: Any) -> tuple[str | None, list[str]]:
     return listen, connect
 
 
-def _peer_process(args: Any, agent_id: int, **options: Any) -> Any:
+#: How long a peer stays alive for a node without authentic messages from it, in wall-clock mode [s] (a robot
+#: publishes every few ms while it runs; a liveliness token alone keeps no robot alive longer).
+PEER_TTL_S = 0.6
+
+
+def member_gate(key: bytes | MemberKeys, *, recorder: bool = False, name: str = "") -> Gate:
+    """The `Gate` a member's transport runs before queueing: GOAL only from the broadcaster; a recorder takes
+    only POSE and SWITCH. A flood (more than FLOOD_RATE rejections in a second) prints one warning line to
+    stderr when it begins."""
+
+    def warn(rate: float) -> None:
+        print(f"formation-mpc {name or 'peer'}: warning: flood: more than {rate:.0f} messages in a second failed "
+              "authentication or the rate limit (someone without this team's keys is sending to it); they are "
+              "dropped before queueing", file=sys.stderr, flush=True)  # fmt: skip
+
+    kinds = (Kind.POSE, Kind.SWITCH) if recorder else None
+    return Gate(TEAM, key, goal_sender=BROADCASTER_ID, kinds=kinds, on_flood=warn if name else None)
+
+
+def _peer_process(args: Any, agent_id: int, key: bytes | MemberKeys, **options: Any) -> Any:
     """A launch's peer process (node or recorder) from its CLI flags: SIGTERM stops it as Ctrl-C does, and its
-    Zenoh session listens and dials as `peer_endpoints` says (--zenoh-mode, --zenoh-config as given). In
-    lock-step mode every message is a tick of the barrier, so a full send queue blocks instead of dropping."""
-    from formation_mpc.runtime.zenoh_transport import ZenohTransport
+    Zenoh session listens and dials as `peer_endpoints` says (--zenoh-mode, --zenoh-config as given), with the
+    link credentials of a member key file, a `member_gate`, and (wall-clock mode) PEER_TTL_S and the
+    per-key-expression rate limit. In lock-step mode every message is a tick of the barrier, so a full send
+    queue blocks instead of dropping."""
+    from formation_mpc.runtime.keys import link_credentials
+    from formation_mpc.runtime.zenoh_transport import KEY_RATE, ZenohTransport
 
     listen, connect = peer_endpoints(args)
 
@@ -517,8 +575,12 @@ def _peer_process(args: Any, agent_id: int, **options: Any) -> Any:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _term)
+    recorder = agent_id == BROADCASTER_ID
+    gate = member_gate(key, recorder=recorder, name="record" if recorder else f"node {agent_id}")
     return ZenohTransport(TEAM, agent_id, listen, connect, block=args.lockstep, mode=args.zenoh_mode,
-                          config_file=args.zenoh_config, **options)  # fmt: skip
+                          config_file=args.zenoh_config, gate=gate, peer_ttl_s=None if args.lockstep else PEER_TTL_S,
+                          key_rate=math.inf if args.lockstep else KEY_RATE,
+                          credentials=link_credentials(args.key_file), **options)  # fmt: skip
 
 
 def record_main(args: Any) -> int:
@@ -541,7 +603,7 @@ def record_main(args: Any) -> int:
     setup = TeamSetup.from_scenario(scn)
     key = load_team_key(args.key_file)
 
-    tr = _peer_process(args, BROADCASTER_ID, announce=False)
+    tr = _peer_process(args, BROADCASTER_ID, key, announce=False)
     try:
         print("READY", flush=True)
         ready, _, _ = select.select([sys.stdin], [], [], args.wait)
@@ -562,7 +624,8 @@ def record_main(args: Any) -> int:
             rec.pump()
             time.sleep(0.002)
         result = rec.result(wall_time=wall)
-        write_run(Path(args.out), result, scn.to_dict(), scn.seed, {**meta, "recorder": rec.meta()})
+        write_run(Path(args.out), result, scn.to_dict(), scn.seed,
+                  {**meta, "recorder": {**rec.meta(), "gate": tr.gate.report()}})  # fmt: skip
         return 0
     except KeyboardInterrupt:
         return 130
@@ -625,7 +688,7 @@ def node_main(args: Any) -> int:
 
     if getattr(args, "ros2", False) and (args.lockstep or args.initial_pose is not None):
         raise UsageError("--ros2 drives a real robot in wall-clock time: drop --lockstep and --initial-pose")
-    tr: Any = _peer_process(args, args.id, lease_ms=args.lease_ms)
+    tr: Any = _peer_process(args, args.id, key, lease_ms=args.lease_ms)
     ros: Any = None
     try:
         drop_p = _drop(args.drop, setup)

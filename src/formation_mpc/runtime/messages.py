@@ -25,6 +25,22 @@ Layout (little-endian, ``struct``, no padding)::
 
 A ROUND message is 136 bytes, a POSE message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes.
 
+Two ways to authenticate, told apart by the version byte:
+
+* **team key** (version 2, the layout above): one tag under one key every member holds. Any key holder can
+  sign as any member; used where all members share one process anyway (`launch --transport inproc`, tests).
+* **per-member keys** (version 3): the same header and bodies, then one 16-byte tag *per receiving member*::
+
+      trailer 16 B × (M − 1)     for each member r ≠ sender, in ascending id order:
+                                 HMAC-SHA256(k_{sender,r}, header + body), truncated to 16 bytes
+
+  M is the number of members (the robots and the goal broadcaster), k_{a,b} = HMAC-SHA256(team secret,
+  "fmpc-pair:" + u32 min(a, b) + u32 max(a, b)) the key that only members a and b hold (`MemberKeys`;
+  the team secret itself stays with the launcher). A receiver checks its own tag under the key it shares with
+  the claimed sender: a member cannot sign as another one (it lacks their pair key with the receiver), so the
+  sender id is bound to its keys. With 7 robots and the broadcaster a ROUND message is 120 + 7 × 16 = 232 bytes.
+  A receiver also accepts GOAL only from the goal broadcaster's id (`Decoder(goal_sender=...)`).
+
 Why a 16-byte tag: HMAC-SHA256 truncated to 128 bits is the standard HMAC-SHA-256-128 (RFC 4868; RFC 2104
 sec. 5 and NIST SP 800-107 allow truncation down to half the hash length). An online forger gets one guess
 per message it sends, so the forgery probability 2⁻¹²⁸ per message is far beyond reach, while the truncation
@@ -43,11 +59,17 @@ import math
 import re
 import struct
 import time
-from dataclasses import dataclass, fields
+from collections.abc import Iterable
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 MAGIC = b"FMPC"
-VERSION = 2  # 2: ROUND carries the owner id (flood agreement)
+VERSION = 2  # 2: ROUND carries the owner id (flood agreement); team-key authentication
+#: Version byte of messages under per-member keys (one tag per receiving member, see the module docstring).
+MEMBER_VERSION = 3
+#: Most members (robots plus the goal broadcaster) a team under per-member keys may have: every message carries
+#: a 16-byte tag per member, so 64 members make a ROUND message 1,128 bytes.
+MAX_MEMBERS = 64
 #: Length of the HMAC-SHA256 tag carried in the trailer (truncated, see the module docstring).
 MAC_BYTES = 16
 #: Shortest accepted team key: 128 bits, the tag's security level.
@@ -94,6 +116,10 @@ class Drop(enum.StrEnum):
     OUT_OF_RANGE = "out_of_range"
     STALE = "stale"  # older than max_age_s, or further than max_future_s ahead of the receiver's clock
     REPLAY = "replay"  # sequence not above the last accepted one from that sender (per kind)
+    UNKNOWN_SENDER = "unknown_sender"  # per-member keys: the sender is not a member (or is the receiver itself)
+    NOT_BROADCASTER = "not_broadcaster"  # a GOAL message from anyone but the goal broadcaster
+    WRONG_CHANNEL = "wrong_channel"  # the sender id differs from the one of the key expression it came on
+    RATE_LIMITED = "rate_limited"  # dropped unchecked: its key expression sent more than the transport's limit
 
 
 def check_team_name(team: str) -> str:
@@ -293,46 +319,109 @@ def _unpacked(cls: type, *values: Any) -> Any:
     return msg
 
 
-def _header(kind: Kind, msg: Message) -> bytes:
-    return _HEADER.pack(MAGIC, VERSION, int(kind), msg.team_id, msg.sender, msg.seq, msg.time)
+def _header(kind: Kind, msg: Message, key: bytes | MemberKeys) -> bytes:
+    version = MEMBER_VERSION if isinstance(key, MemberKeys) else VERSION
+    return _HEADER.pack(MAGIC, version, int(kind), msg.team_id, msg.sender, msg.seq, msg.time)
 
 
-def encode_round(msg: RoundMessage, key: bytes) -> bytes:
-    """Returns the ROUND_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+def _seal(msg: Message, signed: bytes, key: bytes | MemberKeys) -> bytes:
+    """`signed` (header + body) followed by its tag(s): one under the team key, or one per receiving member."""
+    if not isinstance(key, MemberKeys):
+        return signed + _mac(check_key(key), signed)
+    if msg.sender != key.me:
+        raise ValueError(f"member {key.me} cannot sign as {msg.sender}: its keys sign its own messages only")
+    return signed + b"".join(_mac(key.pairs[r], signed) for r in key.receivers)
+
+
+@dataclass(frozen=True, eq=False)
+class MemberKeys:
+    """One member's keys under per-member authentication: `me`, the sorted `members` (robots and the goal
+    broadcaster), and `pairs[j]` = k_{me,j}, the key shared with member j only (see the module docstring).
+
+    Make them with `MemberKeys.derive(secret, me, members)` (the launcher, which alone holds the secret);
+    `formation_mpc.runtime.keys` writes and reads them as a member's key file.
+    """
+
+    me: int
+    members: tuple[int, ...]
+    pairs: dict[int, bytes]
+
+    def __post_init__(self) -> None:
+        members = tuple(sorted({_uint("member", m, _U32) for m in self.members}))
+        if len(members) != len(self.members):
+            raise ValueError("members must be distinct ids")
+        if not 2 <= len(members) <= MAX_MEMBERS:
+            raise ValueError(f"a team has 2..{MAX_MEMBERS} members under per-member keys, got {len(members)}")
+        if self.me not in members:
+            raise ValueError(f"member {self.me} is not in members {list(members)}")
+        if set(self.pairs) != set(members) - {self.me}:
+            raise ValueError("pairs must hold one key per other member")
+        for k in self.pairs.values():
+            check_key(k)
+        object.__setattr__(self, "members", members)
+        object.__setattr__(self, "receivers", tuple(m for m in members if m != self.me))
+        index = members.index(self.me)
+        # the slot of this member's tag in a message from sender s: its index among the members without s
+        object.__setattr__(self, "slot", {s: index - (1 if s < self.me else 0) for s in members if s != self.me})
+
+    receivers: tuple[int, ...] = field(init=False, repr=False)
+    slot: dict[int, int] = field(init=False, repr=False)
+
+    @classmethod
+    def derive(cls, secret: bytes, me: int, members: Iterable[int]) -> MemberKeys:
+        """The keys of member `me` from the team secret (>= MIN_KEY_BYTES bytes)."""
+        secret = check_key(secret)
+        ids = tuple(sorted(set(members)))
+        return cls(me, ids, {j: pair_key(secret, me, j) for j in ids if j != me})
+
+    @property
+    def trailer_bytes(self) -> int:
+        """Length of the tags of one message: 16 bytes per receiving member."""
+        return MAC_BYTES * (len(self.members) - 1)
+
+
+def pair_key(secret: bytes, a: int, b: int) -> bytes:
+    """k_{a,b} = HMAC-SHA256(secret, "fmpc-pair:" + u32 min + u32 max): the key members a and b share."""
+    lo, hi = sorted((_uint("member", a, _U32), _uint("member", b, _U32)))
+    return hmac.digest(check_key(secret), b"fmpc-pair:" + struct.pack("<II", lo, hi), "sha256")
+
+
+def encode_round(msg: RoundMessage, key: bytes | MemberKeys) -> bytes:
+    """Returns the wire form of `msg` (ROUND_BYTES long under a team key), authenticated under `key`."""
     if not isinstance(msg, RoundMessage):
         raise ValueError(f"encode_round needs a RoundMessage, got {type(msg).__name__}")
-    signed = _header(Kind.ROUND, msg) + _ROUND_BODY.pack(
+    signed = _header(Kind.ROUND, msg, key) + _ROUND_BODY.pack(
         *msg.theta, *msg.leader_pose, *msg.x0, msg.cycle, msg.round_index, msg.owner
     )
-    return signed + _mac(check_key(key), signed)
+    return _seal(msg, signed, key)
 
 
-def encode_pose(msg: PoseMessage, key: bytes) -> bytes:
-    """Returns the POSE_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+def encode_pose(msg: PoseMessage, key: bytes | MemberKeys) -> bytes:
+    """Returns the wire form of `msg` (POSE_BYTES long under a team key), authenticated under `key`."""
     if not isinstance(msg, PoseMessage):
         raise ValueError(f"encode_pose needs a PoseMessage, got {type(msg).__name__}")
-    signed = _header(Kind.POSE, msg) + _POSE_BODY.pack(*msg.pose, *msg.inputs)
-    return signed + _mac(check_key(key), signed)
+    signed = _header(Kind.POSE, msg, key) + _POSE_BODY.pack(*msg.pose, *msg.inputs)
+    return _seal(msg, signed, key)
 
 
-def encode_switch(msg: SwitchMessage, key: bytes) -> bytes:
-    """Returns the SWITCH_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+def encode_switch(msg: SwitchMessage, key: bytes | MemberKeys) -> bytes:
+    """Returns the wire form of `msg` (SWITCH_BYTES long under a team key), authenticated under `key`."""
     if not isinstance(msg, SwitchMessage):
         raise ValueError(f"encode_switch needs a SwitchMessage, got {type(msg).__name__}")
-    signed = _header(Kind.SWITCH, msg) + _SWITCH_BODY.pack(*msg.theta, *msg.leader_pose, msg.cost, msg.cycle,
-                                                           msg.waypoint)  # fmt: skip
-    return signed + _mac(check_key(key), signed)
+    signed = _header(Kind.SWITCH, msg, key) + _SWITCH_BODY.pack(*msg.theta, *msg.leader_pose, msg.cost, msg.cycle,
+                                                                msg.waypoint)  # fmt: skip
+    return _seal(msg, signed, key)
 
 
-def encode_goal(msg: GoalMessage, key: bytes) -> bytes:
-    """Returns the GOAL_BYTES-long wire form of `msg`, authenticated under the team `key`."""
+def encode_goal(msg: GoalMessage, key: bytes | MemberKeys) -> bytes:
+    """Returns the wire form of `msg` (GOAL_BYTES long under a team key), authenticated under `key`."""
     if not isinstance(msg, GoalMessage):
         raise ValueError(f"encode_goal needs a GoalMessage, got {type(msg).__name__}")
-    signed = _header(Kind.GOAL, msg) + _GOAL_BODY.pack(msg.cycle, msg.waypoint, int(msg.reached))
-    return signed + _mac(check_key(key), signed)
+    signed = _header(Kind.GOAL, msg, key) + _GOAL_BODY.pack(msg.cycle, msg.waypoint, int(msg.reached))
+    return _seal(msg, signed, key)
 
 
-def encode(msg: Message, key: bytes) -> bytes:
+def encode(msg: Message, key: bytes | MemberKeys) -> bytes:
     """Returns the wire form of any message (dispatching to `encode_round`, `encode_pose`, ...)."""
     if isinstance(msg, RoundMessage):
         return encode_round(msg, key)
@@ -406,15 +495,169 @@ def _pose_in_range(pose: tuple[float, ...], lim: Limits) -> bool:
     return abs(pose[0]) <= lim.world_bound and abs(pose[1]) <= lim.world_bound and abs(pose[2]) <= lim.angle_bound
 
 
-_LENGTHS = {Kind.ROUND: ROUND_BYTES, Kind.POSE: POSE_BYTES, Kind.SWITCH: SWITCH_BYTES, Kind.GOAL: GOAL_BYTES}
+#: Length of header + body per kind (the tags follow).
+_SIGNED = {
+    Kind.ROUND: HEADER_BYTES + _ROUND_BODY.size,
+    Kind.POSE: HEADER_BYTES + _POSE_BODY.size,
+    Kind.SWITCH: HEADER_BYTES + _SWITCH_BODY.size,
+    Kind.GOAL: HEADER_BYTES + _GOAL_BODY.size,
+}
+_KIND_OF = {int(k): k for k in Kind}
+
+
+class _Authenticator:
+    """The checks up to and including the tag, shared by `Gate` (receiving thread) and `Decoder`."""
+
+    def __init__(self, team: str | int, key: bytes | MemberKeys, goal_sender: int | None) -> None:
+        self.team_id = team_id(team)
+        if isinstance(key, MemberKeys):
+            self._member: MemberKeys | None = key
+            self._key = b""
+            self._version = MEMBER_VERSION
+            trailer = key.trailer_bytes
+        else:
+            self._member = None
+            self._key = check_key(key)
+            self._version = VERSION
+            trailer = MAC_BYTES
+        self._trailer = trailer
+        self._lengths = {k: n + trailer for k, n in _SIGNED.items()}
+        self.goal_sender = None if goal_sender is None else _uint("goal_sender", goal_sender, _U32)
+
+    def check(self, buf: bytes, channel: int | None) -> tuple[Kind, int] | Drop:
+        """(kind, sender) of an authentic message of this team, or the Drop reason; `channel`: the sender id of
+        the key expression it arrived on (None: not known)."""
+        if len(buf) < HEADER_BYTES + MAC_BYTES:
+            return Drop.BAD_LENGTH
+        magic, version, kind_byte, team, sender = _PREFIX.unpack_from(buf)
+        if magic != MAGIC:
+            return Drop.BAD_MAGIC
+        if version != self._version:
+            return Drop.BAD_VERSION
+        kind = _KIND_OF.get(kind_byte)
+        if kind is None:
+            return Drop.BAD_KIND
+        if len(buf) != self._lengths[kind]:
+            return Drop.BAD_LENGTH
+        if team != self.team_id:
+            return Drop.WRONG_TEAM
+        if channel is not None and sender != channel:
+            return Drop.WRONG_CHANNEL
+        if kind is Kind.GOAL and self.goal_sender is not None and sender != self.goal_sender:
+            return Drop.NOT_BROADCASTER
+        n = _SIGNED[kind]
+        member = self._member
+        if member is None:
+            ok = hmac.compare_digest(_mac(self._key, buf[:n]), buf[n:])
+        else:
+            slot = member.slot.get(sender)
+            if slot is None:
+                return Drop.UNKNOWN_SENDER
+            at = n + MAC_BYTES * slot
+            ok = hmac.compare_digest(_mac(member.pairs[sender], buf[:n]), buf[at : at + MAC_BYTES])
+        return (kind, sender) if ok else Drop.BAD_MAC
+
+
+_PREFIX = struct.Struct("<4sBBII")
+
+
+#: Rejections per second at which a `Gate` reports a flood.
+FLOOD_RATE = 200.0
+
+
+class Gate:
+    """The check a transport runs on its receiving thread before a message takes an inbox slot: the layout, the
+    team, the sender bound to the key expression it came on, GOAL only from the goal broadcaster, and the tag
+    (about 2 µs). Replays, staleness and value ranges are left to the `Decoder` that reads the inbox.
+
+    `admit(data, channel)` is True for an authentic message (then `last_heard[sender]` is its arrival time);
+    `rejected` counts the others per `Drop` reason (a transport adds its RATE_LIMITED drops). A flood: more than
+    flood_rate rejections within one second; `floods` counts such seconds, `peak_rate` is the highest rate seen,
+    and `on_flood(rate)` (if given) is called once when a flood begins (e.g. to print a warning).
+    kinds: the kinds this receiver uses; others are dropped unchecked and counted in `ignored`, not as rejections
+    (a recorder needs no ROUND).
+    """
+
+    def __init__(
+        self,
+        team: str | int,
+        key: bytes | MemberKeys,
+        *,
+        goal_sender: int | None = None,
+        kinds: Iterable[Kind] | None = None,
+        flood_rate: float = FLOOD_RATE,
+        on_flood: Any = None,
+        clock: Any = time.monotonic,
+    ) -> None:
+        self._auth = _Authenticator(team, key, goal_sender)
+        self._kinds = None if kinds is None else frozenset(int(k) for k in kinds)
+        self.flood_rate = float(flood_rate)
+        self.on_flood = on_flood
+        self._clock = clock
+        self.rejected: dict[Drop, int] = dict.fromkeys(Drop, 0)
+        self.admitted = 0
+        self.ignored = 0
+        self.last_heard: dict[int, float] = {}
+        self.floods = 0
+        self.peak_rate = 0.0
+        self._window_start = clock()
+        self._window_count = 0
+        self._flooding = False
+
+    def reject(self, reason: Drop) -> None:
+        """Count one rejection (also used by the transport for what it drops before `admit`)."""
+        self.rejected[reason] += 1
+        now = self._clock()
+        if now - self._window_start >= 1.0:
+            rate = self._window_count / (now - self._window_start)
+            self._window_start, self._window_count = now, 0
+            self._flooding = False
+            self.peak_rate = max(self.peak_rate, rate)
+        self._window_count += 1
+        if self._window_count > self.flood_rate and not self._flooding:
+            self._flooding = True
+            self.floods += 1
+            self.peak_rate = max(self.peak_rate, float(self._window_count))
+            if self.on_flood is not None:
+                self.on_flood(self._window_count)
+
+    def admit(self, data: bytes, channel: int | None = None) -> bool:
+        """True if `data` is an authentic message of the team (from `channel`'s sender if given)."""
+        if self._kinds is not None and len(data) > 5 and data[5] not in self._kinds:
+            self.ignored += 1
+            return False
+        got = self._auth.check(data, channel)
+        if isinstance(got, Drop):
+            self.reject(got)
+            return False
+        self.admitted += 1
+        self.last_heard[got[1]] = self._clock()
+        return True
+
+    def total_rejected(self) -> int:
+        """All rejections so far."""
+        return sum(self.rejected.values())
+
+    def report(self) -> dict[str, Any]:
+        """The counters as a JSON-able dict: rejected per reason (non-zero only), admitted, floods, peak rate."""
+        span = self._clock() - self._window_start
+        current = self._window_count / span if span >= 1.0 else float(self._window_count)
+        return {
+            "rejected": {str(k): v for k, v in self.rejected.items() if v},
+            "admitted": self.admitted,
+            "ignored": self.ignored,
+            "floods": self.floods,
+            "peak_rejected_per_s": round(max(self.peak_rate, current), 1),
+        }
 
 
 class Decoder:
     """Authenticates, validates and de-duplicates the messages of one team; never raises in `decode`.
 
-    team: the team name or u32 id; key: the team key (>= MIN_KEY_BYTES bytes);
+    team: the team name or u32 id; key: the team key (>= MIN_KEY_BYTES bytes) or this member's `MemberKeys`;
     max_age_s: largest accepted age `now − msg.time` [s]; limits: plausibility bounds (default `Limits()`);
-    max_future_s: largest accepted lead `msg.time − now` [s] (clock skew), default max_age_s.
+    max_future_s: largest accepted lead `msg.time − now` [s] (clock skew), default max_age_s;
+    goal_sender: accept GOAL messages only from this id (None: from anyone who authenticates).
 
     `drops` counts rejections per `Drop` reason, `accepted` the messages returned.
     """
@@ -422,14 +665,15 @@ class Decoder:
     def __init__(
         self,
         team: str | int,
-        key: bytes,
+        key: bytes | MemberKeys,
         max_age_s: float,
         limits: Limits | None = None,
         *,
         max_future_s: float | None = None,
+        goal_sender: int | None = None,
     ) -> None:
-        self.team_id = team_id(team)
-        self._key = check_key(key)
+        self._auth = _Authenticator(team, key, goal_sender)
+        self.team_id = self._auth.team_id
         if not (isinstance(max_age_s, int | float) and math.isfinite(max_age_s) and max_age_s > 0):
             raise ValueError(f"max_age_s must be a finite number of seconds > 0, got {max_age_s!r}")
         self.max_age_s = float(max_age_s)
@@ -463,29 +707,16 @@ class Decoder:
 
         data: the received bytes (bytes, bytearray or memoryview; anything else is BAD_LENGTH);
         now: the receiver's time [s] on the team's shared clock. The replay window of the sender is advanced
-        only after the MAC and every value check passed.
+        only after the tag and every value check passed.
         """
         if not isinstance(data, bytes | bytearray | memoryview):
             return self._drop(Drop.BAD_LENGTH)
         buf = bytes(data)
-        if len(buf) < HEADER_BYTES + MAC_BYTES:
-            return self._drop(Drop.BAD_LENGTH)
-        magic, version, kind_byte, team, sender, seq, t = _HEADER.unpack_from(buf)
-        if magic != MAGIC:
-            return self._drop(Drop.BAD_MAGIC)
-        if version != VERSION:
-            return self._drop(Drop.BAD_VERSION)
-        if kind_byte not in _LENGTHS:
-            return self._drop(Drop.BAD_KIND)
-        kind = Kind(kind_byte)
-        expected = _LENGTHS[kind]
-        if len(buf) != expected:
-            return self._drop(Drop.BAD_LENGTH)
-        if team != self.team_id:
-            return self._drop(Drop.WRONG_TEAM)
-        signed, tag = buf[:-MAC_BYTES], buf[-MAC_BYTES:]
-        if not hmac.compare_digest(_mac(self._key, signed), tag):
-            return self._drop(Drop.BAD_MAC)
+        got = self._auth.check(buf, None)
+        if isinstance(got, Drop):
+            return self._drop(got)
+        kind, sender = got
+        _, _, _, team, _, seq, t = _HEADER.unpack_from(buf)
 
         lim = self.limits
         msg: Message

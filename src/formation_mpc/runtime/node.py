@@ -46,6 +46,7 @@ from formation_mpc.runtime.messages import (
     Drop,
     GoalMessage,
     Limits,
+    MemberKeys,
     PoseMessage,
     RoundMessage,
     SequenceCounter,
@@ -86,7 +87,8 @@ def runtime_support(setup: TeamSetup, *, lockstep: bool = False) -> None:
                          "and restart nodes instead: `formation-mpc node --rejoin`)")  # fmt: skip
 
 
-def team_decoder(setup: TeamSetup, team: str, key: bytes, *, lockstep: bool, max_age_cycles: float) -> Decoder:
+def team_decoder(setup: TeamSetup, team: str, key: bytes | MemberKeys, *, lockstep: bool,
+                 max_age_cycles: float) -> Decoder:  # fmt: skip
     """The `Decoder` of a team member or listener: plausibility bounds from the team's limits (10× the largest
     v_max / ω_max, plus 10), messages up to max_age_cycles δ_execute old and one δ_execute early (clock skew);
     in lock-step mode time is simulated, so age is not checked."""
@@ -94,8 +96,8 @@ def team_decoder(setup: TeamSetup, team: str, key: bytes, *, lockstep: bool, max
                     omega_max=float(np.max(setup.limits[:, 3])) * 10 + 10)  # fmt: skip
     delta = setup.mpc.delta_execute
     if lockstep:
-        return Decoder(team, key, 1e9, limits, max_future_s=1e9)
-    return Decoder(team, key, max_age_cycles * delta, limits, max_future_s=delta)
+        return Decoder(team, key, 1e9, limits, max_future_s=1e9, goal_sender=BROADCASTER_ID)
+    return Decoder(team, key, max_age_cycles * delta, limits, max_future_s=delta, goal_sender=BROADCASTER_ID)
 
 
 class NodeError(RunError):
@@ -155,7 +157,7 @@ class Node:
         setup: TeamSetup,
         agent_id: int,
         transport: Transport,
-        key: bytes,
+        key: bytes | MemberKeys,
         team: str = "team",
         *,
         lockstep: bool = True,
@@ -527,6 +529,9 @@ class Node:
             pass
         t = self.cycle * self.setup.mpc.delta_execute
         self._publish_pose(t, self.robot.pose(), np.zeros(2))
+        gate = getattr(getattr(self.transport, "inner", self.transport), "gate", None)
+        if gate is not None:  # what the transport rejected before queueing (forgeries, floods)
+            self.log({"event": "gate", **gate.report(), "wall": self.clock()})
         self.log({"event": "done", "cycle": self.cycle, "drops": {str(k): v for k, v in self.decoder.drops.items()},
                   "missing": self.stats.missing, "rounds": self.stats.rounds, "wall": self.clock()})  # fmt: skip
 
@@ -539,7 +544,7 @@ class GoalBroadcaster:
     reports `reached`.
     """
 
-    def __init__(self, setup: TeamSetup, transport: Transport, key: bytes, team: str = "team") -> None:
+    def __init__(self, setup: TeamSetup, transport: Transport, key: bytes | MemberKeys, team: str = "team") -> None:
         self.setup = setup
         self.transport = transport
         self.key = key

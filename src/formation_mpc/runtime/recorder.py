@@ -25,7 +25,7 @@ from formation_mpc.formation import desired_points
 from formation_mpc.metrics import min_separation
 from formation_mpc.obstacles import clearance
 from formation_mpc.result import RunResult
-from formation_mpc.runtime.messages import Drop, GoalMessage, PoseMessage, SwitchMessage, encode
+from formation_mpc.runtime.messages import Drop, GoalMessage, MemberKeys, PoseMessage, SwitchMessage, encode
 from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster, team_decoder
 from formation_mpc.runtime.transport import Transport
 from formation_mpc.setup import TeamSetup
@@ -44,7 +44,7 @@ class Recorder:
         self,
         setup: TeamSetup,
         transport: Transport,
-        key: bytes,
+        key: bytes | MemberKeys,
         team: str = "team",
         *,
         lockstep: bool = True,

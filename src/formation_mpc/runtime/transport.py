@@ -1,8 +1,11 @@
 """The transport protocol a robot node talks through, an in-process bus, and a fault-injection wrapper.
 
-A transport moves opaque byte strings (the authenticated messages of `messages`) between the nodes of one
-team and reports which peers are alive. It does not decode, authenticate or order anything: a node feeds
-`receive()` into its `messages.Decoder`. Peers are identified by their agent id (u32).
+A transport moves byte strings (the authenticated messages of `messages`) between the nodes of one team and
+reports which peers are alive. Given a `messages.Gate`, it authenticates every message on its receiving side
+before the message takes a slot in the inbox (so forgeries cost a tag check, not a slot); it does not decode or
+order anything: a node feeds `receive()` into its `messages.Decoder`. The inbox is bounded *per sender*, so one
+sender (even an authentic one) that floods loses its own oldest messages, not the others'. Peers are identified
+by their agent id (u32).
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 from formation_mpc.errors import RunError
+from formation_mpc.runtime.messages import Gate
 
-#: Messages a transport buffers between two `receive()` calls before dropping the oldest.
-DEFAULT_MAX_QUEUE = 4096
+#: Messages a transport buffers per sender between two `receive()` calls before dropping that sender's oldest.
+DEFAULT_MAX_QUEUE = 1024
 
 
 class TransportError(RunError):
@@ -65,24 +69,34 @@ def check_agent_id(agent_id: object) -> int:
 
 
 class _Inbox:
-    """A bounded FIFO that drops its oldest entry when full, counting what it dropped."""
+    """Bounded FIFOs, one per sender, each dropping its oldest entry when full (counted in `overflowed`);
+    `drain` returns everything in arrival order."""
 
     def __init__(self, max_queue: int) -> None:
         if isinstance(max_queue, bool) or not isinstance(max_queue, int) or max_queue < 1:
             raise ValueError(f"max_queue must be an integer >= 1, got {max_queue!r}")
-        self.items: deque[bytes] = deque()
+        self.queues: dict[int, deque[tuple[int, bytes]]] = {}
         self.max_queue = max_queue
         self.overflowed = 0
+        self._order = itertools.count()
 
-    def put(self, data: bytes) -> None:
-        if len(self.items) >= self.max_queue:
-            self.items.popleft()
+    def put(self, data: bytes, sender: int = -1) -> None:
+        q = self.queues.get(sender)
+        if q is None:
+            q = self.queues[sender] = deque()
+        if len(q) >= self.max_queue:
+            q.popleft()
             self.overflowed += 1
-        self.items.append(data)
+        q.append((next(self._order), data))
 
     def drain(self) -> list[bytes]:
-        out = list(self.items)
-        self.items.clear()
+        if not self.queues:
+            return []
+        if len(self.queues) == 1:
+            out = [d for _, d in next(iter(self.queues.values()))]
+        else:
+            out = [d for _, d in heapq.merge(*self.queues.values())]
+        self.queues.clear()
         return out
 
 
@@ -115,13 +129,16 @@ class InProcBus:
         self._inboxes: dict[int, _Inbox] = {}
         self._connections = itertools.count()
 
-    def connect(self, agent_id: int) -> Transport:
-        """Returns a transport for node `agent_id`, now alive for every other node; ValueError if already alive."""
+    def connect(self, agent_id: int, gate: Gate | None = None) -> Transport:
+        """Returns a transport for node `agent_id`, now alive for every other node; ValueError if already alive.
+
+        gate: authenticates what this node receives before it is queued (`messages.Gate`; the bus's channel of a
+        message is its publisher's id, as a Zenoh key expression names its agent)."""
         check_agent_id(agent_id)
         with self._lock:
             if agent_id in self._members:
                 raise ValueError(f"agent {agent_id} is already connected to this bus: kill or close it first")
-            node = InProcTransport(self, agent_id)
+            node = InProcTransport(self, agent_id, gate)
             self._members[agent_id] = node
             self._inboxes[agent_id] = _Inbox(self.max_queue)
             generation = next(self._connections)
@@ -154,9 +171,12 @@ class InProcBus:
         with self._lock:
             if self._members.get(node.agent_id) is not node:
                 return
+            sender = node.agent_id
             for agent_id, inbox in self._inboxes.items():
-                if agent_id != node.agent_id:
-                    inbox.put(data)
+                if agent_id != sender:
+                    gate = self._members[agent_id].gate
+                    if gate is None or gate.admit(data, sender):
+                        inbox.put(data, sender)
 
     def _drain(self, node: InProcTransport) -> list[bytes]:
         with self._lock:
@@ -174,9 +194,10 @@ class InProcBus:
 class InProcTransport:
     """One node's `Transport` on an `InProcBus` (create it with `bus.connect(agent_id)`)."""
 
-    def __init__(self, bus: InProcBus, agent_id: int) -> None:
+    def __init__(self, bus: InProcBus, agent_id: int, gate: Gate | None = None) -> None:
         self._bus = bus
         self._agent_id = agent_id
+        self.gate = gate
 
     @property
     def agent_id(self) -> int:

@@ -6,9 +6,18 @@ Key expressions (team names are restricted to ``[A-Za-z0-9_-]``, see `messages.c
     fmpc/<team>/agent/<id>/pose     POSE messages of agent <id>
     fmpc/<team>/alive/<id>          liveliness token of agent <id>
 
-The key expressions carry no authority: the sender that counts is the one inside the authenticated message.
-Liveliness tokens are not authenticated either: a node should treat a peer as a neighbour only once it has
-also received authentic messages from it.
+Three layers keep others out (docs/security.md):
+
+* **link**: with `LinkCredentials` every session requires Zenoh's user/password authentication of each peer
+  against the team's users file, so a process without the team's credentials cannot open a link to any member
+  and nothing it publishes reaches them;
+* **receiving thread**: each key expression may deliver at most `KEY_RATE` messages per second (burst
+  `KEY_BURST`), the rest is dropped before it is even copied; then a `messages.Gate` checks the layout, that the
+  sender inside the message is the one of the key expression, and the tag, before the message takes a slot in
+  the (per-sender bounded) inbox;
+* **liveliness**: a token alone does not keep a peer alive. With peer_ttl_s, once this node has started
+  publishing, a peer counts as alive only while authentic messages from it arrived within peer_ttl_s (or its
+  token appeared within that time): a token kept up by someone else for a dead robot expires.
 
 Defaults are for local runs: peer mode, explicit endpoints, multicast scouting off (Zenoh turns it on by
 default and its default listener binds every interface).
@@ -18,8 +27,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import socket
 import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -27,7 +38,8 @@ from typing import Any
 import zenoh
 
 from formation_mpc.errors import UsageError
-from formation_mpc.runtime.messages import check_team_name
+from formation_mpc.runtime.keys import LinkCredentials
+from formation_mpc.runtime.messages import Drop, Gate, check_team_name
 from formation_mpc.runtime.transport import DEFAULT_MAX_QUEUE, TransportError, _Inbox, check_agent_id
 
 #: Payloads longer than this are discarded in the Zenoh callback, before they are copied (messages are 136 B at most).
@@ -35,6 +47,10 @@ MAX_PAYLOAD_BYTES = 1024
 #: Link lease of a node's session [ms]. A killed process is seen gone at once (its sockets close); a hung one,
 #: or one cut off the network, only when its lease expires: Zenoh's 10 s default is too slow for a formation.
 DEFAULT_LEASE_MS = 1000
+#: Most messages per second one key expression may deliver to a node (an agent sends about 110: a ROUND per
+#: round, its POSE, SWITCH; the goal broadcaster 3), and the burst allowed above that rate.
+KEY_RATE = 1000.0
+KEY_BURST = 500.0
 
 
 def round_key(team: str, agent_id: int | str) -> str:
@@ -89,6 +105,7 @@ def zenoh_config(
     *,
     mode: str | None = None,
     config_file: str | Path | None = None,
+    credentials: LinkCredentials | None = None,
 ) -> zenoh.Config:
     """Returns the session configuration used by `ZenohTransport` (peer mode unless `mode` says otherwise).
 
@@ -98,7 +115,9 @@ def zenoh_config(
     10 s; a crashed process on the same host is seen at once because its sockets close); mode: "peer",
     "client" (all traffic through the router it connects to) or "router"; config_file: a Zenoh JSON5 config
     file as the base (e.g. TLS, interfaces, a router list): then only the settings given here replace its own
-    (an endpoint list only when non-empty, multicast only when True, mode only when given).
+    (an endpoint list only when non-empty, multicast only when True, mode only when given); credentials: this
+    member's user and password, and the users file every peer is checked against (Zenoh "usrpwd"
+    authentication: a peer without valid credentials gets no session).
     """
     listen = [] if listen_endpoint is None else [_check_endpoint("listen_endpoint", listen_endpoint)]
     if isinstance(connect_endpoints, str):
@@ -129,6 +148,9 @@ def zenoh_config(
         if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
             raise ValueError(f"lease_ms must be an integer number of milliseconds >= 100, got {lease_ms!r}")
         conf.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    if credentials is not None:
+        auth = {"user": credentials.user, "password": credentials.password, "dictionary_file": credentials.users_file}
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     return conf
 
 
@@ -142,7 +164,13 @@ class ZenohTransport:
     (oldest dropped when full, counted in `overflowed`); block: publish with Zenoh's BLOCK congestion control
     (a full send queue waits instead of dropping the sample: lock-step runs, where every message is a tick of
     the barrier and a lost POSE is a hole in the record) instead of DROP (real time: a late θ is worth less
-    than the next one); mode, config_file: see `zenoh_config` (multi-host runs).
+    than the next one); mode, config_file: see `zenoh_config` (multi-host runs);
+    gate: authenticates every message on the receiving thread before it is queued (its
+    counters report forgeries and floods); peer_ttl_s: how long a peer stays alive without authentic messages
+    once this node publishes (None: liveliness tokens alone); credentials: see `zenoh_config`;
+    key_rate, key_burst: the per-key-expression rate limit [messages/s] and its burst (math.inf: none). The
+    limit cannot tell a flood from the authentic messages on the same key expression: a flood on robot j's key
+    expression silences j at this node (not the team); lock-step runs, where every message is needed, use none.
 
     Subscriber callbacks run on Zenoh threads and only append to a locked queue. Own messages are ignored.
     Raises TransportError if the session cannot be opened (e.g. the listen port is taken).
@@ -162,6 +190,11 @@ class ZenohTransport:
         block: bool = False,
         mode: str | None = None,
         config_file: str | Path | None = None,
+        gate: Gate | None = None,
+        peer_ttl_s: float | None = None,
+        credentials: LinkCredentials | None = None,
+        key_rate: float = KEY_RATE,
+        key_burst: float = KEY_BURST,
     ) -> None:
         self.team = check_team_name(team)
         self._agent_id = check_agent_id(agent_id)
@@ -172,7 +205,22 @@ class ZenohTransport:
         self._closed = False
         self._arrived = threading.Event()  # set by the callbacks: `wait` sleeps until something happens
         self.oversized = 0
-        conf = zenoh_config(listen_endpoint, connect_endpoints, multicast, lease_ms, mode=mode, config_file=config_file)
+        self.gate = gate
+        self.peer_ttl_s = peer_ttl_s
+        self._token_since: dict[int, float] = {}
+        self._active_since: float | None = None
+        self._key_rate, self._key_burst = float(key_rate), float(key_burst)
+        self._buckets: dict[str, list[float]] = {}  # key expression -> [tokens, last refill time]
+        self.rate_limited = 0
+        conf = zenoh_config(
+            listen_endpoint,
+            connect_endpoints,
+            multicast,
+            lease_ms,
+            mode=mode,
+            config_file=config_file,
+            credentials=credentials,
+        )
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as exc:
@@ -217,18 +265,38 @@ class ZenohTransport:
     # -- Zenoh threads -----------------------------------------------------------------------------------------
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        parts = str(sample.key_expr).split("/")
+        key = str(sample.key_expr)
+        parts = key.split("/")
         if len(parts) == 5 and parts[3] == self._own_chunk:
             return
-        payload = sample.payload
-        if len(payload) > MAX_PAYLOAD_BYTES:
-            with self._lock:
-                self.oversized += 1
-            return
-        data = payload.to_bytes()
+        channel = int(parts[3]) if len(parts) == 5 and parts[3].isdecimal() else -1
+        now = time.monotonic()
         with self._lock:
-            if not self._closed:
-                self._inbox.put(data)
+            if self._closed:
+                return
+            bucket = self._buckets.get(key) if self._key_rate != math.inf else [2.0, now]
+            if bucket is None:
+                if len(self._buckets) > 4096:  # bounded: a flood over fresh key expressions resets the table
+                    self._buckets.clear()
+                bucket = self._buckets[key] = [self._key_burst, now]
+            bucket[0] = min(self._key_burst, bucket[0] + (now - bucket[1]) * self._key_rate)
+            bucket[1] = now
+            if bucket[0] < 1.0:
+                self.rate_limited += 1
+                if self.gate is not None:
+                    self.gate.reject(Drop.RATE_LIMITED)
+                return
+            bucket[0] -= 1.0
+            payload = sample.payload
+            if len(payload) > MAX_PAYLOAD_BYTES:
+                self.oversized += 1
+                if self.gate is not None:
+                    self.gate.reject(Drop.BAD_LENGTH)
+                return
+            data = payload.to_bytes()
+            if self.gate is not None and not self.gate.admit(data, channel if channel >= 0 else None):
+                return
+            self._inbox.put(data, channel)
         self._arrived.set()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -243,6 +311,7 @@ class ZenohTransport:
                 return
             if sample.kind == zenoh.SampleKind.PUT:
                 self._peers.add(peer)
+                self._token_since[peer] = time.monotonic()
             else:
                 self._peers.discard(peer)
         self._arrived.set()
@@ -252,6 +321,8 @@ class ZenohTransport:
     def _put(self, publisher: zenoh.Publisher, data: bytes) -> None:
         if self._closed:
             return
+        if self._active_since is None:
+            self._active_since = time.monotonic()
         try:
             publisher.put(bytes(data))
         except zenoh.ZError:
@@ -270,7 +341,14 @@ class ZenohTransport:
 
     def alive_peers(self) -> set[int]:
         with self._lock:
-            return set(self._peers)
+            if self.peer_ttl_s is None or self._active_since is None:
+                return set(self._peers)
+            now = time.monotonic()
+            heard = self.gate.last_heard if self.gate is not None else {}
+            since = self._active_since
+            return {p for p in self._peers
+                    if now - max(heard.get(p, -math.inf), self._token_since.get(p, -math.inf), since)
+                    <= self.peer_ttl_s}  # fmt: skip
 
     def wait(self, timeout_s: float) -> None:
         """Blocks until a message arrived or a peer joined/left since the last `wait`, or timeout_s [s] passed.
