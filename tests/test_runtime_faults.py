@@ -202,19 +202,19 @@ def test_launch_ctrl_c_stops_every_process_it_started(tmp_path: Path) -> None:
     launcher = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         assert _poll(lambda: _started(out, 3), 90.0), "the nodes did not start"
-        children = _procs_mentioning(str(out / "team.key"))
+        children = _procs_mentioning(str(out / "keys"))
         assert len(children) == 4  # 3 nodes and the recorder
         os.kill(launcher.pid, signal.SIGINT)
         launcher.wait(timeout=30)
         assert launcher.returncode == 130
-        assert _poll(lambda: not _procs_mentioning(str(out / "team.key")), 10.0)
+        assert _poll(lambda: not _procs_mentioning(str(out / "keys")), 10.0)
     finally:
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait(timeout=10)
         if launcher.stderr is not None:
             launcher.stderr.close()
-        for pid in _procs_mentioning(str(out / "team.key")):
+        for pid in _procs_mentioning(str(out / "keys")):
             os.kill(pid, signal.SIGKILL)
 
 
@@ -231,9 +231,9 @@ def test_launch_failure_stops_every_process_it_started(tmp_path: Path) -> None:
         launch_zenoh("paper-line", ["agents.count=3", "formation.count=3", "world.duration=30"], tmp_path,
                      ready_timeout_s=90, timeout_s=60, during=during)  # fmt: skip
     try:
-        assert not _procs_mentioning(str(tmp_path / "team.key"))
+        assert not _procs_mentioning(str(tmp_path / "keys"))
     finally:
-        for pid in _procs_mentioning(str(tmp_path / "team.key")):
+        for pid in _procs_mentioning(str(tmp_path / "keys")):
             os.kill(pid, signal.SIGKILL)
 
 

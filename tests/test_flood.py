@@ -1,0 +1,121 @@
+"""A flood during a real-time run (loopback only, every loop bounded): a local process sends forged messages on
+the team's key expressions as fast as it can while `launch` runs the short paper-line path in wall-clock time.
+
+* Without the team's link credentials (a keyless process) it gets no session: none of its messages reaches a
+  member, and the run keeps the undisturbed run's result (formation error within 2x).
+* With the link credentials but not the message keys (an insider link) its forgeries reach every member and are
+  rejected by the gates before queueing, counted, and reported (a warning line per member, the launch summary).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from formation_mpc.runtime.launch import BROADCASTER_ID, ProcessTeam, launch_zenoh
+
+#: The short real-time path of the runtime tests: two waypoints past obstacle gate A (about 10 s simulated).
+RT = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=20.0"]
+
+ROGUE = r"""
+import json, os, signal, sys, time
+import zenoh
+signal.signal(signal.SIGTERM, lambda *a: (_ for _ in ()).throw(KeyboardInterrupt))
+from formation_mpc.runtime.zenoh_transport import pose_key, round_key, zenoh_config
+ports, seconds, ids, creds = json.loads(sys.argv[1]), float(sys.argv[2]), json.loads(sys.argv[3]), sys.argv[4]
+credentials = None
+if creds:
+    from formation_mpc.runtime.keys import link_credentials
+    credentials = link_credentials(creds)
+session = zenoh.open(zenoh_config(None, [f"tcp/127.0.0.1:{p}" for p in ports], credentials=credentials))
+pubs = [session.declare_publisher(k("team", i), express=True, congestion_control=zenoh.CongestionControl.DROP)
+        for i in ids for k in (round_key, pose_key)]
+time.sleep(1.0)
+peers = len(list(session.info.peers_zid()))
+print(json.dumps({"event": "flooding", "peers": peers}), flush=True)
+junk = [b"FMPC\x03\x01" + os.urandom(226) for _ in range(64)]
+sent, t0 = 0, time.monotonic()
+try:
+    while time.monotonic() - t0 < seconds:
+        for pub in pubs:
+            pub.put(junk[sent % 64])
+            sent += 1
+except KeyboardInterrupt:  # the launch is over: report what was sent
+    pass
+elapsed = time.monotonic() - t0
+print(json.dumps({"event": "done", "sent": sent, "seconds": elapsed, "rate": sent / elapsed, "peers": peers}),
+      flush=True)
+session.close()
+"""
+
+
+def _flood(team: ProcessTeam, rogue: list[subprocess.Popen], creds: Path | None, seconds: float) -> None:
+    if rogue:
+        return
+    ids = [*range(team.n), BROADCASTER_ID]
+    cmd = [sys.executable, "-c", ROGUE, json.dumps(team.ports), str(seconds), json.dumps(ids), str(creds or "")]
+    rogue.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+
+
+def _finish(rogue: list[subprocess.Popen]) -> dict:
+    p = rogue[0]
+    try:
+        out, err = p.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, err = p.communicate()
+    lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
+    assert lines, err
+    return lines[-1]
+
+
+def _launch(tmp: Path, creds_of: int | None = None, seconds: float = 0.0):
+    rogue: list[subprocess.Popen] = []
+
+    def during(team: ProcessTeam) -> None:
+        if seconds:
+            _flood(team, rogue, None if creds_of is None else team.key_files[creds_of], seconds)
+
+    try:
+        res = launch_zenoh("paper-line", RT, tmp, ready_timeout_s=90, timeout_s=150, during=during)
+    finally:
+        for p in rogue:
+            if p.poll() is None:
+                p.terminate()
+    return res, (_finish(rogue) if rogue else None)
+
+
+@pytest.mark.network
+def test_a_keyless_flood_at_full_rate_changes_nothing(tmp_path: Path) -> None:
+    calm, _ = _launch(tmp_path / "calm")
+    flooded, rogue = _launch(tmp_path / "flood", seconds=25.0)
+    print("calm", calm.summary["formation_mean_distance_m"], "flooded", flooded.summary["formation_mean_distance_m"],
+          "rogue", rogue)  # fmt: skip
+    assert rogue["rate"] > 5_000  # it did flood (about 50,000 messages/s measured)
+    assert rogue["peers"] == 0  # no member gave it a session
+    assert flooded.security["rejected"] == 0  # so nothing of it arrived anywhere
+    for res in (calm, flooded):
+        assert res.summary["final_waypoint_reached"]
+        assert max(res.summary["max_disagreement_theta"]) < 0.05
+    assert flooded.summary["formation_mean_distance_m"] <= 2.0 * calm.summary["formation_mean_distance_m"]
+
+
+@pytest.mark.network
+def test_a_flood_over_a_team_link_is_rejected_counted_and_reported(tmp_path: Path) -> None:
+    flooded, rogue = _launch(tmp_path / "flood", creds_of=BROADCASTER_ID, seconds=25.0)
+    print("flooded", flooded.summary["formation_mean_distance_m"], "rogue", rogue,
+          {k: v for k, v in flooded.security.items() if k != "members"})  # fmt: skip
+    assert rogue["peers"] > 0  # it has a link this time
+    sec = flooded.security
+    assert sec["rejected"] > 10_000
+    assert sec["floods"] > 0
+    assert sec["peak_rejected_per_s"] > 1_000
+    assert flooded.summary["rejected_messages"] == sec["rejected"]
+    for i in range(7):
+        err = (tmp_path / "flood" / "nodes" / f"node-{i}.err").read_text()
+        assert "warning: flood" in err
+    assert flooded.summary["final_waypoint_reached"]
