@@ -5,7 +5,7 @@ machine from the robots whatever it sends (a flooded run at normal priority, loa
 formation error, the final waypoint missed, with none of its messages delivered).
 
 * Without the team's link credentials (a keyless process) it gets no session: none of its messages reaches a
-  member, and the run stays within the real-time tests' bounds.
+  member; lock-step nodes under such a flood reproduce the simulator exactly.
 * With the link credentials but not the message keys (an insider link) its forgeries reach every member and are
   rejected by the gates before queueing, counted, and reported (a warning line per member, the launch summary).
 """
@@ -94,26 +94,53 @@ def _launch(tmp: Path, creds_of: int | None = None, seconds: float = 0.0):
 
 
 @pytest.mark.network
-def test_a_keyless_flood_at_full_rate_changes_nothing(tmp_path: Path) -> None:
-    """The flooded real-time run keeps the bounds of the real-time runtime tests against the simulator (the
-    final waypoint, the mean formation error within ε/2 = 0.05 m of the simulator's, θ disagreement at the
-    switches below 0.2 on a loaded 2-core machine). Measured against an undisturbed real-time launch of the same
-    path: formation error 0.0063 -> 0.0057 m and 0.0122 -> 0.0196 m (ratio below 2), the rogue sending 200,000
-    to 500,000 messages/s."""
-    from formation_mpc.io import summarize
+def test_a_keyless_flood_at_full_rate_reaches_nobody(tmp_path: Path) -> None:
+    """Real time, the short paper-line path, a keyless process flooding at its full rate the whole run: it gets
+    no session, not one of its messages reaches a member, and the team completes the run. How well the team
+    keeps its formation in real time on this shared 2-core machine depends on the machine's load, not on the
+    flood (measured, flooded vs undisturbed launches: 0.0057 vs 0.0063 m and 0.0196 vs 0.0122 m mean formation
+    error; at load average 13-18 flooded runs also gave 0.14-0.35 m, with the same ~30 % of neighbour messages
+    late at their round deadline as undisturbed runs): the exact claim is the lock-step test below."""
+    flooded, rogue = _launch(tmp_path / "flood", seconds=25.0)
+    s = flooded.summary
+    print("flooded", s["formation_mean_distance_m"], "rogue", rogue)
+    assert rogue["rate"] > 20_000  # it did flood, at its full rate (200,000-800,000 messages/s measured)
+    assert rogue["peers"] == 0  # no member gave it a session
+    assert flooded.security["rejected"] == 0  # so nothing of it arrived anywhere
+    assert all(m["admitted"] > 100 for m in flooded.security["members"].values())  # the team's own traffic did
+    assert s["cycles"] >= 20
+
+
+@pytest.mark.network
+def test_a_keyless_flood_changes_nothing_in_lock_step(tmp_path: Path) -> None:
+    """Lock-step nodes under the same full-rate keyless flood reproduce `simulate` (every sample that arrived to
+    1e-9, every θ): the flood has no effect at all on what the team computes."""
+    import numpy as np
+
     from formation_mpc.scenario import load_scenario
     from formation_mpc.sim import TeamSetup, simulate
 
-    flooded, rogue = _launch(tmp_path / "flood", seconds=25.0)
-    ref = summarize(simulate(TeamSetup.from_scenario(load_scenario("paper-line", RT))))
-    s = flooded.summary
-    print("flooded", s["formation_mean_distance_m"], "simulator", ref["formation_mean_distance_m"], "rogue", rogue)
-    assert rogue["rate"] > 20_000  # it did flood, at its full rate
-    assert rogue["peers"] == 0  # no member gave it a session
-    assert flooded.security["rejected"] == 0  # so nothing of it arrived anywhere
-    assert s["final_waypoint_reached"]
-    assert abs(s["formation_mean_distance_m"] - ref["formation_mean_distance_m"]) < 0.05
-    assert max(s["max_disagreement_theta"]) < 0.2
+    ov = ["agents.count=3", "formation.count=3", "world.duration=1.2"]
+    rogue: list[subprocess.Popen] = []
+
+    def during(team: ProcessTeam) -> None:
+        _flood(team, rogue, None, 30.0)
+
+    try:
+        res = launch_zenoh("paper-line", ov, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=90,
+                           timeout_s=120, during=during)  # fmt: skip
+    finally:
+        for p in rogue:
+            if p.poll() is None:
+                p.terminate()
+    stats = _finish(rogue)
+    assert stats["peers"] == 0
+    assert stats["rate"] > 20_000
+    assert res.security["rejected"] == 0
+    ref = simulate(TeamSetup.from_scenario(load_scenario("paper-line", ov)))
+    assert res.heard.mean() > 0.5
+    np.testing.assert_allclose(res.result.poses[res.heard], ref.poses[res.heard], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.result.theta, ref.theta, rtol=0, atol=1e-9)
 
 
 @pytest.mark.network

@@ -172,10 +172,11 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
     np.testing.assert_allclose(res.result.theta, ref.theta, rtol=0, atol=1e-9)
     gates = res.security["members"]
     # the rogue poses as robot 1 (a transport ignores its own key expressions): robots 0 and 2 see its forgeries
-    assert all(gates[str(i)]["rejected"]["bad_mac"] == sent[0] for i in (0, 2))
+    # (the rogue publishes with DROP congestion control: not every one of its `sent` messages leaves it)
+    assert all(sent[0] // 2 < gates[str(i)]["rejected"]["bad_mac"] <= sent[0] for i in (0, 2))
     assert gates["recorder"]["rejected"] == {}  # the recorder takes no ROUND: ignored unchecked, not rejected
-    assert gates["recorder"]["ignored"] > sent[0]
-    assert res.security["rejected"] == 2 * sent[0]
+    assert gates["recorder"]["ignored"] > sent[0] // 2
+    assert res.security["rejected"] == sum(gates[str(i)]["rejected"]["bad_mac"] for i in (0, 2))
     assert res.security["floods"] >= 2
     assert sum(_done(res, i)["drops"]["bad_mac"] for i in range(3)) == 0  # none reached a decoder
 
