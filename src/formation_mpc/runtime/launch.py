@@ -543,7 +543,7 @@ def peer_endpoints(args: Any) -> tuple[str | None, list[str]]:
 
 #: How long a peer stays alive for a node without authentic messages from it, in wall-clock mode [s] (a robot
 #: publishes every few ms while it runs; a liveliness token alone keeps no robot alive longer).
-PEER_TTL_S = 0.6
+PEER_TTL_S = 0.8
 
 
 def member_gate(key: bytes | MemberKeys, *, recorder: bool = False, name: str = "") -> Gate:
@@ -688,7 +688,8 @@ def node_main(args: Any) -> int:
 
     if getattr(args, "ros2", False) and (args.lockstep or args.initial_pose is not None):
         raise UsageError("--ros2 drives a real robot in wall-clock time: drop --lockstep and --initial-pose")
-    tr: Any = _peer_process(args, args.id, key, lease_ms=args.lease_ms)
+    tr: Any = _peer_process(args, args.id, key, lease_ms=args.lease_ms, announce=False)
+    zenoh_tr = tr
     ros: Any = None
     try:
         drop_p = _drop(args.drop, setup)
@@ -704,6 +705,7 @@ def node_main(args: Any) -> int:
         node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every,
                     log=log_event, wait_s=args.wait, robot=robot, log_poses=True)  # fmt: skip
         warm_up(setup, args.id, node.robot)  # load the compiled kernels before the clock starts
+        zenoh_tr.announce()  # peers see it join now that it can send (liveliness is trusted only with traffic)
         if not args.rejoin:
             end = time.monotonic() + args.wait
             while len(node.alive()) < setup.n_agents - 1:

@@ -17,7 +17,9 @@ Three layers keep others out (docs/security.md):
   the (per-sender bounded) inbox;
 * **liveliness**: a token alone does not keep a peer alive. With peer_ttl_s, once this node has started
   publishing, a peer counts as alive only while authentic messages from it arrived within peer_ttl_s (or its
-  token appeared within that time): a token kept up by someone else for a dead robot expires.
+  token appeared within that time) of the latest sign of life of this node (its last publish) or of any other
+  peer: a token kept up by someone else for a dead robot expires, while a node starved of CPU for a moment
+  does not drop every peer at once.
 
 Defaults are for local runs: peer mode, explicit endpoints, multicast scouting off (Zenoh turns it on by
 default and its default listener binds every interface).
@@ -209,6 +211,7 @@ class ZenohTransport:
         self.peer_ttl_s = peer_ttl_s
         self._token_since: dict[int, float] = {}
         self._active_since: float | None = None
+        self._last_publish = -math.inf
         self._key_rate, self._key_burst = float(key_rate), float(key_burst)
         self._buckets: dict[str, list[float]] = {}  # key expression -> [tokens, last refill time]
         self.rate_limited = 0
@@ -229,6 +232,7 @@ class ZenohTransport:
                 f"(is the port in use? pick free ones with free_loopback_ports)"
             ) from None
         self._entities: list[Any] = []
+        self._token: Any = None
         congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         try:
             self._pub_round = self._session.declare_publisher(
@@ -247,7 +251,7 @@ class ZenohTransport:
                 self._session.liveliness().declare_subscriber(alive_key(team, "*"), self._on_alive, history=True)
             )
             if announce:
-                self._entities.append(self._session.liveliness().declare_token(alive_key(team, agent_id)))
+                self.announce()
         except Exception:
             self.close()
             raise
@@ -255,6 +259,13 @@ class ZenohTransport:
     @property
     def agent_id(self) -> int:
         return self._agent_id
+
+    def announce(self) -> None:
+        """Declare this node's liveliness token (peers see it join); idempotent. A node that must first load its
+        kernels announces itself once ready, so that its token is not up long without its traffic."""
+        if self._token is None and not self._closed:
+            self._token = self._session.liveliness().declare_token(alive_key(self.team, self._agent_id))
+            self._entities.append(self._token)
 
     @property
     def overflowed(self) -> int:
@@ -321,8 +332,9 @@ class ZenohTransport:
     def _put(self, publisher: zenoh.Publisher, data: bytes) -> None:
         if self._closed:
             return
+        self._last_publish = time.monotonic()
         if self._active_since is None:
-            self._active_since = time.monotonic()
+            self._active_since = self._last_publish
         try:
             publisher.put(bytes(data))
         except zenoh.ZError:
@@ -343,11 +355,13 @@ class ZenohTransport:
         with self._lock:
             if self.peer_ttl_s is None or self._active_since is None:
                 return set(self._peers)
-            now = time.monotonic()
             heard = self.gate.last_heard if self.gate is not None else {}
+            # "now" is the latest sign of life of this node (its last publish) or of any peer: a node starved of
+            # CPU, which neither sends nor hears, does not see its peers expire
+            ref = max(self._last_publish, max(heard.values(), default=-math.inf))
             since = self._active_since
             return {p for p in self._peers
-                    if now - max(heard.get(p, -math.inf), self._token_since.get(p, -math.inf), since)
+                    if ref - max(heard.get(p, -math.inf), self._token_since.get(p, -math.inf), since)
                     <= self.peer_ttl_s}  # fmt: skip
 
     def wait(self, timeout_s: float) -> None:
