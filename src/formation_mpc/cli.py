@@ -925,10 +925,11 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     if args.transport == "zenoh":
         _require_extra("zenoh", "runtime", "launch --transport zenoh")
     from formation_mpc.io import check_out_dir, default_out_dir
-    from formation_mpc.scenario import load_scenario
+    from formation_mpc.scenario import check_run_plan, load_scenario
 
     cut = [f"world.duration={args.duration}"] if args.duration else []
     scn = load_scenario(args.scenario, [*args.overrides, *cut])
+    check_run_plan(scn)  # before anything is compiled or started
     if args.out is None:
         args.out = default_out_dir(f"{scn.name}-launch")
     check_out_dir(args.out, args.force)
