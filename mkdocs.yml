@@ -47,7 +47,7 @@ markdown_extensions:
   - pymdownx.superfences
   - pymdownx.highlight
 validation:
-  omitted_files: warn
+  omitted_files: info  # (a page not in the nav is still built and linkable)
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
@@ -58,7 +58,8 @@ nav:
   - The method (math): math.md
   - Python usage: api.md
   - Examples: examples.md
-  - Runtime and security: runtime.md
+  - Runtime: runtime.md
+  - Security model: security.md
   - Reference:
       - Scenario files: scenarios.md
       - Command line: cli.md

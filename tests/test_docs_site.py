@@ -43,8 +43,8 @@ def _text(page: Path) -> str:
 
 
 def test_the_site_builds_strict_with_every_page(site: Path) -> None:
-    for page in ["getting-started", "paper-to-code", "math", "api", "examples", "runtime", "scenarios", "cli",
-                 "api-reference"]:  # fmt: skip
+    for page in ["getting-started", "paper-to-code", "math", "api", "examples", "runtime", "security", "scenarios",
+                 "cli", "api-reference"]:  # fmt: skip
         assert (site / page / "index.html").stat().st_size > 5_000, page
     assert json.loads((site / "scenario.schema.json").read_text()) == json_schema()
     # the README sections the pages include are there, not the placeholder
