@@ -576,10 +576,11 @@ def _add_plot(sub: Any) -> None:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    from formation_mpc.runlog import is_partial
     from formation_mpc.viz.paper import plot_run
 
     files = plot_run(args.run_dir, args.out, fmt=args.format, dpi=args.dpi)
-    print("wrote " + ", ".join(str(f) for f in files))
+    print("wrote " + ", ".join(str(f) for f in files) + (" (of a partial run)" if is_partial(args.run_dir) else ""))
     return 0
 
 
@@ -609,7 +610,10 @@ def _cmd_animate(args: argparse.Namespace) -> int:
 
     out = args.out if args.out is not None else args.run_dir / f"run.{args.fmt}"
     path, n = animate_run(args.run_dir, out, fmt=args.fmt, fps=args.fps, max_frames=args.max_frames, dpi=args.dpi)
-    print(f"wrote {path} ({n} frames at {args.fps} fps)")
+    from formation_mpc.runlog import is_partial
+
+    partial = ", of a partial run" if is_partial(args.run_dir) else ""
+    print(f"wrote {path} ({n} frames at {args.fps} fps{partial})")
     return 0
 
 
@@ -962,7 +966,10 @@ def _cmd_launch(args: argparse.Namespace) -> int:
             finally:
                 status.close()
     except KeyboardInterrupt:
-        print("formation-mpc launch: interrupted; every process it started was stopped", file=sys.stderr)
+        from formation_mpc.io import is_run_dir
+
+        kept = f"; partial run in {args.out}" if is_run_dir(args.out) else ""
+        print(f"formation-mpc launch: interrupted; every process it started was stopped{kept}", file=sys.stderr)
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -972,15 +979,21 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         print(f"formation-mpc launch: warning: the team's transports rejected {sec['rejected']} messages that failed "
               f"authentication or the rate limit (flood seconds: {sec['floods']}, at most "
               f"{sec['peak_rejected_per_s']:.0f}/s); see run.json and the node logs", file=sys.stderr)  # fmt: skip
+    for i, code in sorted(res.dead.items()):  # one line per robot whose node died
+        heard = res.last_heard[i] if i < len(res.last_heard) else None
+        print(f"formation-mpc launch: robot {i} died (node exit code {code}), last heard at "
+              f"{'-' if heard is None else f't = {heard:.2f} s'}; its poses are left out of the formation error",
+              file=sys.stderr)  # fmt: skip
     if args.json:
         print(json.dumps(s))
-        return 0
+        return 1 if res.dead else 0
     print(
         f"{s['cycles']} cycles, {s['simulated_time_s']:.1f} s; final waypoint reached: "
         f"{'yes' if s['final_waypoint_reached'] else 'NO'}; formation error mean {s['formation_mean_distance_m']:.4f} m"
     )
-    print(f"wrote {res.out / 'run.npz'}, {res.out / 'run.json'}, {res.out / 'summary.json'}")
-    return 0
+    print(f"wrote {res.out / 'run.npz'}, {res.out / 'run.json'}, {res.out / 'summary.json'}"
+          f"{' (a partial run)' if s.get('partial') else ''}")  # fmt: skip
+    return 1 if res.dead else 0
 
 
 SUBCOMMANDS += [_add_node, _add_record, _add_launch]

@@ -281,6 +281,16 @@ def clear_run_files(out: Path) -> None:
     shutil.rmtree(out / CHUNK_DIR, ignore_errors=True)
 
 
+def is_partial(run_dir: Path) -> bool:
+    """Whether the run in run_dir did not end: chunks without a manifest, or a manifest saying partial."""
+    run_dir = Path(run_dir)
+    try:
+        manifest = json.loads((run_dir / MANIFEST).read_text())
+        return not bool(manifest.get("complete"))
+    except (OSError, ValueError, AttributeError):
+        return has_chunks(run_dir)
+
+
 def file_digest(path: Path) -> dict[str, Any]:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -42,6 +42,7 @@ from formation_mpc.errors import RunError, UsageError
 from formation_mpc.inputs import check_output_dir
 from formation_mpc.io import write_run
 from formation_mpc.result import RunResult
+from formation_mpc.runlog import clear_run_files
 from formation_mpc.runtime.keys import write_member_files
 from formation_mpc.runtime.messages import Gate, Kind, MemberKeys
 from formation_mpc.runtime.node import BROADCASTER_ID, Node, SimulatedRobot, runtime_support
@@ -51,6 +52,31 @@ from formation_mpc.scenario import check_run_plan, load_scenario
 from formation_mpc.setup import TeamSetup
 
 TEAM = "team"
+#: Environment variable holding the launcher's process id, set for the processes it starts (`die_with_launcher`).
+LAUNCHER_PID_ENV = "FORMATION_MPC_LAUNCHER_PID"
+
+
+def launcher_gone() -> bool:
+    """In a process a launcher started: whether that launcher is no longer its parent (it died)."""
+    launcher = os.environ.get(LAUNCHER_PID_ENV)
+    return bool(launcher) and str(os.getppid()) != launcher
+
+
+def die_with_launcher(sig: int = signal.SIGTERM) -> None:
+    """In a process a launcher started: get signal sig when the launcher dies, even by SIGKILL (Linux
+    PR_SET_PDEATHSIG through ctypes), and stop at once if it is gone already. No-op elsewhere."""
+    launcher = os.environ.get(LAUNCHER_PID_ENV)
+    if not launcher or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(sig), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != launcher:  # the launcher died before the signal was armed
+        raise KeyboardInterrupt
 
 
 @dataclass
@@ -64,6 +90,8 @@ class LaunchResult:
     recorder_drops: dict[str, int] = field(default_factory=dict)
     heard: Any = None  # (T, N) bool: pose samples the recorder received (the rest carried forward)
     security: dict[str, Any] = field(default_factory=dict)  # what the members' gates rejected (`security_report`)
+    dead: dict[int, int] = field(default_factory=dict)  # robot → exit code of its node, for nodes that failed
+    last_heard: list[float | None] = field(default_factory=list)  # per robot, the last logged time with its POSE
 
 
 def security_report(events: dict[int, list[dict]], recorder_gate: dict | None) -> dict[str, Any]:
@@ -289,7 +317,8 @@ class ProcessTeam:
                         rejoin_cycle=rejoin_cycle)  # fmt: skip
         if self.node_args is not None:
             cmd += self.node_args(i)
-        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1",
+                   **{LAUNCHER_PID_ENV: str(os.getpid())})  # fmt: skip
         with open(log.with_suffix(".err"), "w") as err:  # the child keeps its own copy of the descriptor
             p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env,
                                  start_new_session=True, text=True)  # fmt: skip
@@ -309,20 +338,22 @@ class ProcessTeam:
             cmd += ["--set", o]
         if self.lockstep:
             cmd.append("--lockstep")
-        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1",
+                   **{LAUNCHER_PID_ENV: str(os.getpid())})  # fmt: skip
         with open(log, "w") as err:
             p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env,
                                  start_new_session=True, text=True)  # fmt: skip
         self.procs[BROADCASTER_ID] = p
         return p
 
-    def finish_recorder(self, timeout_s: float) -> None:
-        """Tell the recorder the nodes are done (``STOP``); wait (bounded) until it wrote the run files."""
+    def finish_recorder(self, timeout_s: float, abort: bool = False) -> None:
+        """Tell the recorder the nodes are done (``STOP``; abort: ``ABORT``, the run was cut short and is written as
+        a partial run); wait (bounded) until it wrote the run files."""
         p = self.procs[BROADCASTER_ID]
         if p.poll() is None:
             assert p.stdin is not None
-            with contextlib.suppress(BrokenPipeError):
-                p.stdin.write("STOP\n")
+            with contextlib.suppress(BrokenPipeError, OSError):
+                p.stdin.write("ABORT\n" if abort else "STOP\n")
                 p.stdin.flush()
         try:
             p.wait(timeout=timeout_s)
@@ -432,6 +463,7 @@ def launch_zenoh(
     drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
+    clear_run_files(out)  # a launch into an earlier run's folder (--force): none of its run files stay
     team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
                        n_agents=setup.n_agents, host=host, zenoh_args=zenoh_args, node_args=node_args)  # fmt: skip
     nodes = list(range(setup.n_agents))
@@ -465,12 +497,18 @@ def launch_zenoh(
             time.sleep(0.001)
         else:
             raise RunError(f"launch did not finish within {timeout_s} s")
-        failed = [i for i in nodes if team.procs[i].returncode not in (0, -signal.SIGKILL)]
-        if failed:
-            raise RunError(f"nodes {failed} failed; see {out / 'nodes'}")
+        dead = {i: int(team.procs[i].returncode) for i in nodes if team.procs[i].returncode != 0}
         team.finish_recorder(timeout_s=120.0)
         events = {i: read_events(team.logs[i]) for i in nodes}
-        return read_launch(out, events)
+        res = read_launch(out, events)
+        res.dead = dead
+        return res
+    except KeyboardInterrupt:  # stop the robots, then let the recorder write what it has as a partial run
+        _stop([p for i, p in team.procs.items() if i != BROADCASTER_ID])
+        if BROADCASTER_ID in team.procs and team.start_time is not None:
+            with contextlib.suppress(RunError):
+                team.finish_recorder(timeout_s=30.0, abort=True)
+        raise
     finally:
         team.stop()
 
@@ -498,7 +536,8 @@ def read_launch(out: Path, events: dict[int, list[dict]] | None = None) -> Launc
     heard = heard.reshape(-1, int(arrays["poses"].shape[1]))
     security = security_report(events or {}, rec.get("gate"))
     return LaunchResult(RunResult(**kw), {**summary, "rejected_messages": security["rejected"]}, out, events or {},
-                        dict(rec.get("drops", {})), heard, security)  # fmt: skip
+                        dict(rec.get("drops", {})), heard, security,
+                        last_heard=list(rec.get("last_heard_s", [])))  # fmt: skip
 
 
 def warm_up(setup: TeamSetup, i: int = 0, robot: Any = None) -> None:
@@ -560,7 +599,9 @@ def member_gate(key: bytes | MemberKeys, *, recorder: bool = False, name: str = 
     return Gate(TEAM, key, goal_sender=BROADCASTER_ID, kinds=kinds, on_flood=warn if name else None)
 
 
-def _peer_process(args: Any, agent_id: int, key: bytes | MemberKeys, **options: Any) -> Any:
+def _peer_process(
+    args: Any, agent_id: int, key: bytes | MemberKeys, death_signal: int = signal.SIGTERM, **options: Any
+) -> Any:
     """A launch's peer process (node or recorder) from its CLI flags: SIGTERM stops it as Ctrl-C does, and its
     Zenoh session listens and dials as `peer_endpoints` says (--zenoh-mode, --zenoh-config as given), with the
     link credentials of a member key file, a `member_gate`, and (wall-clock mode) PEER_TTL_S and the
@@ -577,6 +618,7 @@ def _peer_process(args: Any, agent_id: int, key: bytes | MemberKeys, **options: 
     signal.signal(signal.SIGTERM, _term)
     recorder = agent_id == BROADCASTER_ID
     gate = member_gate(key, recorder=recorder, name="record" if recorder else f"node {agent_id}")
+    die_with_launcher(death_signal)
     return ZenohTransport(TEAM, agent_id, listen, connect, block=args.lockstep, mode=args.zenoh_mode,
                           config_file=args.zenoh_config, gate=gate, peer_ttl_s=None if args.lockstep else PEER_TTL_S,
                           key_rate=math.inf if args.lockstep else KEY_RATE,
@@ -603,6 +645,10 @@ def record_main(args: Any) -> int:
     setup = TeamSetup.from_scenario(scn)
     key = load_team_key(args.key_file)
 
+    from formation_mpc.io import run_metadata
+
+    # what run.json records, gathered now: it runs git, which must not hold up the recording loop later
+    run_meta = {**run_metadata(), "seed": scn.seed, "scenario": scn.to_dict(), **meta}
     tr = _peer_process(args, BROADCASTER_ID, key, announce=False)
     try:
         print("READY", flush=True)
@@ -611,26 +657,60 @@ def record_main(args: Any) -> int:
         if not line.startswith("START "):
             raise RunError(f"recorder: no START line on stdin within {args.wait} s")
         rec = Recorder(setup, tr, key, TEAM, lockstep=args.lockstep, start_time=float(line.split()[1]))
-        wall0 = time.perf_counter()
+        return _record(args, setup, rec, run_meta)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        tr.close()
+
+
+def _record(args: Any, setup: TeamSetup, rec: Recorder, run_meta: dict[str, Any]) -> int:
+    """Record into --out, streaming the settled records to its chunks every half second, until ``STOP``
+    (complete), ``ABORT``, end of input, --timeout or SIGTERM (partial); then the final files. Exit 0 once
+    written (130 after SIGTERM)."""
+    from formation_mpc.runlog import ChunkLog, finalize
+
+    out = Path(args.out)
+    log = ChunkLog(out, setup.n_agents, tau=setup.tau, obstacles=setup.obstacles, waypoints=setup.waypoints,
+                   meta=run_meta,
+                   extra_steps={"heard": (("N",), "?")})  # fmt: skip
+    wall0 = time.perf_counter()
+    complete, code = False, 0
+    try:
         end = time.monotonic() + args.timeout
+        next_stream = time.monotonic() + 0.5
         while time.monotonic() < end:
             rec.pump()
+            if time.monotonic() >= next_stream:
+                rec.stream(log)
+                next_stream = time.monotonic() + 0.5
             ready, _, _ = select.select([sys.stdin], [], [], 0.001)
-            if ready and not sys.stdin.readline().startswith("START"):  # STOP, or EOF (the launcher is gone)
-                break
+            if ready:
+                line = sys.stdin.readline()
+                if line.startswith("STOP"):
+                    complete = True
+                    break
+                if not line.startswith("START"):  # ABORT, or EOF (the launcher is gone)
+                    break
         wall = time.perf_counter() - wall0
         stop = time.monotonic() + 0.2  # the last messages in flight
         while time.monotonic() < stop:
             rec.pump()
             time.sleep(0.002)
-        result = rec.result(wall_time=wall)
-        write_run(Path(args.out), result, scn.to_dict(), scn.seed,
-                  {**meta, "recorder": {**rec.meta(), "gate": tr.gate.report()}})  # fmt: skip
-        return 0
     except KeyboardInterrupt:
-        return 130
-    finally:
-        tr.close()
+        wall, code = time.perf_counter() - wall0, 130
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the files get written (the launcher's SIGKILL still bounds it)
+    rec.stream(log, final=True)
+    if launcher_gone():  # it died: the chunks are closed as a partial run at once, no final files
+        log.close(complete=False, ended="launcher died")
+        os._exit(130)
+    reached = any(g.reached for g in rec.goals.values())
+    log.close(complete=complete, reached=reached, ended=None if complete else "interrupted")
+    if log.rows["steps"]:
+        gate = getattr(rec.transport, "gate", None)
+        recorder = {**rec.meta(), **({"gate": gate.report()} if gate is not None else {})}
+        finalize(out, extra={"recorder": recorder}, loop_time=wall, exclude=rec.dead_robots())
+    return code
 
 
 # --------------------------------------------------------------------------------------------- one node
@@ -688,7 +768,10 @@ def node_main(args: Any) -> int:
 
     if getattr(args, "ros2", False) and (args.lockstep or args.initial_pose is not None):
         raise UsageError("--ros2 drives a real robot in wall-clock time: drop --lockstep and --initial-pose")
-    tr: Any = _peer_process(args, args.id, key, lease_ms=args.lease_ms, announce=False)
+    # a simulated robot's node has nothing to save when its launcher dies: SIGKILL ends it at once; a ROS 2
+    # robot's node gets SIGTERM, to send the robot a zero command first
+    death = signal.SIGTERM if getattr(args, "ros2", False) else signal.SIGKILL
+    tr: Any = _peer_process(args, args.id, key, death, lease_ms=args.lease_ms, announce=False)
     zenoh_tr = tr
     ros: Any = None
     try:

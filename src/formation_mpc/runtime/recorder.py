@@ -14,8 +14,10 @@ agent's SWITCH reports with `formation.desired_points`; the inputs of the final 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +27,7 @@ from formation_mpc.formation import desired_points
 from formation_mpc.metrics import min_separation
 from formation_mpc.obstacles import clearance
 from formation_mpc.result import RunResult
+from formation_mpc.runlog import CYCLE_FIELDS, STEP_FIELDS, ChunkLog
 from formation_mpc.runtime.messages import Drop, GoalMessage, MemberKeys, PoseMessage, SwitchMessage, encode
 from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster, team_decoder
 from formation_mpc.runtime.transport import Transport
@@ -70,6 +73,8 @@ class Recorder:
         self.heard = np.zeros((0, setup.n_agents), dtype=bool)
         self._times = np.zeros(0)
         self._repeat_at = 0.0
+        self._em: _Emitter | None = None
+        self._streaming = False
 
     def now(self) -> float:
         if self.lockstep or self.start_time is None:
@@ -124,66 +129,72 @@ class Recorder:
                 self.done = True
                 self.reached_cycle = c
 
+    def _ends(self) -> tuple[float, float]:
+        """(last step, last cycle) a run may hold: the run ends at the switch where the last waypoint was reached,
+        as `simulate` stops there (a node that missed the news ran on alone)."""
+        if self.reached_cycle is None:
+            return math.inf, math.inf
+        c_end = self.reached_cycle
+        return round((c_end + 1) * self.setup.mpc.delta_execute / self.setup.plant_dt), c_end
+
     def result(self, wall_time: float = 0.0) -> RunResult:
         """The run so far as a `RunResult` (the arrays `io.write_run` writes)."""
         su = self.setup
         n = su.n_agents
-        steps = sorted(self.poses)
-        cycles = sorted(c for c in self.switches if self.switches[c])
-        if self.reached_cycle is not None:
-            # the run ends at that switch, as `simulate` stops there (a node that missed the news ran on alone)
-            c_end = self.reached_cycle
-            k_end = round((c_end + 1) * su.mpc.delta_execute / su.plant_dt)
-            steps = [k for k in steps if k <= k_end]
-            cycles = [c for c in cycles if c <= c_end]
-        poses = np.full((len(steps), n, 3), np.nan)
-        inputs = np.full((len(steps), n, 2), np.nan)
-        last = su.poses0.copy()
-        self.heard = np.zeros((len(steps), n), dtype=bool)  # which (time, agent) samples arrived (others carried)
-        for row, k in enumerate(steps):
-            for j, (p, u) in self.poses[k].items():
-                last[j] = p
-                inputs[row, j] = u
-                self.heard[row, j] = True
-            poses[row] = last
-        if steps:
-            inputs[-1] = np.nan  # the final row: no input applied from it (as in `simulate`)
-        time_arr = np.array(steps, dtype=float) * su.plant_dt
-        self._times = time_arr
-        theta = np.full((len(cycles), n, 4), np.nan)
-        leader = np.full((len(cycles), n, 3), np.nan)
-        cost = np.zeros(len(cycles))
-        wp = np.zeros(len(cycles), dtype=np.int64)
-        t_cycle = np.array([(c + 1) * su.mpc.delta_execute for c in cycles])
-        for row, c in enumerate(cycles):
-            rep = self.switches[c]
-            for j, m in rep.items():
-                theta[row, j] = m.theta
-                leader[row, j] = m.leader_pose
-            cost[row] = float(np.nansum([rep[j].cost for j in sorted(rep)]))
-            wp[row] = rep[min(rep)].waypoint
-        alive = ~np.isnan(theta[:, :, 0])
-        th_spread = np.array([spread(theta[r], alive[r]) for r in range(len(cycles))]).reshape(-1, 4)
-        ld_spread = np.array([[spread(leader[r, :, :2], alive[r]).max(), angle_spread(leader[r, :, 2], alive[r])]
-                              for r in range(len(cycles))]).reshape(-1, 2)  # fmt: skip
-        desired = self._desired(time_arr, cycles, theta, leader, t_cycle)
+        em = _Emitter(su)
+        sink = _MemorySink(n)
+        k_end, c_end = self._ends()
+        em.emit(self, k_end, c_end, sink, final=True, prune=False)
+        self._em = em
+        self.heard = np.array(em.heard, dtype=bool).reshape(-1, n)
+        self._times = np.array(em.times, dtype=float)
+        a = sink.arrays()
         reached = any(g.reached for g in self.goals.values())
+        poses = a["poses"]
         return RunResult(
-            time=time_arr, poses=poses, inputs=inputs, desired=desired, cycle_time=t_cycle, theta=theta,
-            leader=leader, theta_spread=th_spread, leader_spread=ld_spread, team_cost=cost,
-            goal=su.waypoints[np.minimum(wp, len(su.waypoints) - 1)].reshape(-1, 2), waypoint_index=wp, tau=su.tau,
+            time=a["time"], poses=poses, inputs=a["inputs"], desired=a["desired"], cycle_time=a["cycle_time"],
+            theta=a["theta"], leader=a["leader"], theta_spread=a["theta_spread"], leader_spread=a["leader_spread"],
+            team_cost=a["team_cost"], goal=a["goal"], waypoint_index=a["waypoint_index"], tau=su.tau,
             obstacles=su.obstacles, waypoints=su.waypoints, reached=reached, wall_time=wall_time,
             # as `simulate` computes them, from the (carried-forward) logged poses
             min_clearance=clearance(poses[:, :, :2], su.obstacles).min(axis=1),
-            min_separation=min_separation(poses[:, :, :2]) if n >= 2 else np.full(len(steps), np.inf),
+            min_separation=min_separation(poses[:, :, :2]) if n >= 2 else np.full(poses.shape[0], np.inf),
         )  # fmt: skip
 
+    def stream(self, log: ChunkLog, final: bool = False) -> None:
+        """Write the settled records into `log` (`runlog.ChunkLog`) and forget them (bounded memory): the steps
+        two cycles older than the newest pose heard (later reports of them would come too late anyway) and the
+        cycles they need; final: everything left (the last row's inputs NaN, as in `simulate`)."""
+        su = self.setup
+        if self._em is None or not self._streaming:
+            self._em, self._streaming = _Emitter(su), True
+        k_end, c_end = self._ends()
+        if final:
+            k_upto, c_upto = k_end, c_end
+        else:
+            if not self.poses:
+                return
+            k_upto = min(max(self.poses) - 2 * round(su.mpc.delta_execute / su.plant_dt), k_end)
+            c_upto = min(math.floor((k_upto * su.plant_dt + 1e-9) / su.mpc.delta_execute) - 1, c_end)
+        self._em.emit(self, k_upto, c_upto, log, final=final, prune=True)
+        self.heard = np.array(self._em.heard, dtype=bool).reshape(-1, su.n_agents)
+        self._times = np.array(self._em.times, dtype=float)
+
+    def dead_robots(self, cycles: float = 2.0) -> list[int]:
+        """Agents not heard (POSE) during the last `cycles` cycles of the records: robots whose node died."""
+        times, heard = self._times, self.heard
+        if times.shape[0] == 0:
+            return []
+        since = times[-1] - cycles * self.setup.mpc.delta_execute
+        return [j for j in range(heard.shape[1]) if not heard[times >= since - 1e-9, j].any()]
+
     def meta(self) -> dict:
-        """What run.json records about the recording (JSON-able; call after `result`).
+        """What run.json records about the recording (JSON-able; call after `result` or the final `stream`).
 
         drops: decoder drops per reason; heard: one string per logged row, '1' where agent j's POSE of that
         time arrived and '0' where its last pose was carried forward (a dead, restarting or lossy robot);
-        last_heard_s: per agent, the last logged time with its own POSE [s] (null if never).
+        last_heard_s: per agent, the last logged time with its own POSE [s] (null if never); dead: the agents
+        not heard during the last two cycles (`dead_robots`).
         """
         heard = self.heard
         times = self._times
@@ -193,25 +204,106 @@ class Recorder:
             "drops": {str(k): v for k, v in self.decoder.drops.items()},
             "heard": ["".join("1" if h else "0" for h in row) for row in heard],
             "last_heard_s": last,
+            "dead": self.dead_robots(),
         }
 
-    def _desired(self, times, cycles, theta, leader, t_cycle) -> NDArray[np.float64]:
-        """Commanded desired points (T, N, 2) from each agent's executed values at each time."""
+
+class _MemorySink:
+    """Rows of steps and cycles kept in memory (the in-memory `Recorder.result`)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.steps: dict[str, list] = {k: [] for k in ("time", "poses", "inputs", "desired")}
+        self.cycles: dict[str, list] = {k: [] for k in CYCLE_FIELDS}
+
+    def add_step(self, **row: Any) -> None:
+        for k, v in self.steps.items():
+            v.append(row[k])
+
+    def add_cycle(self, **row: Any) -> None:
+        for k, v in self.cycles.items():
+            v.append(row[k])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {}
+        for k, v in {**self.steps, **self.cycles}.items():
+            spec, dt = STEP_FIELDS[k] if k in STEP_FIELDS else CYCLE_FIELDS[k]
+            shape = tuple(self.n if d == "N" else int(d) for d in spec)
+            out[k] = np.array(v, dtype=dt).reshape(-1, *shape)
+        out["waypoint_index"] = out["waypoint_index"].astype(np.int64)
+        return out
+
+
+class _Emitter:
+    """Turns a recorder's per-step poses and per-cycle reports into rows, in order, in one or several calls:
+    poses carried forward over gaps, desired points from each agent's executed values (the reports
+    switched to so far), the last step row held back until the next one or the final call."""
+
+    def __init__(self, setup: TeamSetup) -> None:
+        n = setup.n_agents
+        self.setup = setup
+        self.last = setup.poses0.copy()
+        self.th = np.broadcast_to(setup.theta0, (n, 4)).copy()
+        self.ld = np.broadcast_to(setup.leader0, (n, 3)).copy()
+        self.ts = np.zeros(n)
+        self.queue: list[tuple[float, NDArray[np.float64], NDArray[np.float64]]] = []
+        self.emitted_k: float = -1
+        self.emitted_c: float = -1
+        self.held: dict[str, Any] | None = None
+        self.heard: list[NDArray[np.bool_]] = []
+        self.times: list[float] = []
+
+    def emit(self, rec: Recorder, k_upto: float, c_upto: float, sink: Any, *, final: bool, prune: bool) -> None:
         su = self.setup
         n = su.n_agents
-        th = np.broadcast_to(su.theta0, (n, 4)).copy()
-        ld = np.broadcast_to(su.leader0, (n, 3)).copy()
-        ts = np.zeros(n)
-        out = np.empty((times.shape[0], n, 2))
-        row = 0
-        for k, t in enumerate(times):
-            while row < len(cycles) and t_cycle[row] <= t + 1e-9:
-                ok = ~np.isnan(theta[row, :, 0])
-                th[ok], ld[ok], ts[ok] = theta[row, ok], leader[row, ok], t_cycle[row]
-                row += 1
-            lead = step_exact(ld, th[:, 2], th[:, 3], t - ts)
-            out[k] = desired_points(su.tau, lead[:, :2], lead[:, 2], th[:, 0], th[:, 1])
-        return out
+        for c in sorted(c for c in rec.switches if self.emitted_c < c <= c_upto and rec.switches[c]):
+            rep = rec.switches[c]
+            theta = np.full((n, 4), np.nan)
+            leader = np.full((n, 3), np.nan)
+            for j, m in rep.items():
+                theta[j] = m.theta
+                leader[j] = m.leader_pose
+            alive = ~np.isnan(theta[:, 0])
+            wp = rep[min(rep)].waypoint
+            t_c = (c + 1) * su.mpc.delta_execute
+            sink.add_cycle(cycle_time=t_c, theta=theta, leader=leader, theta_spread=spread(theta, alive),
+                           leader_spread=np.array([spread(leader[:, :2], alive).max(),
+                                                   angle_spread(leader[:, 2], alive)]),
+                           team_cost=float(np.nansum([rep[j].cost for j in sorted(rep)])),
+                           goal=su.waypoints[min(wp, len(su.waypoints) - 1)], waypoint_index=wp,
+                           optimality_gap=None)  # fmt: skip
+            self.queue.append((t_c, theta, leader))
+            self.emitted_c = c
+            if prune and c <= rec.broadcaster.decided:
+                del rec.switches[c]
+                rec.first_report.pop(c, None)
+        for k in sorted(k for k in rec.poses if self.emitted_k < k <= k_upto):
+            inputs = np.full((n, 2), np.nan)
+            heard = np.zeros(n, dtype=bool)
+            for j, (p, u) in rec.poses[k].items():
+                self.last[j] = p
+                inputs[j] = u
+                heard[j] = True
+            t = float(np.float64(k) * su.plant_dt)
+            while self.queue and self.queue[0][0] <= t + 1e-9:
+                t_c, theta, leader = self.queue.pop(0)
+                ok = ~np.isnan(theta[:, 0])
+                self.th[ok], self.ld[ok], self.ts[ok] = theta[ok], leader[ok], t_c
+            lead = step_exact(self.ld, self.th[:, 2], self.th[:, 3], t - self.ts)
+            desired = desired_points(su.tau, lead[:, :2], lead[:, 2], self.th[:, 0], self.th[:, 1])
+            if self.held is not None:
+                sink.add_step(**self.held)
+            self.held = {"time": t, "poses": self.last.copy(), "inputs": inputs, "desired": desired, "heard": heard}
+            self.heard.append(heard)
+            self.times.append(t)
+            self.emitted_k = k
+        if prune:
+            for k in [k for k in rec.poses if k <= self.emitted_k]:
+                del rec.poses[k]
+        if final and self.held is not None:
+            self.held["inputs"] = np.full((n, 2), np.nan)  # the final row: no input applied from it
+            sink.add_step(**self.held)
+            self.held = None
 
 
 __all__ = ["BROADCASTER_ID", "Recorder"]
