@@ -76,7 +76,7 @@ def _cleanup(launcher: subprocess.Popen, out: Path) -> None:
     if launcher.poll() is None:
         os.killpg(launcher.pid, signal.SIGKILL)
         launcher.wait(timeout=10)
-    for pid in _procs(str(out / "team.key")):
+    for pid in _procs(str(out / "keys")):
         os.kill(pid, signal.SIGKILL)
 
 
@@ -100,10 +100,10 @@ def test_sigkill_of_the_launcher_takes_its_children_along_and_leaves_a_partial_r
         try:
             assert _poll(lambda out=out: _recording(out), 120.0), "the launch did not start recording"
             time.sleep(rng.uniform(0.0, 2.0))
-            assert len(_procs(str(out / "team.key"))) == 4
+            assert len(_procs(str(out / "keys"))) == 4
             os.kill(launcher.pid, signal.SIGKILL)
             launcher.wait(timeout=10)
-            assert _poll(lambda out=out: not _procs(str(out / "team.key")), 2.0), "a child outlived the launcher"
+            assert _poll(lambda out=out: not _procs(str(out / "keys")), 2.0), "a child outlived the launcher"
             _loads_partial(out)
         finally:
             _cleanup(launcher, out)
@@ -115,12 +115,12 @@ def test_sigkill_of_the_recorder_leaves_a_partial_run_and_one_line(tmp_path: Pat
     try:
         assert _poll(lambda: _recording(out), 120.0)
         time.sleep(random.Random(3).uniform(0.5, 2.0))
-        (recorder,) = _procs(" record ", str(out / "team.key"))
+        (recorder,) = _procs(" record ", str(out / "keys"))
         os.kill(recorder, signal.SIGKILL)
         _, err = launcher.communicate(timeout=60)
         assert launcher.returncode == 1
         assert "recorder exited early" in err
-        assert _poll(lambda: not _procs(str(out / "team.key")), 10.0)
+        assert _poll(lambda: not _procs(str(out / "keys")), 10.0)
         assert _loads_partial(out).time.shape[0] >= 1
     finally:
         _cleanup(launcher, out)
@@ -153,7 +153,7 @@ def test_a_dead_node_is_reported_and_left_out_of_the_formation_error(tmp_path: P
     try:
         assert _poll(lambda: _recording(out), 120.0)
         time.sleep(1.0)
-        (node,) = _procs(" node ", "--id 1 ", str(out / "team.key"))
+        (node,) = _procs(" node ", "--id 1 ", str(out / "keys"))
         os.kill(node, signal.SIGKILL)
         _, err = launcher.communicate(timeout=120)
         assert launcher.returncode == 1, err
