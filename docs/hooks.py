@@ -102,17 +102,22 @@ def api_page() -> str:
     ]
     for name, module in formation_mpc._EXPORTS.items():
         lines += [f"::: {module}.{name}", ""]
-    lines += [
-        "## Parameter studies",
-        "",
-        "Not at the package root, since they start processes: `formation_mpc.sweep`.",
-        "",
-        "::: formation_mpc.sweep.run_sweep",
-        "    options:",
-        "      heading_level: 3",
-        "",
-    ]
+    for title, text, names in MORE_API:
+        lines += [f"## {title}", "", text, ""]
+        for name in names:
+            lines += [f"::: {name}", "    options:", "      heading_level: 3", ""]
     return "\n".join(lines)
+
+
+#: modules outside the package root that the examples use: (heading, why not at the root, names)
+MORE_API = [
+    ("Parameter studies", "In `formation_mpc.sweep` (they start processes).", ["formation_mpc.sweep.run_sweep"]),
+    ("One process per robot", "In `formation_mpc.runtime.launch` (the Zenoh transport needs the `runtime` extra).",
+     ["formation_mpc.runtime.launch.launch_zenoh", "formation_mpc.runtime.launch.run_inproc"]),
+    ("Robotarium", "In `formation_mpc.robotarium` and its test double `formation_mpc.robotarium_fake`.",
+     ["formation_mpc.robotarium.run_on_robotarium", "formation_mpc.robotarium.initial_conditions",
+      "formation_mpc.robotarium_fake.FakeRobotarium"]),
+]  # fmt: skip
 
 
 GENERATED = {"scenarios.md": scenario_page, "cli.md": cli_page, "api-reference.md": api_page}

@@ -89,7 +89,8 @@ def test_the_api_page_documents_every_public_name(site: Path) -> None:
     for name in formation_mpc.__all__:
         if name != "__version__":
             assert f'id="{formation_mpc._EXPORTS[name]}.{name}"' in html, name
-    assert 'id="formation_mpc.sweep.run_sweep"' in html
+    for name in ["sweep.run_sweep", "runtime.launch.launch_zenoh", "robotarium.run_on_robotarium"]:
+        assert f'id="formation_mpc.{name}"' in html, name
     # units after vectors, "[x, y, r] [m]", stay text (not a broken reference link)
     assert "[x, y, r] [m]" in _text(site / "api-reference" / "index.html")
 
