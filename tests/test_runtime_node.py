@@ -210,3 +210,24 @@ def test_nodes_honour_the_scenarios_drop_probability(tmp_path: Path) -> None:
     rounds = sum(e["rounds"] for i in res.events for e in res.events[i] if e["event"] == "done")
     assert rounds > 0
     assert missing > 0.1 * rounds  # ~0.3 of the neighbour messages, counted per round with any missing
+
+
+@pytest.mark.network
+@pytest.mark.slow
+def test_zenoh_lockstep_seven_processes_reproduce_simulate_bitwise_through_gate_a(tmp_path: Path) -> None:
+    """paper-line's 7 robots as 7 node processes over Zenoh in lock-step, 12 s through gate A to the second
+    waypoint (30 cycles, a waypoint switch, links that come and go): bitwise `simulate` (~1 min)."""
+    ov = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=12.0"]
+    res = launch_zenoh("paper-line", ov, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=120, timeout_s=240)
+    got, ref = res.result, _ref(*ov)
+    assert res.heard.all()
+    assert got.poses.shape == ref.poses.shape
+    assert ref.waypoint_index.max() == 1
+    np.testing.assert_allclose(got.time, ref.time, rtol=0, atol=1e-12)  # k·dt against the cycle start + j·dt
+    np.testing.assert_array_equal(got.poses, ref.poses)
+    np.testing.assert_array_equal(got.inputs[:-1], ref.inputs[:-1])
+    np.testing.assert_array_equal(got.theta, ref.theta)
+    np.testing.assert_array_equal(got.leader, ref.leader)
+    np.testing.assert_array_equal(got.waypoint_index, ref.waypoint_index)
+    assert got.reached == ref.reached
+    assert sum(res.recorder_drops.values()) == 0

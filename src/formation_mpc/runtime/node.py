@@ -62,6 +62,7 @@ BROADCASTER_ID = 0xFFFF_FF00
 #: Fraction of a cycle the rounds may use in wall-clock mode (the rest is margin for the switch).
 ROUND_BUDGET = 0.8
 _POLL_S = 0.0005
+_REPEAT_AFTER_S = 1.0  # lock-step: a wait this long [s] repeats this node's last messages (see `Node._repeat`)
 _WAIT_S = 0.005  # longest block in one `Transport.wait` call (bounds the reaction to a deadline or a leave)
 
 
@@ -214,6 +215,7 @@ class Node:
         self._repeating = False
         self._last_switch: SwitchMessage | None = None
         self._start_pose: PoseMessage | None = None
+        self._last_round: RoundMessage | None = None
         self._repeat_at = 0.0
 
     # -- time and messages -------------------------------------------------------------------------------------
@@ -262,9 +264,12 @@ class Node:
 
     def _wait(self, done: Callable[[], bool], t_sim: float, deadline: float | None, what: str) -> bool:
         """Pump until done() or the deadline (team clock, wall mode) / wait_s (lock-step); returns done()."""
-        limit = time.monotonic() + self.wait_s
+        start = time.monotonic()
+        limit = start + self.wait_s
         while True:
-            if self._repeating:
+            # lock-step: in a rejoin cycle, or once a wait is long (a message sent before a peer's subscription
+            # was in, e.g. at the start), repeat what the others may be waiting for
+            if self._repeating or (self.lockstep and time.monotonic() - start > _REPEAT_AFTER_S):
                 self._repeat()
             self.pump(t_sim)
             if done():
@@ -414,14 +419,16 @@ class Node:
         return self.controller.neighbours(me, {j: poses[j].pose for j in peers if j in poses})
 
     def _repeat(self) -> None:
-        """Lock-step, in a cycle a node rejoins: publish the last SWITCH report and the POSE of the cycle start
-        again (fresh sequence numbers; at most every 0.25 s). A restarted process may have subscribed after they
-        were sent, and the team cannot finish the cycle without it; receivers file repeats like the original."""
+        """Lock-step: publish the last SWITCH report, this cycle's last ROUND and the POSE of the cycle start again
+        (fresh sequence numbers; at most every 0.25 s). A restarted process may have subscribed after they were
+        sent, and the team cannot finish the cycle without it; receivers file repeats like the original."""
         if time.monotonic() < self._repeat_at:
             return
         self._repeat_at = time.monotonic() + 0.25
         if self._last_switch is not None:
             self.transport.publish_round(encode(dataclasses.replace(self._last_switch, seq=self.seq.next()), self.key))
+        if self._last_round is not None and self._last_round.cycle == self.cycle:
+            self.transport.publish_round(encode(dataclasses.replace(self._last_round, seq=self.seq.next()), self.key))
         if self._start_pose is not None:
             self.transport.publish_pose(encode(dataclasses.replace(self._start_pose, seq=self.seq.next()), self.key))
 
@@ -456,6 +463,7 @@ class Node:
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
+            self._last_round = msg
             deadline = None if self.lockstep else t + (r + 1) * ROUND_BUDGET * st.delta_execute / st.rounds
             box = self.rounds.setdefault((c, r), {})
             self._wait(functools.partial(self._heard_all, box, nbrs), t_r, deadline, f"ROUND {c}/{r}")
