@@ -152,14 +152,36 @@ _CODE = re.compile(r"(`+)(?:.+?)\1", re.S)
 _REFERENCE = re.compile(r"\](\s?)\[")
 
 
+def _fence_doctests(text: str) -> str:
+    """Doctest examples (``>>>`` lines and their output, up to a blank line) as fenced ``pycon`` blocks, which
+    Markdown would otherwise read as nested quotes."""
+    out: list[str] = []
+    lines = text.split("\n")
+    k = 0
+    while k < len(lines):
+        line = lines[k]
+        if line.lstrip().startswith(">>>"):
+            indent = line[: len(line) - len(line.lstrip())]
+            block = []
+            while k < len(lines) and lines[k].strip():
+                block.append(lines[k][len(indent) :] if lines[k].startswith(indent) else lines[k].strip())
+                k += 1
+            out += [f"{indent}```pycon", *(indent + b for b in block), f"{indent}```"]
+        else:
+            out.append(line)
+            k += 1
+    return "\n".join(out)
+
+
 class UnitBrackets(Extension):
-    """Escapes ``] [`` outside code spans in every docstring: the code writes units as ``[m]`` after a vector
-    ``[x, y]``, which Markdown would take for a reference link to a target named ``m``."""
+    """Makes the docstrings' plain text read as it is meant: doctest examples become code blocks, and ``] [``
+    outside code is escaped (the code writes units as ``[m]`` after a vector ``[x, y]``, which Markdown would
+    take for a reference link to a target named ``m``)."""
 
     def on_object(self, *, obj: Object, **kwargs: Any) -> None:
         if obj.docstring is None:
             return
-        text = obj.docstring.value
+        text = _fence_doctests(obj.docstring.value)
         parts, last = [], 0
         for m in _CODE.finditer(text):
             parts += [_REFERENCE.sub(r"]\1\\[", text[last : m.start()]), m.group(0)]

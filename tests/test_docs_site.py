@@ -91,7 +91,9 @@ def test_the_api_page_documents_every_public_name(site: Path) -> None:
             assert f'id="{formation_mpc._EXPORTS[name]}.{name}"' in html, name
     for name in ["sweep.run_sweep", "runtime.launch.launch_zenoh", "robotarium.run_on_robotarium"]:
         assert f'id="formation_mpc.{name}"' in html, name
-    # units after vectors, "[x, y, r] [m]", stay text (not a broken reference link)
+    # doctest examples are code blocks (not nested quotes); units after vectors, "[x, y, r] [m]", stay text
+    assert "<blockquote>" not in html
+    assert '<span class="gp">&gt;&gt;&gt; </span>' in html
     assert "[x, y, r] [m]" in _text(site / "api-reference" / "index.html")
 
 
