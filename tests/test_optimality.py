@@ -205,7 +205,9 @@ def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
     g = graph_from_edges(n, [(i, i + 1) for i in range(n - 1)] + [(0, 2), (3, 5)], drop_probability=0.3)
     shift = {}
     for symmetric in (True, False):
-        for gains in (PIGains(step=0.1, step_rule="fixed"), PIGains(step_rule="jacobi")):
+        fixed = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed", damping=0.5)
+        jacobi = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="jacobi", damping=0.5)
+        for gains in (fixed, jacobi):
             rng = np.random.default_rng(0)
             theta, z, steps = np.tile([0.0, 1.0, 0.5, 0.0], (n, 1)), np.zeros((n, 4)), None
             for r in range(3000):

@@ -62,7 +62,7 @@ def test_speed_feasible_limits_keep_every_desired_eps_point_within_v_max() -> No
 def test_trust_region_bounds_and_per_agent_projection() -> None:
     settings = MPCSettings(
         CostParams(), FIELD, np.array([True, True, False, True]), np.array([[-1.0, 1.0], [0.5, 2.0], [0, 1], [-1, 1]]),
-        1.0, GAINS, 40, 25, "average", 1.0, 0.4, np.zeros(4), rate_limit=np.array([0.01, 0.02, np.inf, np.inf]),
+        1.0, GAINS, 40, 25, "average", 1.0, 0.4, np.zeros(4), True, rate_limit=np.array([0.01, 0.02, np.inf, np.inf]),
     )  # fmt: skip
     team = TeamMPC(settings, [0.995, 1.0, 0.5, 0.0], [0.0, 0.0, 0.0], 3)
     b = team.cycle_bounds()

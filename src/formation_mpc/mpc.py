@@ -75,9 +75,9 @@ class MPCSettings:
     consensus_gain: float
     delta_execute: float
     change_weight: NDArray[np.float64]
-    rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
     #: lose both directions of a link together in a round (`graph.round_mask`), which keeps Σ_i z_i = 0
-    symmetric_drops: bool = True
+    symmetric_drops: bool
+    rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
 
     def __post_init__(self) -> None:
         # the one place an unknown option value is rejected (the scenario schema reports it with the field)
