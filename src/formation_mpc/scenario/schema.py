@@ -463,6 +463,7 @@ def _sections() -> dict[str, type]:
         "waypoints": Waypoints,
         "mpc": MPC,
         "mpc.weights": Weights,
+        "mpc.change_weights": ChangeWeights,
         "mpc.bounds": ParamBounds,
         "optimizer": Optimizer,
         "graph": GraphSettings,
