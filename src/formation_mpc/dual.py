@@ -20,8 +20,6 @@ from formation_mpc.jit import njit
 #: Number of derivative slots: one per component of θ = (Ψ, γ, v_l, ω_l).
 N_PARAMS = 4
 
-_jit = njit(cache=True, inline="always")
-
 #: LLVM fast-math flags of the compiled kernels that everything here is inlined into (the rollout, the plant
 #: step, the controller): "contract" fuses a·b + c into one FMA, "arcp" turns x / y into x · (1/y) (one division
 #: per dual quotient), "reassoc" lets sums be regrouped, "nsz" ignores the sign of zero (the only sign test here,
@@ -29,6 +27,17 @@ _jit = njit(cache=True, inline="always")
 #: non-finite values keep their meaning. Results move by rounding only (the tests compare to 1e-12 and closer);
 #: measured 28 % less time for the rollout gradient at N = 1,000 (benchmarks/scale_comparison.py).
 KERNEL_FASTMATH = {"contract", "arcp", "nsz", "reassoc", "afn"}
+
+#: The decorator of every per-robot helper (here and in leader, unicycle, obstacles, follower, rollout): each is
+#: compiled once per argument types and shared by all the kernels that call it (rollout, plant step, controller),
+#: with the kernels' fast-math flags, and LLVM inlines it into every caller ("forceinline", the `alwaysinline`
+#: attribute), so the machine code is that of one flat kernel. numba's own inline="always" would give the same
+#: code but re-types the helper's whole call tree at every call site: the first run then compiled for 70 s of
+#: CPU (paper-line) instead of about 15. Without the LLVM attribute the larger helpers stay calls, and the
+#: rollout gradient takes 1.75x and the plant step 3x as long (derivative slots that are constant zero in the
+#: caller are no longer folded away).
+helper = njit(cache=True, fastmath=KERNEL_FASTMATH, forceinline=True)
+_jit = helper
 
 
 @_jit

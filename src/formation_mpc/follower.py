@@ -30,7 +30,7 @@ from formation_mpc.unicycle import arc, arc_h
 EPS, K_TRACK, V_MAX, OMEGA_MAX = 0, 1, 2, 3
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obstacles, active, n_active, field):
     """Saturated inputs (v [m/s], ω [rad/s]) of one agent, duals.
 
@@ -41,7 +41,7 @@ def control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obs
                      active, n_active, field)  # fmt: skip
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def control_h(qx, qy, c, s, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obstacles, active, n_active, field):
     """`control` with the agent's heading given as (cos ψ, sin ψ) = (c, s); duals."""
     eps = limits[EPS]
@@ -64,7 +64,7 @@ def control_h(qx, qy, c, s, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, 
     return d.saturate_pair(v, w, limits[V_MAX], limits[OMEGA_MAX])
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def follower_step(qx, qy, c, s, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l, dt, tau, limits, obstacles, active,
                   n_active, field):  # fmt: skip
     """One step dt [s] of one agent's closed loop given the leader's state: (qx, qy, c, s, turn, v, ω), duals.
@@ -81,7 +81,7 @@ def follower_step(qx, qy, c, s, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l,
     return qx1, qy1, c1, s1, turn, v, w
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def closed_loop_step(
     qx, qy, psi, leader0, Psi, gamma, v_l, omega_l, s, dt, tau, limits, obstacles, active, n_active, field
 ):

@@ -21,7 +21,7 @@ from formation_mpc.jit import njit
 V_FD_DELTA = 1e-9
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def desired_motion(tau_x, tau_y, q_lx, q_ly, psi_l, Psi, gamma, v_l, omega_l):
     """Desired point and its motion, all duals: (q_fd_x, q_fd_y, h_fd_x, h_fd_y, v_fd).
 
@@ -34,7 +34,7 @@ def desired_motion(tau_x, tau_y, q_lx, q_ly, psi_l, Psi, gamma, v_l, omega_l):
                             omega_l)  # fmt: skip
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def desired_motion_h(tau_x, tau_y, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l):
     """`desired_motion` from h(ψ_l) = (cl, sl) and h(ψ_l + Ψ) = (ca, sa) instead of the angles; duals."""
     gx = d.scale(gamma, tau_x)

@@ -48,7 +48,7 @@ class FieldParams(NamedTuple):
 _TINY = 1e-12
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def _beyond(px, py, obstacles, o, margin, band):
     """Whether point p (duals) is at least `band` clear of obstacle o's inflated surface, in plain floats (cheap)."""
     ex = px[0] - obstacles[o, 0]
@@ -56,7 +56,7 @@ def _beyond(px, py, obstacles, o, margin, band):
     return math.sqrt(ex * ex + ey * ey + _TINY) - (obstacles[o, 2] + margin) >= band
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def _clearance(px, py, obstacles, o, margin):
     """(p − p_o (two duals), ‖p − p_o‖, clearance to the margin-inflated surface), duals."""
     dx = d.addc(px, -obstacles[o, 0])
@@ -65,7 +65,7 @@ def _clearance(px, py, obstacles, o, margin):
     return dx, dy, dist, d.addc(dist, -(obstacles[o, 2] + margin))
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def avoid(px, py, ux, uy, obstacles, active, n_active, field):
     """Command (u'_x, u'_y) [m/s] of the ε-point after the obstacle field; all duals.
 
@@ -101,7 +101,7 @@ def avoid(px, py, ux, uy, obstacles, active, n_active, field):
     return d.add(d.mul(keep, ux), sx), d.add(d.mul(keep, uy), sy)
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def proximity_cost(qx, qy, obstacles, active, n_active, field):
     """Σ_o ½ max(0, 1 − c_o/d_cost)², c_o the clearance of the agent centre (qx, qy) [m]; a dual."""
     total = d.const(0.0)

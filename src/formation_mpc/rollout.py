@@ -75,7 +75,7 @@ class CostParams(NamedTuple):
     robust_scale: float = 0.0
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def robust_sq(half_sq, delta):
     """δ² (√(1 + 2 s/δ²) − 1) for s = ½‖e‖² (a dual): ≈ s for ‖e‖ ≪ δ, slope δ per metre beyond; s itself if δ = 0.
 

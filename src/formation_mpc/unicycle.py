@@ -14,7 +14,7 @@ from formation_mpc import dual as d
 from formation_mpc.jit import njit
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def arc(qx, qy, psi, v, omega, s):
     """Pose after moving for s [s] at constant (v [m/s], ω [rad/s]) from (qx, qy, ψ): three duals.
 
@@ -31,7 +31,7 @@ def arc(qx, qy, psi, v, omega, s):
     return qx1, qy1, d.add(psi, turn)
 
 
-@njit(cache=True, inline="always")
+@d.helper
 def arc_h(qx, qy, c, sn, v, omega, s):
     """`arc` with the heading given and returned as (cos ψ, sin ψ): (qx, qy, cos ψ(s), sin ψ(s), ω s), duals.
 
