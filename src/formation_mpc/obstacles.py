@@ -31,7 +31,6 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from formation_mpc import dual as d
-from formation_mpc.jit import njit
 
 
 class FieldParams(NamedTuple):
