@@ -510,7 +510,9 @@ def run_sweep(
                 say(f"[{n}/{len(todo)}] {names[i]}: FAILED {result.failed[names[i]]}")
                 continue
             result.ran.append(names[i])
-            say(f"[{n}/{len(todo)}] {names[i]}: {_brief(summary)} (elapsed {time.perf_counter() - t0:.0f} s)")
+            elapsed = time.perf_counter() - t0
+            left = elapsed / n * (len(todo) - n)  # the runs so far set the rate
+            say(f"[{n}/{len(todo)}] {names[i]}: {_brief(summary)} (elapsed {elapsed:.0f} s, about {left:.0f} s left)")
             refresh()
     except KeyboardInterrupt:
         for fut in futures:
