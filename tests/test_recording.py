@@ -189,3 +189,40 @@ def test_summary_leaves_dead_robots_out_of_the_formation_measures() -> None:
                                     result.desired[:, keep], "tau": result.tau[keep]}))  # fmt: skip
     assert without["formation_max_distance_m"] == pytest.approx(ref["formation_max_distance_m"], rel=1e-12)
     assert without["naive_max_distance_m"] == pytest.approx(ref["naive_max_distance_m"], rel=1e-12)
+
+
+def _stream_peak(out: Path, n: int, steps: int) -> tuple[int, dict]:
+    """Peak Python heap [bytes] while `steps` logged steps of n robots go through ChunkLog and `finalize`."""
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    tau = np.stack([0.5 * (np.arange(n) % 10), 0.5 * (np.arange(n) // 10)], axis=1)
+    tracemalloc.start()
+    try:
+        log = runlog.ChunkLog(out, n, tau=tau, obstacles=np.zeros((0, 3)), waypoints=np.array([[50.0, 0.0]]),
+                              meta={"scenario": {}, "seed": 0}, chunk_bytes=256 << 10)  # fmt: skip
+        for k in range(steps):
+            p = np.concatenate([tau + 0.01 * k + rng.normal(0.0, 0.01, (n, 2)), np.zeros((n, 1))], axis=1)
+            log.add_step(time=0.1 * k, poses=p, inputs=np.zeros((n, 2)), desired=p[:, :2] + 0.01)
+            if k % 4 == 0:
+                log.add_cycle(cycle_time=0.1 * k, theta=np.zeros((n, 4)), leader=np.zeros((n, 3)),
+                              theta_spread=np.zeros(4), leader_spread=np.zeros(2), team_cost=0.0,
+                              goal=np.zeros(2), waypoint_index=0, optimality_gap=None)  # fmt: skip
+        log.close(complete=True)
+        summary = runlog.finalize(out, loop_time=1.0)
+        return tracemalloc.get_traced_memory()[1], summary
+    finally:
+        tracemalloc.stop()
+
+
+def test_streamed_log_and_its_metrics_do_not_grow_with_the_duration(tmp_path: Path) -> None:
+    """100 robots, 500 and then 2,000 logged steps (2.8 and 11 MB of records) through the chunk writer and
+    `finalize` (run.npz streamed, metrics chunk by chunk): 4x the duration, about the same peak heap (the
+    chunks and the metrics' fixed-size blocks); run.npz holds every step."""
+    short, _ = _stream_peak(tmp_path / "short", 100, 500)
+    long, summary = _stream_peak(tmp_path / "long", 100, 2000)
+    assert long < 1.25 * short + (1 << 20), f"peak {short / 2**20:.1f} MB, then {long / 2**20:.1f} MB"
+    with np.load(tmp_path / "long" / "run.npz") as z:
+        assert z["poses"].shape == (2000, 100, 3)
+    assert summary["partial"] is False
+    assert summary["naive_mean_distance_m"] == pytest.approx(0.01 * np.sqrt(2), rel=1e-9)
