@@ -13,6 +13,7 @@ formation error, the final waypoint missed, with none of its messages delivered)
 from __future__ import annotations
 
 import json
+import select
 import subprocess
 import sys
 from pathlib import Path
@@ -62,7 +63,14 @@ def _flood(team: ProcessTeam, rogue: list[subprocess.Popen], creds: Path | None,
         return
     ids = [*range(team.n), BROADCASTER_ID]
     cmd = [sys.executable, "-c", ROGUE, json.dumps(team.ports), str(seconds), json.dumps(ids), str(creds or "")]
-    rogue.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rogue.append(p)
+    # wait (at most 30 s) until it floods: a short lock-step team could otherwise finish before the rogue has its
+    # publishers, and a flood that never started would prove nothing
+    assert p.stdout is not None
+    ready, _, _ = select.select([p.stdout], [], [], 30.0)
+    assert ready, "the rogue did not start flooding within 30 s"
+    p.stdout.readline()  # its {"event": "flooding", ...} line
 
 
 def _finish(rogue: list[subprocess.Popen]) -> dict:
