@@ -61,9 +61,10 @@ class PIGains:
 
     @property
     def integral_step(self) -> float:
-        """The step of z: α under "fixed"; under "jacobi" 0.3 k_P / (β k_I), which keeps the loop gain of the
-        integral, about 2 β k_I α_z / k_P, at 0.6 (measured: 1.0 converged on every frozen cycle tried, 3.0
-        diverged)."""
+        """The step of z: α under "fixed"; under "jacobi" 0.3 k_P / (β k_I) (= 1.0 for the paper's gains), which
+        keeps the loop gain of the integral, about 2 β k_I α_z / k_P, at 0.6. Measured: 3.0 diverged on frozen
+        cycles, 0.42 settled fewer closed-loop cycles within 1 % of the optimum (38 % against 76 % on paper-line);
+        some cycles (paper-gt's 67th) circle without settling at either."""
         if self.step_rule == "fixed" or self.k_I == 0.0:
             return self.step
         return 0.3 * self.k_P / (self.damping * self.k_I)
