@@ -22,11 +22,14 @@ N_PARAMS = 4
 
 #: LLVM fast-math flags of the compiled kernels that everything here is inlined into (the rollout, the plant
 #: step, the controller): "contract" fuses a·b + c into one FMA, "arcp" turns x / y into x · (1/y) (one division
-#: per dual quotient), "reassoc" lets sums be regrouped, "nsz" ignores the sign of zero (the only sign test here,
-#: copysign in `saturate_pair`, sees |v| > v_max > 0), "afn" allows faster math functions. Not "nnan"/"ninf":
-#: non-finite values keep their meaning. Results move by rounding only (the tests compare to 1e-12 and closer);
-#: measured 28 % less time for the rollout gradient at N = 1,000 (benchmarks/scale_comparison.py).
-KERNEL_FASTMATH = {"contract", "arcp", "nsz", "reassoc", "afn"}
+#: per dual quotient), "nsz" ignores the sign of zero (the only sign test here, copysign in `saturate_pair`, sees
+#: |v| > v_max > 0), "afn" allows faster math functions. Not "nnan"/"ninf": non-finite values keep their meaning.
+#: Not "reassoc": with it, the machine code a process compiles itself and the code it loads from numba's cache
+#: group some sums differently, so the first run on a machine and every later run (or a node process and the
+#: simulator beside it) differed in the last bit, which then grows over a closed-loop run; without it they are
+#: bitwise equal (tests/test_determinism.py), at no measured cost (rollout gradient, N = 1,000, one thread:
+#: 10.0 ms either way).
+KERNEL_FASTMATH = {"contract", "arcp", "nsz", "afn"}
 
 #: The decorator of every per-robot helper (here and in leader, unicycle, obstacles, follower, rollout): each is
 #: compiled once per argument types and shared by all the kernels that call it (rollout, plant step, controller),
