@@ -1,15 +1,32 @@
 """The NumPy backend: the hot path's kernels in forward-mode dual arithmetic, vectorized over agents.
 
-A dual here is an array (1 + P, R): row 0 the values of R agents (rows of the problem), rows 1..P their partial
-derivatives by θ = (Ψ, γ, v_l, ω_l) (P = 4 in a rollout, P = 0 where only values are needed). Every function
-mirrors the numba kernel of the same name operation by operation (`dual`, `unicycle.arc_h`,
-`leader.desired_motion_h`, `follower.control_h`, `obstacles.avoid` and `proximity_cost`,
-`rollout.rollout_agent`, `follower.closed_loop_step`), with branches as masks, so values and gradients equal the
-kernels' to rounding. Python loops run over the horizon's steps and over the columns of the obstacle lists only.
-Selected by `formation_mpc.backend`; needs NumPy alone.
+Layout. A dual is an array (..., 1 + P, R): along axis −2 slot 0 holds the values of R rows (agents) and slots
+1..P their partial derivatives by θ = (Ψ, γ, v_l, ω_l) (P = 4 in a rollout, P = 0 where only values are needed).
+Leading axes stack duals that go through the same arithmetic, so that one NumPy call does all of them: a point
+or a heading is a pair (2, 1 + P, R) on axis −3 ((x, y) or (cos, sin)), an agent's obstacle columns are an axis
+(K, ...), the horizon's steps another (H, ...). At these sizes (a few agents) a NumPy call costs its Python
+overhead, not its arithmetic, so the code is written to make few calls.
+
+Every function mirrors the numba kernel of the same name operation by operation (`dual`, `unicycle.arc_h`,
+`leader.desired_motion_h`, `follower.control_h`, `obstacles.avoid` and `proximity_cost`, `rollout.rollout_agent`,
+`follower.closed_loop_step`), with branches as masks, so values and gradients equal the kernels' to rounding.
+A rollout (`rollout_batch`) is arranged in four parts:
+
+1. `leader_track`: the leader's pose at every step of the horizon, all steps at once (it depends on θ alone);
+2. `desired_track`: at every step the desired point's ε-point and velocity (eqs. 6–7), at once;
+3. the time loop, `follower_step` per step: the ε-point command, the obstacle field (`avoid`), the body-frame
+   (v, ω) (`body_inputs`), the saturation (`saturate_pair`) and the exact arc (`arc_h`); it stores the agent's
+   positions;
+4. the costs: `stage_cost` of the stored positions (the obstacle proximity, summed over the horizon), all steps
+   at once, and `terminal_cost`.
+
+The model step (`closed_loop_step`) and the commands go through the same three functions with P = 0. Python
+loops run over the horizon's steps only. Selected by `formation_mpc.backend`; needs NumPy alone.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,56 +57,75 @@ def seed(x: Array, k: int, p: int) -> Array:
 
 
 def addc(a: Array, c: Array | float) -> Array:
+    """a + c, c a constant per row (R,) or a float."""
     out = a.copy()
-    out[0] = a[0] + c
+    out[..., 0, :] += c
     return out
 
 
 def scale(a: Array, c: Array | float) -> Array:
+    """c a, c a constant per row (R,) or a float."""
     return c * a
 
 
 def mul(a: Array, b: Array) -> Array:
-    out = a * b[0]  # value a b, and a' b: then + a b' (the kernel's order of the two terms)
-    out[1:] += a[0] * b[1:]
-    return out
-
-
-def chain(a: Array, f: Array, df: Array) -> Array:
-    out = df * a
-    out[0] = f
+    """a b of (broadcast) stacks of duals."""
+    out = a * b[..., :1, :]  # value a b, and a' b: then + a b' (the kernel's order of the two terms)
+    out[..., 1:, :] += a[..., :1, :] * b[..., 1:, :]
     return out
 
 
 def div(a: Array, b: Array) -> Array:
-    inv = 1.0 / b[0]
-    q = a[0] * inv
-    out = np.empty_like(a)
-    out[0] = q
-    out[1:] = (a[1:] - q * b[1:]) * inv
+    inv = 1.0 / b[..., :1, :]
+    out = a * inv
+    out[..., 1:, :] = (a[..., 1:, :] - out[..., :1, :] * b[..., 1:, :]) * inv
+    return out
+
+
+def chain(a: Array, f: Array, df: Array) -> Array:
+    """f(a) from the values f = f(a[value]) and the slopes df = f'(a[value]), both (..., R)."""
+    out = df[..., None, :] * a
+    out[..., 0, :] = f
     return out
 
 
 def sin(a: Array) -> Array:
-    return chain(a, np.sin(a[0]), np.cos(a[0]))
+    x = a[..., 0, :]
+    return chain(a, np.sin(x), np.cos(x))
 
 
 def cos(a: Array) -> Array:
-    return chain(a, np.cos(a[0]), -np.sin(a[0]))
+    x = a[..., 0, :]
+    return chain(a, np.cos(x), -np.sin(x))
 
 
 def sqrt(a: Array) -> Array:
-    r = np.sqrt(a[0])
+    r = np.sqrt(a[..., 0, :])
     return chain(a, r, 0.5 / r)
 
 
 def tanh(a: Array) -> Array:
-    t = np.tanh(a[0])
+    t = np.tanh(a[..., 0, :])
     return chain(a, t, 1.0 - t * t)
 
 
-def rotate(c: Array, s: Array, cr: Array, sr: Array) -> tuple[Array, Array]:
-    return mul(c, cr) - mul(s, sr), mul(s, cr) + mul(c, sr)
+def perp(a: Array) -> Array:
+    """J a = (−a_y, a_x) of pairs a (..., 2, 1 + P, R)."""
+    return a[..., ::-1, :, :] * _PERP
+
+
+_PERP = np.array([-1.0, 1.0])[:, None, None]
+
+
+def dot(a: Array, b: Array) -> Array:
+    """a_x b_x + a_y b_y of pairs (..., 2, 1 + P, R)."""
+    m = mul(a, b)
+    return m[..., 0, :, :] + m[..., 1, :, :]
+
+
+def rotate(h: Array, cr: Array, sr: Array) -> Array:
+    """(cos(ψ + r), sin(ψ + r)) from the pair h = (cos ψ, sin ψ) and the duals cos r, sin r (angle addition)."""
+    return mul(h, cr[..., None, :, :]) + mul(perp(h), sr[..., None, :, :])
 
 
 def saturate_pair(v: Array, w: Array, v_max: Array, w_max: Array) -> tuple[Array, Array]:
@@ -114,173 +150,192 @@ def saturate_pair(v: Array, w: Array, v_max: Array, w_max: Array) -> tuple[Array
 
 
 def smoothstep(a: Array) -> Array:
-    s = a[0]
+    s = a[..., 0, :]
     out = chain(a, s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s))
-    low, high = s <= 0.0, s >= 1.0
-    out[:, low] = 0.0
-    out[:, high] = 0.0
-    out[0, high] = 1.0
+    out *= (s > 0.0)[..., None, :]
+    out[..., 0, :][s >= 1.0] = 1.0
+    out[..., 1:, :] *= (s < 1.0)[..., None, :]
     return out
 
 
 def hinge_sq(a: Array) -> Array:
-    out = chain(a, 0.5 * a[0] * a[0], a[0])
-    out[:, a[0] <= 0.0] = 0.0
-    return out
+    x = a[..., 0, :]
+    return chain(a, 0.5 * x * x, x) * (x > 0.0)[..., None, :]
 
 
-def arc_terms_trig(a: Array) -> tuple[Array, Array, Array, Array]:
-    """`dual.arc_terms_trig`: (sin a / a, (1 − cos a)/a, sin a, cos a), series below SERIES_TURN."""
+def _series_coefficients() -> Array:
+    """(4, 8): the Horner series of `dual._arc_series` as coefficients of u^j, u = x², j = 0..7:
+    S = sin x / x, −(dS/dx)/x, (1 − cos x)/x², d/dx (1 − cos x)/x."""
+    f = _F
+    c = np.zeros((4, 8))
+    for j in range(8):
+        sign = (-1.0) ** j
+        c[0, j] = sign * f[2 * j + 1]
+        c[1, j] = sign * (2 * j + 2) * f[2 * j + 3] if 2 * j + 3 <= 15 else 0.0
+        c[2, j] = sign * f[2 * j + 2]
+        c[3, j] = sign * (2 * j + 1) * f[2 * j + 2]
+    return c
+
+
+_SERIES = _series_coefficients()
+_POWERS = np.arange(8.0)[:, None]
+
+
+def arc_terms_trig(a: Array) -> Array:
+    """`dual.arc_terms_trig` of duals a (1 + P, R): the stack (4, 1 + P, R) of sin a / a, (1 − cos a)/a, sin a,
+    cos a, by the series below SERIES_TURN and the closed forms above."""
     x = a[0]
-    small = np.abs(x) <= SERIES_TURN
     u = x * x
-    S = 1.0 - u * (_F[3] - u * (_F[5] - u * (_F[7] - u * (_F[9] - u * (_F[11] - u * (_F[13] - u * _F[15]))))))
-    dS = -x * (2 * _F[3] - u * (4 * _F[5] - u * (6 * _F[7] - u * (8 * _F[9] - u * (10 * _F[11] - u * (
-        12 * _F[13] - u * 14 * _F[15]))))))  # fmt: skip
-    Cx = _F[2] - u * (_F[4] - u * (_F[6] - u * (_F[8] - u * (_F[10] - u * (_F[12] - u * (_F[14] - u * _F[16]))))))
-    dC = _F[2] - u * (3 * _F[4] - u * (5 * _F[6] - u * (7 * _F[8] - u * (9 * _F[10] - u * (11 * _F[12] - u * (
-        13 * _F[14] - u * 15 * _F[16]))))))  # fmt: skip
-    C = x * Cx
-    sx = x * S
-    cx = 1.0 - u * Cx
-    if not small.all():
-        big = ~small
+    poly = _SERIES @ (u**_POWERS)  # (4, R): the four Horner series, as one product with the powers of u
+    val = np.empty((4, x.shape[0]))
+    slope = np.empty((4, x.shape[0]))
+    val[0] = poly[0]  # S
+    slope[0] = -x * poly[1]  # dS
+    val[1] = x * poly[2]  # C
+    slope[1] = poly[3]  # dC
+    val[2] = x * poly[0]  # sin x
+    val[3] = 1.0 - u * poly[2]  # cos x
+    big = np.abs(x) > SERIES_TURN
+    if big.any():
         xb = x[big]
         sb, cb = np.sin(xb), np.cos(xb)
-        S[big] = sb / xb
-        dS[big] = (xb * cb - sb) / (xb * xb)
-        C[big] = (1.0 - cb) / xb
-        dC[big] = (xb * sb - (1.0 - cb)) / (xb * xb)
-        sx[big] = sb
-        cx[big] = cb
-    return chain(a, S, dS), chain(a, C, dC), chain(a, sx, cx), chain(a, cx, -sx)
+        val[0, big] = sb / xb
+        slope[0, big] = (xb * cb - sb) / (xb * xb)
+        val[1, big] = (1.0 - cb) / xb
+        slope[1, big] = (xb * sb - (1.0 - cb)) / (xb * xb)
+        val[2, big] = sb
+        val[3, big] = cb
+    slope[2] = val[3]
+    slope[3] = -val[2]
+    return chain(a[None], val, slope)
 
 
 # ---------------------------------------------------------------------------------------------- the models
 
 
-def arc(qx: Array, qy: Array, psi: Array, v: Array, omega: Array, s: Array) -> tuple[Array, Array, Array]:
-    """`unicycle.arc`: the pose after s [s] (per row) at constant (v, ω)."""
-    turn = scale(omega, s)
-    S, C, _, _ = arc_terms_trig(turn)
-    c = cos(psi)
-    sn = sin(psi)
-    ds = scale(v, s)
-    qx1 = qx + mul(ds, mul(S, c) - mul(C, sn))
-    qy1 = qy + mul(ds, mul(S, sn) + mul(C, c))
-    return qx1, qy1, psi + turn
-
-
-def arc_h(qx: Array, qy: Array, c: Array, sn: Array, v: Array, omega: Array, s: float):
-    """`unicycle.arc_h`: (qx, qy, cos ψ(s), sin ψ(s), ω s)."""
+def arc_h(q: Array, h: Array, v: Array, omega: Array, s: float) -> tuple[Array, Array, Array]:
+    """`unicycle.arc_h`: (position, heading (cos, sin), ω s) after s [s] at constant (v, ω); q, h pairs."""
     turn = scale(omega, s)
     S, C, st, ct = arc_terms_trig(turn)
-    ds = scale(v, s)
-    qx1 = qx + mul(ds, mul(S, c) - mul(C, sn))
-    qy1 = qy + mul(ds, mul(S, sn) + mul(C, c))
-    c1, s1 = rotate(c, sn, ct, st)
-    return qx1, qy1, c1, s1, turn
+    hp = perp(h)
+    q1 = q + mul(scale(v, s), mul(S, h) + mul(C, hp))
+    h1 = mul(ct, h) + mul(st, hp)
+    return q1, h1, turn
 
 
-def desired_motion_h(tau_x, tau_y, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l):
-    """`leader.desired_motion_h`: (q_fd_x, q_fd_y, h_fd_x, h_fd_y, v_fd)."""
-    gx = scale(gamma, tau_x)
-    gy = scale(gamma, tau_y)
-    rx = mul(ca, gx) - mul(sa, gy)
-    ry = mul(sa, gx) + mul(ca, gy)
-    vx = mul(v_l, cl) - mul(omega_l, ry)
-    vy = mul(v_l, sl) + mul(omega_l, rx)
-    v_fd = sqrt(addc(mul(vx, vx) + mul(vy, vy), V_FD_DELTA * V_FD_DELTA))
-    return q_lx + rx, q_ly + ry, div(vx, v_fd), div(vy, v_fd), v_fd
+class Obstacles(NamedTuple):
+    """Each row's culled obstacles as K columns (the kernels' `active` lists, padded): column k of row i is its
+    k-th obstacle if k < count_i (`valid`). xy (K, 2, R) centres, r (K, R) radii inflated by the margin,
+    shift (K, 2, 1 + P, R) the centres as duals (constant), for p − centre in one subtraction."""
+
+    valid: NDArray[np.bool_]
+    xy: Array
+    r: Array
+    shift: Array
 
 
-def avoid(px, py, ux, uy, obstacles: Array, active: NDArray[np.int64], count: NDArray[np.int64], field: FieldParams):
-    """`obstacles.avoid` for all rows: column k of `active` is each row's k-th obstacle (if k < its count)."""
-    n_cols = int(count.max(initial=0))
-    if n_cols == 0:
-        return ux, uy
-    u_norm = sqrt(addc(mul(ux, ux) + mul(uy, uy), _TINY))
-    keep = const(1.0, ux.shape[1], ux.shape[0] - 1)
-    sx = np.zeros_like(ux)
-    sy = np.zeros_like(uy)
-    inv_band = 1.0 / field.d_inf
-    for k in range(n_cols):
-        o = np.where(k < count, active[:, k], 0)
-        ox, oy, r = obstacles[o, 0], obstacles[o, 1], obstacles[o, 2] + field.margin
-        ex = px[0] - ox
-        ey = py[0] - oy
-        take = (k < count) & ~(np.sqrt(ex * ex + ey * ey + _TINY) - r >= field.d_inf)
-        if not take.any():
-            continue  # every row outside the band: the kernel skips the obstacle
-        dx = addc(px, -ox)
-        dy = addc(py, -oy)
-        dist = sqrt(addc(mul(dx, dx) + mul(dy, dy), _TINY))
-        clear = addc(dist, -r)
-        w = addc(-smoothstep(scale(clear, inv_band)), 1.0)
-        nx = div(dx, dist)
-        ny = div(dy, dist)
-        tx = -ny
-        ty = nx
-        u_t = div(mul(ux, tx) + mul(uy, ty), u_norm)
-        sgn = tanh(addc(scale(u_t, 1.0 / field.kappa), field.bias))
-        gx = mul(sgn, tx) + scale(nx, field.k_n)
-        gy = mul(sgn, ty) + scale(ny, field.k_n)
-        g_norm = sqrt(mul(gx, gx) + mul(gy, gy))
-        wu = div(mul(w, u_norm), g_norm)
-        t = take[None]
-        sx = np.where(t, sx + mul(wu, gx), sx)
-        sy = np.where(t, sy + mul(wu, gy), sy)
-        keep = np.where(t, mul(keep, addc(-w, 1.0)), keep)
-    return mul(keep, ux) + sx, mul(keep, uy) + sy
+def obstacle_columns(obstacles: Array, active: NDArray[np.int64], count: NDArray[np.int64], field: FieldParams,
+                     p: int) -> Obstacles:  # fmt: skip
+    """`Obstacles` of the rows' active lists (R, ·) with counts (R,), for duals with P slots."""
+    n = count.shape[0]
+    k = int(count.max(initial=0))
+    valid = np.arange(k)[:, None] < count[None, :]
+    idx = np.where(valid, active[:, :k].T, 0) if k else np.zeros((0, n), dtype=np.int64)
+    ob = obstacles[idx] if obstacles.shape[0] else np.zeros((k, n, 3))
+    xy = np.ascontiguousarray(ob[..., :2].transpose(0, 2, 1))
+    shift = np.zeros((k, 2, 1 + p, n))
+    shift[:, :, 0] = xy
+    return Obstacles(valid, xy, ob[..., 2] + field.margin, shift)
 
 
-def proximity_cost(qx, qy, obstacles: Array, active: NDArray[np.int64], count: NDArray[np.int64], field: FieldParams):
-    """`obstacles.proximity_cost` for all rows."""
-    total = np.zeros_like(qx)
-    inv_band = 1.0 / field.d_cost
-    for k in range(int(count.max(initial=0))):
-        o = np.where(k < count, active[:, k], 0)
-        ox, oy, r = obstacles[o, 0], obstacles[o, 1], obstacles[o, 2] + field.margin
-        ex = qx[0] - ox
-        ey = qy[0] - oy
-        take = (k < count) & ~(np.sqrt(ex * ex + ey * ey + _TINY) - r >= field.d_cost)
-        if not take.any():
-            continue
-        dx = addc(qx, -ox)
-        dy = addc(qy, -oy)
-        clear = addc(sqrt(addc(mul(dx, dx) + mul(dy, dy), _TINY)), -r)
-        total = np.where(take[None], total + hinge_sq(addc(-scale(clear, inv_band), 1.0)), total)
-    return total
+def _near(q: Array, obs: Obstacles, band: float) -> NDArray[np.bool_]:
+    """Per column and row (..., K, R), whether the point q (..., 2, 1 + P, R) is within `band` of the obstacle's
+    inflated surface (the kernels' `_beyond`, negated), in plain floats."""
+    e = q[..., None, :, 0, :] - obs.xy
+    dist = np.sqrt(e[..., 0, :] ** 2 + e[..., 1, :] ** 2 + _TINY)
+    return obs.valid & ~(dist - obs.r >= band)
 
 
-def control_h(qx, qy, c, s, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits: Array, obstacles, active, count,
-              field):  # fmt: skip
-    """`follower.control_h`: the saturated (v, ω) of every row."""
-    eps = limits[:, EPS]
-    k = limits[:, K_TRACK]
-    q_dex = q_fdx + scale(h_fdx, eps)
-    q_dey = q_fdy + scale(h_fdy, eps)
-    w_eps = scale(omega_fd, eps)
-    dq_dex = mul(v_fd, h_fdx) - mul(w_eps, h_fdy)
-    dq_dey = mul(v_fd, h_fdy) + mul(w_eps, h_fdx)
-    pex = qx + scale(c, eps)
-    pey = qy + scale(s, eps)
-    ux = dq_dex + scale(q_dex - pex, k)
-    uy = dq_dey + scale(q_dey - pey, k)
-    ux, uy = avoid(pex, pey, ux, uy, obstacles, active, count, field)
-    v = mul(c, ux) + mul(s, uy)
-    w = scale(mul(c, uy) - mul(s, ux), 1.0 / eps)
-    return saturate_pair(v, w, limits[:, V_MAX], limits[:, OMEGA_MAX])
+def avoid(pe: Array, u: Array, obs: Obstacles, field: FieldParams) -> Array:
+    """`obstacles.avoid` for all rows and all obstacle columns at once: the ε-point command u (2, 1 + P, R) after
+    the field, at the ε-point pe (2, 1 + P, R)."""
+    take = _near(pe, obs, field.d_inf)
+    if not take.any():
+        return u  # every row outside every band: the kernel skips them all
+    u_norm = sqrt(addc(dot(u, u), _TINY))
+    dd = pe - obs.shift  # (K, 2, 1 + P, R)
+    dist = sqrt(addc(dot(dd, dd), _TINY))
+    w = addc(-smoothstep(scale(addc(dist, -obs.r), 1.0 / field.d_inf)), 1.0)
+    nrm = div(dd, dist[:, None])
+    tng = perp(nrm)
+    u_t = div(dot(u, tng), u_norm)
+    sgn = tanh(addc(scale(u_t, 1.0 / field.kappa), field.bias))
+    g = mul(tng, sgn[:, None]) + scale(nrm, field.k_n)
+    g_norm = sqrt(dot(g, g))
+    wu = div(mul(w, u_norm), g_norm)
+    t = take[:, None, :]
+    push = np.where(t[:, None], mul(g, wu[:, None]), 0.0).sum(axis=0)
+    keep = addc(np.where(t, -w, 0.0), 1.0)  # 1 − w, or the constant 1 where the row skips the column
+    kept = keep[0]
+    for k in range(1, keep.shape[0]):
+        kept = mul(kept, keep[k])
+    return mul(u, kept) + push
 
 
-def follower_step(qx, qy, c, s, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l, dt, tau, limits, obstacles, active,
-                  count, field):  # fmt: skip
-    """`follower.follower_step`: (qx, qy, c, s, turn, v, ω) after one step dt."""
-    q_fdx, q_fdy, h_fdx, h_fdy, v_fd = desired_motion_h(tau[:, 0], tau[:, 1], q_lx, q_ly, cl, sl, ca, sa, gamma, v_l,
-                                                        omega_l)  # fmt: skip
-    v, w = control_h(qx, qy, c, s, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_l, limits, obstacles, active, count, field)
-    qx1, qy1, c1, s1, turn = arc_h(qx, qy, c, s, v, w, dt)
-    return qx1, qy1, c1, s1, turn, v, w
+def body_inputs(h: Array, u: Array, inv_eps: Array) -> tuple[Array, Array]:
+    """Eq. (9): (v, ω) of the ε-point command u at heading h (pairs): its body-frame components, the lateral one
+    scaled by 1/ε."""
+    along = mul(h, u)
+    across = mul(h, u[::-1])
+    return along[0] + along[1], (across[0] - across[1]) * inv_eps
+
+
+class Track(NamedTuple):
+    """The leader-side part of every step of a closed loop (`desired_track`), stacked on axis 0 (steps):
+    q_de, dq_de (T, 2, 1 + P, R) the desired ε-point and its velocity (eqs. 6–7)."""
+
+    q_de: Array
+    dq_de: Array
+
+
+def desired_track(q_l: Array, h_l: Array, a: Array, gamma: Array, v_l: Array, omega_l: Array, tau: Array,
+                  eps: Array) -> tuple[Track, Array]:  # fmt: skip
+    """`leader.desired_motion_h` and the leader's half of `follower.control_h` at T steps at once: (Track,
+    q_fd (T, 2, 1 + P, R)) from the leader positions q_l and headings h_l = h(ψ_l), a = h(ψ_l + Ψ), all
+    (T, 2, 1 + P, R)."""
+    g = (gamma[None] * tau.T[:, None, :])[None]  # (1, 2, 1 + P, R): γ τ
+    r = mul(a, g[:, :1]) + mul(perp(a), g[:, 1:])  # R(ψ_l + Ψ) γ τ
+    vel = mul(h_l, v_l) + mul(perp(r), omega_l)  # v_l h(ψ_l) + ω_l J r
+    v_fd = sqrt(addc(dot(vel, vel), V_FD_DELTA * V_FD_DELTA))[:, None]
+    h_fd = div(vel, v_fd)
+    q_fd = q_l + r
+    q_de = q_fd + scale(h_fd, eps)
+    dq_de = mul(h_fd, v_fd) + mul(perp(h_fd), scale(omega_l, eps))
+    return Track(q_de, dq_de), q_fd
+
+
+def follower_step(q: Array, h: Array, q_de: Array, dq_de: Array, limits: Array, inv_eps: Array, obs: Obstacles,
+                  field: FieldParams, dt: float) -> tuple[Array, Array, Array, Array, Array]:  # fmt: skip
+    """`follower.follower_step` after its desired motion: (position, heading, turn, v, ω) after dt [s]."""
+    pe = q + scale(h, limits[:, EPS])
+    u = dq_de + scale(q_de - pe, limits[:, K_TRACK])
+    if obs.valid.shape[0]:
+        u = avoid(pe, u, obs, field)
+    v, w = body_inputs(h, u, inv_eps)
+    v, w = saturate_pair(v, w, limits[:, V_MAX], limits[:, OMEGA_MAX])
+    q1, h1, turn = arc_h(q, h, v, w, dt)
+    return q1, h1, turn, v, w
+
+
+def stage_cost(traj: Array, obs: Obstacles, field: FieldParams) -> Array:
+    """Σ_k `obstacles.proximity_cost` of the positions traj (H, 2, 1 + P, R), all steps and columns at once."""
+    take = _near(traj, obs, field.d_cost)  # (H, K, R)
+    if not take.any():
+        return np.zeros(traj.shape[2:])
+    dd = traj[:, None] - obs.shift
+    clear = addc(sqrt(addc(dot(dd, dd), _TINY)), -obs.r)
+    cost = hinge_sq(addc(-scale(clear, 1.0 / field.d_cost), 1.0))
+    return np.where(take[:, :, None], cost, 0.0).sum(axis=(0, 1))
 
 
 def robust_sq(half_sq: Array, delta: float) -> Array:
@@ -291,60 +346,72 @@ def robust_sq(half_sq: Array, delta: float) -> Array:
     return scale(addc(sqrt(addc(scale(half_sq, 2.0 / d2), 1.0)), -1.0), d2)
 
 
+def leader_track(leader0: Array, v_l: Array, omega_l: Array, dt: float, steps: int) -> tuple[Array, Array]:
+    """The leader's constant arc at steps 0..H of dt: (positions, headings h(ψ_l)), each (H + 1, 2, 1 + P, R).
+
+    The kernel advances the leader by one fixed step and rotation per step (`rollout.rollout_agent`); here the
+    heading at step k is h(ψ_l0 + k ω_l dt) and the position the running sum of the same steps."""
+    turn = scale(omega_l, dt)
+    S, C, _, _ = arc_terms_trig(turn)
+    k = np.arange(steps + 1.0)[:, None, None]
+    psi = k * turn
+    psi[:, 0] += leader0[:, 2]
+    h_l = np.stack([cos(psi), sin(psi)], axis=1)
+    step = mul(scale(v_l, dt)[None, None], mul(h_l[:-1], S) + mul(perp(h_l[:-1]), C))  # (H, 2, ·)
+    q_l = np.empty_like(h_l)
+    q_l[0] = 0.0
+    q_l[0, :, 0] = leader0[:, :2].T
+    step[0] += q_l[0]
+    np.cumsum(step, axis=0, out=q_l[1:])
+    return q_l, h_l
+
+
+def terminal_cost(total: Array, q: Array, q_fd: Array, q_l: Array, h_l: Array, gamma: Array, goal: Array,
+                  cost) -> Array:  # fmt: skip
+    """total plus the rollout's weighted terminal terms at T = H dt (scale, formation, heading, goal), a dual."""
+    e = q - q_fd
+    j_form = robust_sq(scale(dot(e, e), 0.5), cost.robust_scale)
+    dg = addc(gamma, -cost.gamma_desired)
+    j_scale = scale(mul(dg, dg), 0.5)
+    to_g = -q_l
+    to_g[:, 0] += goal.T
+    dist2 = dot(to_g, to_g)
+    along = dot(h_l, to_g)
+    j_head = addc(-div(along, sqrt(addc(dist2, _GOAL_DELTA2))), 1.0)
+    j_goal = robust_sq(scale(dist2, 0.5), cost.robust_scale)
+    total = total + scale(j_scale, cost.rho_scale)
+    total = total + scale(j_form, cost.rho_formation)
+    total = total + scale(j_head, cost.rho_heading)
+    return total + scale(j_goal, cost.rho_goal)
+
+
 # ---------------------------------------------------------------------------------------------- entry points
 
 
 def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost) -> tuple[Array, Array]:
     """`rollout.rollout_batch`: (J (N,), ∂J/∂θ (N, 4)) of N agents, each at its own θ_i, by one batched rollout."""
-    n = x0.shape[0]
-    p = 4
-    Psi = seed(theta[:, 0], 0, p)
-    gamma = seed(theta[:, 1], 1, p)
-    v_l = seed(theta[:, 2], 2, p)
-    omega_l = seed(theta[:, 3], 3, p)
-    c_Psi = cos(Psi)
-    s_Psi = sin(Psi)
-    dt = cost.dt
-    S_l, C_l, st_l, ct_l = arc_terms_trig(scale(omega_l, dt))
-    step_l = scale(v_l, dt)
-    q_lx = const(leader0[:, 0], n, p)
-    q_ly = const(leader0[:, 1], n, p)
-    cl = const(np.cos(leader0[:, 2]), n, p)
-    sl = const(np.sin(leader0[:, 2]), n, p)
-    qx = const(x0[:, 0], n, p)
-    qy = const(x0[:, 1], n, p)
-    c = const(np.cos(x0[:, 2]), n, p)
-    s = const(np.sin(x0[:, 2]), n, p)
-    j_obs = np.zeros((1 + p, n))
+    n, p, steps, dt = x0.shape[0], 4, cost.steps, cost.dt
+    Psi, gamma, v_l, omega_l = (seed(theta[:, k], k, p) for k in range(4))
+    # 1. the leader, and 2. what the desired motion makes of it, at every step
+    q_l, h_l = leader_track(leader0, v_l, omega_l, dt, steps)
+    a = rotate(h_l, cos(Psi), sin(Psi))
+    track, q_fd = desired_track(q_l, h_l, a, gamma, v_l, omega_l, tau, limits[:, EPS])
+    # 3. the agent's closed loop
+    q = np.zeros((2, 1 + p, n))
+    q[:, 0] = x0[:, :2].T
+    h = np.zeros((2, 1 + p, n))
+    h[0, 0] = np.cos(x0[:, 2])
+    h[1, 0] = np.sin(x0[:, 2])
     with_obstacles = cost.rho_obstacle != 0.0 and int(count.max(initial=0)) > 0
-    for _ in range(cost.steps):
-        ca, sa = rotate(cl, sl, c_Psi, s_Psi)
-        qx, qy, c, s, _, _, _ = follower_step(qx, qy, c, s, q_lx, q_ly, cl, sl, ca, sa, gamma, v_l, omega_l, dt, tau,
-                                              limits, obstacles, active, count, field)  # fmt: skip
-        q_lx = q_lx + mul(step_l, mul(S_l, cl) - mul(C_l, sl))
-        q_ly = q_ly + mul(step_l, mul(S_l, sl) + mul(C_l, cl))
-        cl, sl = rotate(cl, sl, ct_l, st_l)
-        if with_obstacles:
-            j_obs = j_obs + proximity_cost(qx, qy, obstacles, active, count, field)
-    ca, sa = rotate(cl, sl, c_Psi, s_Psi)
-    gx = scale(gamma, tau[:, 0])
-    gy = scale(gamma, tau[:, 1])
-    ex = qx - (q_lx + (mul(ca, gx) - mul(sa, gy)))
-    ey = qy - (q_ly + (mul(sa, gx) + mul(ca, gy)))
-    j_form = robust_sq(scale(mul(ex, ex) + mul(ey, ey), 0.5), cost.robust_scale)
-    dg = addc(gamma, -cost.gamma_desired)
-    j_scale = scale(mul(dg, dg), 0.5)
-    to_gx = const(goal[:, 0], n, p) - q_lx
-    to_gy = const(goal[:, 1], n, p) - q_ly
-    dist2 = mul(to_gx, to_gx) + mul(to_gy, to_gy)
-    along = mul(cl, to_gx) + mul(sl, to_gy)
-    j_head = addc(-div(along, sqrt(addc(dist2, _GOAL_DELTA2))), 1.0)
-    j_goal = robust_sq(scale(dist2, 0.5), cost.robust_scale)
-    total = scale(j_obs, cost.rho_obstacle)
-    total = total + scale(j_scale, cost.rho_scale)
-    total = total + scale(j_form, cost.rho_formation)
-    total = total + scale(j_head, cost.rho_heading)
-    total = total + scale(j_goal, cost.rho_goal)
+    obs = obstacle_columns(obstacles, active, count, field, p)
+    inv_eps = 1.0 / limits[:, EPS]
+    traj = np.empty((steps, 2, 1 + p, n))
+    for k in range(steps):
+        q, h, _, _, _ = follower_step(q, h, track.q_de[k], track.dq_de[k], limits, inv_eps, obs, field, dt)
+        traj[k] = q
+    # 4. the costs
+    total = scale(stage_cost(traj, obs, field), cost.rho_obstacle) if with_obstacles else np.zeros((1 + p, n))
+    total = terminal_cost(total, q, q_fd[steps], q_l[steps], h_l[steps], gamma, goal, cost)
     return total[0].copy(), np.ascontiguousarray(total[1:].T)
 
 
@@ -353,15 +420,26 @@ def closed_loop_step(poses, leader0, theta, s, dt, tau, limits, obstacles, activ
     n, p = poses.shape[0], 0
     v_l = const(theta[:, 2], n, p)
     omega_l = const(theta[:, 3], n, p)
-    q_lx, q_ly, psi_l = arc(const(leader0[:, 0], n, p), const(leader0[:, 1], n, p), const(leader0[:, 2], n, p),
-                            v_l, omega_l, s)  # fmt: skip
-    a = psi_l + const(theta[:, 0], n, p)
+    # the leader at s: the exact arc from its pose at the switch (`unicycle.arc`)
+    psi0 = const(leader0[:, 2], n, p)
+    h0 = np.stack([cos(psi0), sin(psi0)])
+    q_l0 = np.zeros((2, 1 + p, n))
+    q_l0[:, 0] = leader0[:, :2].T
+    q_l, _, turn_l = arc_h(q_l0, h0, v_l, omega_l, s)
+    psi_l = psi0 + turn_l
+    h_l = np.stack([cos(psi_l), sin(psi_l)])
+    ang = psi_l + const(theta[:, 0], n, p)
+    a = np.stack([cos(ang), sin(ang)])
+    track, _ = desired_track(q_l[None], h_l[None], a[None], const(theta[:, 1], n, p), v_l, omega_l, tau,
+                             limits[:, EPS])  # fmt: skip
     psi = const(poses[:, 2], n, p)
-    qx1, qy1, _, _, turn, v, w = follower_step(
-        const(poses[:, 0], n, p), const(poses[:, 1], n, p), cos(psi), sin(psi), q_lx, q_ly, cos(psi_l), sin(psi_l),
-        cos(a), sin(a), const(theta[:, 1], n, p), v_l, omega_l, dt, tau, limits, obstacles, active, count, field,
-    )  # fmt: skip
-    out_poses = np.stack([qx1[0], qy1[0], (psi + turn)[0]], axis=1)
+    q = np.zeros((2, 1 + p, n))
+    q[:, 0] = poses[:, :2].T
+    h = np.stack([cos(psi), sin(psi)])
+    obs = obstacle_columns(obstacles, active, count, field, p)
+    q1, _, turn, v, w = follower_step(q, h, track.q_de[0], track.dq_de[0], limits, 1.0 / limits[:, EPS], obs, field,
+                                      dt)  # fmt: skip
+    out_poses = np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
     return out_poses, np.stack([v[0], w[0]], axis=1)
 
 
@@ -369,9 +447,9 @@ def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     """`plant.Unicycle.step` in values: each pose moved on the arc of its held (v, ω) for dt."""
     n = poses.shape[0]
     psi = const(poses[:, 2], n, 0)
-    qx, qy, _, _, turn = arc_h(const(poses[:, 0], n, 0), const(poses[:, 1], n, 0), cos(psi), sin(psi),
-                               const(inputs[:, 0], n, 0), const(inputs[:, 1], n, 0), dt)  # fmt: skip
-    return np.stack([qx[0], qy[0], (psi + turn)[0]], axis=1)
+    q = poses[:, :2].T[:, None, :].copy()
+    q1, _, turn = arc_h(q, np.stack([cos(psi), sin(psi)]), const(inputs[:, 0], n, 0), const(inputs[:, 1], n, 0), dt)
+    return np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
 
 
 __all__ = ["arc_step", "closed_loop_step", "rollout_batch"]
