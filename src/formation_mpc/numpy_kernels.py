@@ -123,9 +123,11 @@ def dot(a: Array, b: Array) -> Array:
     return m[..., 0, :, :] + m[..., 1, :, :]
 
 
-def rotate(h: Array, cr: Array, sr: Array) -> Array:
-    """(cos(ψ + r), sin(ψ + r)) from the pair h = (cos ψ, sin ψ) and the duals cos r, sin r (angle addition)."""
-    return mul(h, cr[..., None, :, :]) + mul(perp(h), sr[..., None, :, :])
+def rotate(f: Array, cs: Array) -> Array:
+    """h(ψ + r) = cos r h(ψ) + sin r J h(ψ) from the frame f (..., 2, 2, 1 + P, R) of ψ (see `frame`) and the pair
+    cs = (cos r, sin r) (2, 1 + P, R) (angle addition, the kernels' `dual.rotate`)."""
+    m = mul(f, cs[:, None])
+    return m[..., 0, :, :, :] + m[..., 1, :, :, :]
 
 
 def saturate_pair(v: Array, w: Array, v_max: Array, w_max: Array) -> tuple[Array, Array]:
@@ -164,37 +166,56 @@ def hinge_sq(a: Array) -> Array:
 
 
 def _series_coefficients() -> Array:
-    """(4, 8): the Horner series of `dual._arc_series` as coefficients of u^j, u = x², j = 0..7:
-    S = sin x / x, −(dS/dx)/x, (1 − cos x)/x², d/dx (1 − cos x)/x."""
-    f = _F
+    """(4, 8): the Horner series of `dual._arc_series` as coefficients of u^j, u = x², j = 0..7, of
+    S = sin x / x, −(dS/dx)/x, (1 − cos x)/x² and d/dx (1 − cos x)/x."""
     c = np.zeros((4, 8))
     for j in range(8):
         sign = (-1.0) ** j
-        c[0, j] = sign * f[2 * j + 1]
-        c[1, j] = sign * (2 * j + 2) * f[2 * j + 3] if 2 * j + 3 <= 15 else 0.0
-        c[2, j] = sign * f[2 * j + 2]
-        c[3, j] = sign * (2 * j + 1) * f[2 * j + 2]
+        c[0, j] = sign * _F[2 * j + 1]
+        c[1, j] = sign * (2 * j + 2) * _F[2 * j + 3] if 2 * j + 3 < len(_F) else 0.0
+        c[2, j] = sign * _F[2 * j + 2]
+        c[3, j] = sign * (2 * j + 1) * _F[2 * j + 2]
     return c
 
 
 _SERIES = _series_coefficients()
-_POWERS = np.arange(8.0)[:, None]
+_SERIES_EVEN = _SERIES[:, 0::2, None]  # (4, 4, 1): Estrin's scheme, first level
+_SERIES_ODD = _SERIES[:, 1::2, None]
 
 
-def arc_terms_trig(a: Array) -> Array:
-    """`dual.arc_terms_trig` of duals a (1 + P, R): the stack (4, 1 + P, R) of sin a / a, (1 − cos a)/a, sin a,
-    cos a, by the series below SERIES_TURN and the closed forms above."""
-    x = a[0]
+def _series(x: Array) -> Array:
+    """(4, ...): the four series of `_series_coefficients` at x (...), by Estrin's scheme (elementwise, so a row's
+    result does not depend on the other rows)."""
     u = x * x
-    poly = _SERIES @ (u**_POWERS)  # (4, R): the four Horner series, as one product with the powers of u
-    val = np.empty((4, x.shape[0]))
-    slope = np.empty((4, x.shape[0]))
+    u2 = u * u
+    a = _SERIES_EVEN + _SERIES_ODD * u  # (4, 4, ...): c_2i + c_2i+1 u
+    b = a[:, 0::2] + a[:, 1::2] * u2  # (4, 2, ...)
+    return b[:, 0] + b[:, 1] * (u2 * u2)
+
+
+def frame(psi: Array) -> Array:
+    """The frame (h(ψ), J h(ψ)) of angles ψ (..., 1 + P, R): (..., 2, 2, 1 + P, R), rows (cos, sin), (−sin, cos)."""
+    x = psi[..., 0, :]
+    c, s = np.cos(x), np.sin(x)
+    val = np.stack([c, s, -s, c], axis=-2)
+    slope = np.stack([-s, c, -c, -s], axis=-2)
+    return chain(psi[..., None, :, :], val, slope).reshape(*psi.shape[:-2], 2, 2, *psi.shape[-2:])
+
+
+def arc_terms_frame(a: Array) -> Array:
+    """`dual.arc_terms_trig` of the turns a (1 + P, R) as the matrix M (3, 2, 1 + P, R) that maps a frame
+    F = (h, J h) onto (the arc's direction S h + C J h, h rotated by a, J of it): rows (S, C), (cos a, sin a),
+    (−sin a, cos a), S = sin a / a, C = (1 − cos a)/a. Series below SERIES_TURN, closed forms above."""
+    x = a[0]
+    poly = _series(x)
+    val = np.empty((6, x.shape[0]))
+    slope = np.empty((6, x.shape[0]))
     val[0] = poly[0]  # S
     slope[0] = -x * poly[1]  # dS
     val[1] = x * poly[2]  # C
     slope[1] = poly[3]  # dC
-    val[2] = x * poly[0]  # sin x
-    val[3] = 1.0 - u * poly[2]  # cos x
+    val[3] = x * poly[0]  # sin x
+    val[2] = 1.0 - (x * x) * poly[2]  # cos x
     big = np.abs(x) > SERIES_TURN
     if big.any():
         xb = x[big]
@@ -203,24 +224,27 @@ def arc_terms_trig(a: Array) -> Array:
         slope[0, big] = (xb * cb - sb) / (xb * xb)
         val[1, big] = (1.0 - cb) / xb
         slope[1, big] = (xb * sb - (1.0 - cb)) / (xb * xb)
-        val[2, big] = sb
-        val[3, big] = cb
-    slope[2] = val[3]
-    slope[3] = -val[2]
-    return chain(a[None], val, slope)
+        val[3, big] = sb
+        val[2, big] = cb
+    slope[2] = -val[3]
+    slope[3] = val[2]
+    val[4] = -val[3]
+    val[5] = val[2]
+    slope[4] = -val[2]
+    slope[5] = -val[3]
+    return chain(a[None], val, slope).reshape(3, 2, *a.shape)
 
 
 # ---------------------------------------------------------------------------------------------- the models
 
 
-def arc_h(q: Array, h: Array, v: Array, omega: Array, s: float) -> tuple[Array, Array, Array]:
-    """`unicycle.arc_h`: (position, heading (cos, sin), ω s) after s [s] at constant (v, ω); q, h pairs."""
+def arc_h(q: Array, f: Array, v: Array, omega: Array, s: float | Array) -> tuple[Array, Array, Array]:
+    """`unicycle.arc_h`: (position, frame, ω s) after s [s] (a float or per row) at constant (v, ω), from the
+    position q (2, 1 + P, R) and the frame f (2, 2, 1 + P, R) of the heading (see `frame`)."""
     turn = scale(omega, s)
-    S, C, st, ct = arc_terms_trig(turn)
-    hp = perp(h)
-    q1 = q + mul(scale(v, s), mul(S, h) + mul(C, hp))
-    h1 = mul(ct, h) + mul(st, hp)
-    return q1, h1, turn
+    m = mul(arc_terms_frame(turn)[:, :, None], f[None])  # (3, 2, 2, ·)
+    m = m[:, 0] + m[:, 1]  # the arc's direction, the new frame
+    return q + mul(m[0], scale(v, s)), m[1:], turn
 
 
 class Obstacles(NamedTuple):
@@ -282,12 +306,11 @@ def avoid(pe: Array, u: Array, obs: Obstacles, field: FieldParams) -> Array:
     return mul(u, kept) + push
 
 
-def body_inputs(h: Array, u: Array, inv_eps: Array) -> tuple[Array, Array]:
-    """Eq. (9): (v, ω) of the ε-point command u at heading h (pairs): its body-frame components, the lateral one
-    scaled by 1/ε."""
-    along = mul(h, u)
-    across = mul(h, u[::-1])
-    return along[0] + along[1], (across[0] - across[1]) * inv_eps
+def body_inputs(f: Array, u: Array, inv_eps: Array) -> tuple[Array, Array]:
+    """Eq. (9): (v, ω) of the ε-point command u (2, 1 + P, R) in the frame f of the heading: its body-frame
+    components h · u and J h · u, the lateral one scaled by 1/ε."""
+    m = mul(f, u[None])
+    return m[0, 0] + m[0, 1], (m[1, 0] + m[1, 1]) * inv_eps
 
 
 class Track(NamedTuple):
@@ -314,17 +337,18 @@ def desired_track(q_l: Array, h_l: Array, a: Array, gamma: Array, v_l: Array, om
     return Track(q_de, dq_de), q_fd
 
 
-def follower_step(q: Array, h: Array, q_de: Array, dq_de: Array, limits: Array, inv_eps: Array, obs: Obstacles,
+def follower_step(q: Array, f: Array, q_de: Array, dq_de: Array, limits: Array, inv_eps: Array, obs: Obstacles,
                   field: FieldParams, dt: float) -> tuple[Array, Array, Array, Array, Array]:  # fmt: skip
-    """`follower.follower_step` after its desired motion: (position, heading, turn, v, ω) after dt [s]."""
-    pe = q + scale(h, limits[:, EPS])
+    """`follower.follower_step` after its desired motion: (position, frame, turn, v, ω) after dt [s], from the
+    position q (2, 1 + P, R) and the heading's frame f (2, 2, 1 + P, R); q_de, dq_de this step's `Track`."""
+    pe = q + scale(f[0], limits[:, EPS])
     u = dq_de + scale(q_de - pe, limits[:, K_TRACK])
     if obs.valid.shape[0]:
         u = avoid(pe, u, obs, field)
-    v, w = body_inputs(h, u, inv_eps)
+    v, w = body_inputs(f, u, inv_eps)
     v, w = saturate_pair(v, w, limits[:, V_MAX], limits[:, OMEGA_MAX])
-    q1, h1, turn = arc_h(q, h, v, w, dt)
-    return q1, h1, turn, v, w
+    q1, f1, turn = arc_h(q, f, v, w, dt)
+    return q1, f1, turn, v, w
 
 
 def stage_cost(traj: Array, obs: Obstacles, field: FieldParams) -> Array:
@@ -347,23 +371,24 @@ def robust_sq(half_sq: Array, delta: float) -> Array:
 
 
 def leader_track(leader0: Array, v_l: Array, omega_l: Array, dt: float, steps: int) -> tuple[Array, Array]:
-    """The leader's constant arc at steps 0..H of dt: (positions, headings h(ψ_l)), each (H + 1, 2, 1 + P, R).
+    """The leader's constant arc at steps 0..H of dt: (positions (H + 1, 2, 1 + P, R), frames of its headings
+    (H + 1, 2, 2, 1 + P, R)).
 
     The kernel advances the leader by one fixed step and rotation per step (`rollout.rollout_agent`); here the
-    heading at step k is h(ψ_l0 + k ω_l dt) and the position the running sum of the same steps."""
+    heading at step k is ψ_l0 + k ω_l dt and the position the running sum of the same steps."""
     turn = scale(omega_l, dt)
-    S, C, _, _ = arc_terms_trig(turn)
     k = np.arange(steps + 1.0)[:, None, None]
     psi = k * turn
     psi[:, 0] += leader0[:, 2]
-    h_l = np.stack([cos(psi), sin(psi)], axis=1)
-    step = mul(scale(v_l, dt)[None, None], mul(h_l[:-1], S) + mul(perp(h_l[:-1]), C))  # (H, 2, ·)
-    q_l = np.empty_like(h_l)
+    f_l = frame(psi)
+    m = mul(f_l[:-1], arc_terms_frame(turn)[0][:, None])  # S h + C J h: the direction of each step
+    step = mul(m[:, 0] + m[:, 1], scale(v_l, dt))  # (H, 2, ·)
+    q_l = np.empty((steps + 1, *step.shape[1:]))
     q_l[0] = 0.0
     q_l[0, :, 0] = leader0[:, :2].T
     step[0] += q_l[0]
     np.cumsum(step, axis=0, out=q_l[1:])
-    return q_l, h_l
+    return q_l, f_l
 
 
 def terminal_cost(total: Array, q: Array, q_fd: Array, q_l: Array, h_l: Array, gamma: Array, goal: Array,
@@ -393,21 +418,20 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
     n, p, steps, dt = x0.shape[0], 4, cost.steps, cost.dt
     Psi, gamma, v_l, omega_l = (seed(theta[:, k], k, p) for k in range(4))
     # 1. the leader, and 2. what the desired motion makes of it, at every step
-    q_l, h_l = leader_track(leader0, v_l, omega_l, dt, steps)
-    a = rotate(h_l, cos(Psi), sin(Psi))
+    q_l, f_l = leader_track(leader0, v_l, omega_l, dt, steps)
+    h_l = f_l[:, 0]
+    a = rotate(f_l, frame(Psi)[0])  # h(ψ_l + Ψ)
     track, q_fd = desired_track(q_l, h_l, a, gamma, v_l, omega_l, tau, limits[:, EPS])
     # 3. the agent's closed loop
     q = np.zeros((2, 1 + p, n))
     q[:, 0] = x0[:, :2].T
-    h = np.zeros((2, 1 + p, n))
-    h[0, 0] = np.cos(x0[:, 2])
-    h[1, 0] = np.sin(x0[:, 2])
+    f = frame(const(x0[:, 2], n, p))
     with_obstacles = cost.rho_obstacle != 0.0 and int(count.max(initial=0)) > 0
     obs = obstacle_columns(obstacles, active, count, field, p)
     inv_eps = 1.0 / limits[:, EPS]
     traj = np.empty((steps, 2, 1 + p, n))
     for k in range(steps):
-        q, h, _, _, _ = follower_step(q, h, track.q_de[k], track.dq_de[k], limits, inv_eps, obs, field, dt)
+        q, f, _, _, _ = follower_step(q, f, track.q_de[k], track.dq_de[k], limits, inv_eps, obs, field, dt)
         traj[k] = q
     # 4. the costs
     total = scale(stage_cost(traj, obs, field), cost.rho_obstacle) if with_obstacles else np.zeros((1 + p, n))
@@ -422,23 +446,20 @@ def closed_loop_step(poses, leader0, theta, s, dt, tau, limits, obstacles, activ
     omega_l = const(theta[:, 3], n, p)
     # the leader at s: the exact arc from its pose at the switch (`unicycle.arc`)
     psi0 = const(leader0[:, 2], n, p)
-    h0 = np.stack([cos(psi0), sin(psi0)])
     q_l0 = np.zeros((2, 1 + p, n))
     q_l0[:, 0] = leader0[:, :2].T
-    q_l, _, turn_l = arc_h(q_l0, h0, v_l, omega_l, s)
+    q_l, _, turn_l = arc_h(q_l0, frame(psi0), v_l, omega_l, s)
     psi_l = psi0 + turn_l
-    h_l = np.stack([cos(psi_l), sin(psi_l)])
-    ang = psi_l + const(theta[:, 0], n, p)
-    a = np.stack([cos(ang), sin(ang)])
+    h_l = frame(psi_l)[0]
+    a = frame(psi_l + const(theta[:, 0], n, p))[0]
     track, _ = desired_track(q_l[None], h_l[None], a[None], const(theta[:, 1], n, p), v_l, omega_l, tau,
                              limits[:, EPS])  # fmt: skip
     psi = const(poses[:, 2], n, p)
     q = np.zeros((2, 1 + p, n))
     q[:, 0] = poses[:, :2].T
-    h = np.stack([cos(psi), sin(psi)])
     obs = obstacle_columns(obstacles, active, count, field, p)
-    q1, _, turn, v, w = follower_step(q, h, track.q_de[0], track.dq_de[0], limits, 1.0 / limits[:, EPS], obs, field,
-                                      dt)  # fmt: skip
+    q1, _, turn, v, w = follower_step(q, frame(psi), track.q_de[0], track.dq_de[0], limits, 1.0 / limits[:, EPS], obs,
+                                      field, dt)  # fmt: skip
     out_poses = np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
     return out_poses, np.stack([v[0], w[0]], axis=1)
 
@@ -448,7 +469,7 @@ def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     n = poses.shape[0]
     psi = const(poses[:, 2], n, 0)
     q = poses[:, :2].T[:, None, :].copy()
-    q1, _, turn = arc_h(q, np.stack([cos(psi), sin(psi)]), const(inputs[:, 0], n, 0), const(inputs[:, 1], n, 0), dt)
+    q1, _, turn = arc_h(q, frame(psi), const(inputs[:, 0], n, 0), const(inputs[:, 1], n, 0), dt)
     return np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
 
 
