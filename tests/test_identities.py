@@ -232,7 +232,8 @@ def test_fake_liveliness_token_expires_within_a_second(tmp_path: Path) -> None:
 def test_links_need_the_team_credentials_and_key_expressions_are_rate_limited(tmp_path: Path) -> None:
     """A process without the team's link credentials gets no session: nothing it publishes reaches a member. A
     linked process that floods one key expression is rate-limited there (counted, reported as a flood), while an
-    authentic member on another key expression loses nothing."""
+    authentic member on another key expression loses nothing. (It floods its own member's key expression:
+    the access control drops its puts on any other one on arrival, see the next test.)"""
     import zenoh
 
     from formation_mpc.runtime.keys import link_credentials
@@ -251,7 +252,7 @@ def test_links_need_the_team_credentials_and_key_expressions_are_rate_limited(tm
         assert _poll(lambda: 1 in t0.alive_peers(), 10.0)
         time.sleep(0.5)
         out_pub = outsider.declare_publisher(round_key("team", 2))
-        in_pub = insider.declare_publisher(round_key("team", 3))
+        in_pub = insider.declare_publisher(round_key("team", 6))
         junk = b"FMPC" + bytes(228)
         for k in range(3000):
             out_pub.put(junk)
@@ -273,3 +274,80 @@ def test_links_need_the_team_credentials_and_key_expressions_are_rate_limited(tm
         insider.close()
         t0.close()
         t1.close()
+
+
+@pytest.mark.network
+def test_access_control_lets_a_link_user_put_only_on_its_own_key_expressions(tmp_path: Path) -> None:
+    """A process with robot 3's link credentials (and its keys) links to the team, but the members' Zenoh
+    access-control rules drop on arrival whatever it puts on robot 5's key expressions, on the goal
+    broadcaster's (GOAL) or on wildcards, its liveliness token for robot 6, and its subscription to the whole
+    team prefix; what robot 3 may do (put on its own key expressions, declare its own token, subscribe to the
+    POSE key expressions) still goes through. Claiming robot 5's Zenoh id while robot 5 is linked gets no link."""
+    import zenoh
+
+    from formation_mpc.runtime.keys import LinkCredentials, link_credentials
+    from formation_mpc.runtime.zenoh_transport import (
+        ZenohTransport,
+        alive_key,
+        free_loopback_ports,
+        pose_key,
+        round_key,
+        zenoh_config,
+    )
+
+    files = write_member_files(tmp_path / "keys", SECRET, MEMBERS)
+    ep = [f"tcp/127.0.0.1:{p}" for p in free_loopback_ports(3)]
+    members = {
+        0: ZenohTransport("team", 0, ep[0], [ep[1]], gate=member_gate(KEYS[0]), credentials=link_credentials(files[0])),
+        1: ZenohTransport("team", 1, ep[1], [ep[0]], gate=member_gate(KEYS[1]), credentials=link_credentials(files[1])),
+        5: ZenohTransport(
+            "team", 5, ep[2], [ep[0], ep[1]], gate=member_gate(KEYS[5]), credentials=link_credentials(files[5])
+        ),
+    }
+    own = link_credentials(files[3])
+    assert own is not None and own.member == 3 and len(own.zids) == len(MEMBERS)
+    creds = LinkCredentials(own.user, own.password, own.users_file)  # the rogue picks its own Zenoh id
+    rogue, wide_sub, narrow_sub = (zenoh.open(zenoh_config(None, [ep[0], ep[1]], credentials=creds)) for _ in "abc")
+    conf = zenoh_config(None, [ep[0], ep[1]], credentials=creds)
+    conf.insert_json5("id", json.dumps(dict(own.zids)[5]))
+    imposter = zenoh.open(conf)
+    sessions = [rogue, wide_sub, narrow_sub, imposter]
+    try:
+
+        def linked() -> bool:
+            return {1, 5} <= members[0].alive_peers() and {0, 5} <= members[1].alive_peers() and all(
+                len(list(s.info.peers_zid())) >= 2 for s in sessions[:3]
+            )
+
+        assert _poll(linked, 10.0)
+        wide: list[str] = []
+        narrow: list[str] = []
+        wide_sub.declare_subscriber("fmpc/team/**", lambda s: wide.append(str(s.key_expr)))
+        narrow_sub.declare_subscriber(pose_key("team", "*"), lambda s: narrow.append(str(s.key_expr)))
+        tokens = [rogue.liveliness().declare_token(alive_key("team", k)) for k in (6, 3)]
+        time.sleep(0.5)
+        forged = m.encode(_round(3), KEYS[3])  # robot 3's authentic message, on key expressions not its own
+        for key in (round_key("team", 5), pose_key("team", 5), round_key("team", BROADCASTER_ID),
+                    pose_key("team", BROADCASTER_ID), round_key("team", "*"), "fmpc/team/**"):  # fmt: skip
+            rogue.put(key, forged)
+        rogue.put(round_key("team", 3), m.encode(_round(3, seq=2), KEYS[3]))  # its own: allowed
+        members[5].publish_round(m.encode(_round(5), KEYS[5]))
+        members[0].publish_pose(m.encode(_round(0), KEYS[0]))  # peers do not forward: 0 sends to the rogue's
+        assert _poll(lambda: len(narrow) >= 1, 5.0)
+        time.sleep(0.3)
+        for i, expected in ((0, [3, 5]), (1, [0, 3, 5])):
+            got = members[i].receive()
+            senders = sorted(struct.unpack_from("<I", d, 10)[0] for d in got)
+            assert senders == expected, (i, senders)  # robot 3's own put and the members' ones, nothing else
+            assert sum(members[i].gate.rejected.values()) == 0  # the rest never reached the gate
+            assert members[i]._peers & {3, 6} == {3}  # its own token only
+        assert narrow == [pose_key("team", 0)]  # what robot 3 may subscribe to arrives
+        assert wide == []  # the subscription to the whole team prefix was dropped
+        assert list(imposter.info.peers_zid()) == []  # robot 5's id is taken: no link for the imposter
+        for token in tokens:
+            token.undeclare()
+    finally:
+        for s in sessions:
+            s.close()
+        for t in members.values():
+            t.close()

@@ -9,12 +9,14 @@ A *member key file* (what `write_member_files` writes, one per member, mode 0600
 
     {"format": "fmpc-member-keys/1", "me": 3, "members": [0, ..., 6, 4294967040],
      "pairs": {"0": "<64 hex digits>", ...},          k_{me,j} for every other member j (messages.MemberKeys)
-     "link": {"user": "m3", "password": "<32 hex digits>", "users_file": "<path>"}}
+     "link": {"user": "m3", "password": "<32 hex digits>", "users_file": "<path>",
+              "zids": {"0": "<32 hex digits>", ...}}}
 
-`link` holds this member's Zenoh user name and password and the file of every member's credentials that a
+`link` holds this member's Zenoh user name and password, the file of every member's credentials that a
 Zenoh session checks peers against (``user:password`` lines, mode 0600): a process without them cannot open
-a link to any member (see `zenoh_transport.zenoh_config`). Both are derived from the team secret, which
-only the launcher holds and never writes.
+a link to any member, and every member's Zenoh id, which the team's access-control rules name (see
+`zenoh_transport.zenoh_config` and `zenoh_transport.access_control`). All are derived from the team secret,
+which only the launcher holds and never writes.
 """
 
 from __future__ import annotations
@@ -124,11 +126,15 @@ def generate_key(path: str | os.PathLike[str], *, overwrite: bool = False) -> by
 
 @dataclass(frozen=True)
 class LinkCredentials:
-    """A member's Zenoh link credentials: its user name and password, and the file of every member's."""
+    """A member's Zenoh link credentials: its user name and password, the file of every member's, and (member
+    key files) its own member id and every member's Zenoh id, from which a session builds the team's
+    access-control rules (`zenoh_transport.access_control`)."""
 
     user: str
     password: str
     users_file: str
+    member: int | None = None
+    zids: tuple[tuple[int, str], ...] = ()
 
 
 def member_user(member: int) -> str:
@@ -138,6 +144,13 @@ def member_user(member: int) -> str:
 
 def _link_password(secret: bytes, user: str) -> str:
     return hmac.digest(secret, b"fmpc-link:" + user.encode(), "sha256")[:16].hex()
+
+
+def member_zid(secret: bytes, member: int) -> str:
+    """The Zenoh id of member `member` in the team of `secret`: 32 hex digits, the first one not 0 (Zenoh refuses
+    leading zeros). Fixed per run so that the access-control rules can name the session a member dialled."""
+    digest = hmac.digest(secret, b"fmpc-zid:" + str(int(member)).encode(), "sha256")[:16]
+    return f"{digest[0] | 0x80:02x}" + digest[1:].hex()
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -156,6 +169,7 @@ def write_member_files(folder: str | os.PathLike[str], secret: bytes, members: l
     os.chmod(out, 0o700)
     users = out / "link-users.txt"
     _write_private(users, "".join(f"{member_user(m)}:{_link_password(secret, member_user(m))}\n" for m in members))
+    zids = {str(m): member_zid(secret, m) for m in members}
     files = {}
     for m in members:
         keys = MemberKeys.derive(secret, m, members)
@@ -165,11 +179,17 @@ def write_member_files(folder: str | os.PathLike[str], secret: bytes, members: l
             "members": list(keys.members),
             "pairs": {str(j): k.hex() for j, k in keys.pairs.items()},
             "link": {"user": member_user(m), "password": _link_password(secret, member_user(m)),
-                     "users_file": str(users.resolve())},
+                     "users_file": str(users.resolve()), "zids": zids},
         }  # fmt: skip
         files[m] = out / f"member-{m}.json"
         _write_private(files[m], json.dumps(doc) + "\n")
     return files
+
+
+def _check_zid(zid: object) -> str:
+    if not isinstance(zid, str) or not 0 < len(zid) <= 32 or zid[0] == "0" or set(zid) - set("0123456789abcdef"):
+        raise ValueError(f"a Zenoh id must be 1-32 lower-case hex digits, not starting with 0, got {str(zid)[:40]!r}")
+    return zid
 
 
 def _member_file(content: bytes, source: str) -> tuple[MemberKeys, LinkCredentials | None]:
@@ -180,8 +200,10 @@ def _member_file(content: bytes, source: str) -> tuple[MemberKeys, LinkCredentia
         keys = MemberKeys(int(doc["me"]), tuple(int(m) for m in doc["members"]),
                           {int(j): bytes.fromhex(k) for j, k in doc["pairs"].items()})  # fmt: skip
         link = doc.get("link")
-        creds = None if link is None else LinkCredentials(str(link["user"]), str(link["password"]),
-                                                          str(link["users_file"]))  # fmt: skip
+        creds = None
+        if link is not None:
+            zids = tuple(sorted((int(j), _check_zid(z)) for j, z in dict(link.get("zids", {})).items()))
+            creds = LinkCredentials(str(link["user"]), str(link["password"]), str(link["users_file"]), keys.me, zids)
     except (ValueError, KeyError, TypeError, RecursionError) as exc:
         raise TeamKeyError(f"member key file {source!r} is malformed: {str(exc)[:120]}") from None
     return keys, creds

@@ -11,10 +11,13 @@ Three layers keep others out (docs/security.md):
 * **link**: with `LinkCredentials` every session requires Zenoh's user/password authentication of each peer
   against the team's users file, so a process without the team's credentials cannot open a link to any member
   and nothing it publishes reaches them;
+* **access control** (member key files): each session runs Zenoh's access-control rules of the team
+  (`access_control`): a peer may put only on its own member's key expressions and declare only its own
+  liveliness token, and subscribe only to what a member needs; anything else is dropped by Zenoh on arrival;
 * **receiving thread**: each key expression may deliver at most `KEY_RATE` messages per second (burst
   `KEY_BURST`), the rest is dropped before it is even copied; then a `messages.Gate` checks the layout, that the
-  sender inside the message is the one of the key expression, and the tag, before the message takes a slot in
-  the (per-sender bounded) inbox;
+  sender inside the message is the one of the key expression (a put on a wildcard key expression names none:
+  dropped), and the tag, before the message takes a slot in the (per-sender bounded) inbox;
 * **liveliness**: a token alone does not keep a peer alive. With peer_ttl_s, once this node has started
   publishing, a peer counts as alive only while authentic messages from it arrived within peer_ttl_s (or its
   token appeared within that time) of the latest sign of life of this node (its last publish) or of any other
@@ -33,14 +36,14 @@ import math
 import socket
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from formation_mpc.errors import UsageError
-from formation_mpc.runtime.keys import LinkCredentials
+from formation_mpc.runtime.keys import LinkCredentials, member_user
 from formation_mpc.runtime.messages import Drop, Gate, check_team_name
 from formation_mpc.runtime.transport import DEFAULT_MAX_QUEUE, TransportError, _Inbox, check_agent_id
 
@@ -98,6 +101,44 @@ def _check_endpoint(name: str, endpoint: object) -> str:
 #: Zenoh session modes a node, recorder or launch accepts (`--zenoh-mode`).
 ZENOH_MODES = ("peer", "client", "router")
 
+#: The Zenoh message types the team's access-control rules name (`access_control`).
+_ACL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]  # fmt: skip
+
+
+def access_control(team: str, zids: Mapping[int, str]) -> dict[str, Any]:
+    """Returns the Zenoh ``access_control`` config of a team whose members (id → Zenoh id) are `zids`.
+
+    Every message not allowed is denied (``default_permission: deny``). A peer is identified by the user name
+    it authenticated with (``m<id>``, known to the side that accepted its link) or by its Zenoh id (the only
+    thing known of a peer this session dialled: Zenoh's user/password authentication is one-way). A peer
+    identified as member k may, towards this session, put only on k's key expressions (`round_key`,
+    `pose_key`: so GOAL, which the goal broadcaster sends on its own, comes from it alone), declare only k's
+    liveliness token (`alive_key`), and subscribe to the team's ROUND and POSE key expressions and liveliness
+    tokens (what every member needs). Anything may go out on the team's key expressions (a member sends its own
+    messages; a router forwards what it let in). A peer that is none of the members is denied everything, and
+    so is a put on a wildcard key expression (``agent/*/round``) or a subscription wider than a member's."""
+    members = sorted(int(k) for k in zids)
+    rules: list[dict[str, Any]] = [
+        {"id": "out", "messages": _ACL_MESSAGES, "flows": ["egress"], "permission": "allow",
+         "key_exprs": [f"fmpc/{check_team_name(team)}/**"]},
+        {"id": "subscribe", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [round_key(team, "*"), pose_key(team, "*")]},
+        {"id": "liveliness", "messages": ["declare_liveliness_subscriber", "liveliness_query"], "flows": ["ingress"],
+         "permission": "allow", "key_exprs": [alive_key(team, "*")]},
+    ]  # fmt: skip
+    subjects: list[dict[str, Any]] = [{"id": "anyone"}]
+    policies: list[dict[str, Any]] = [{"rules": ["out"], "subjects": ["anyone"]}]
+    for k in members:
+        rules += [{"id": f"put-{k}", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+                   "key_exprs": [round_key(team, k), pose_key(team, k)]},
+                  {"id": f"token-{k}", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
+                   "key_exprs": [alive_key(team, k)]}]  # fmt: skip
+        subjects += [{"id": f"user-{k}", "usernames": [member_user(k)]}, {"id": f"zid-{k}", "zids": [zids[k]]}]
+        policies.append({"rules": [f"put-{k}", f"token-{k}", "subscribe", "liveliness"],
+                         "subjects": [f"user-{k}", f"zid-{k}"]})  # fmt: skip
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
 
 def zenoh_config(
     listen_endpoint: str | None,
@@ -108,6 +149,7 @@ def zenoh_config(
     mode: str | None = None,
     config_file: str | Path | None = None,
     credentials: LinkCredentials | None = None,
+    team: str | None = None,
 ) -> zenoh.Config:
     """Returns the session configuration used by `ZenohTransport` (peer mode unless `mode` says otherwise).
 
@@ -119,7 +161,12 @@ def zenoh_config(
     file as the base (e.g. TLS, interfaces, a router list): then only the settings given here replace its own
     (an endpoint list only when non-empty, multicast only when True, mode only when given); credentials: this
     member's user and password, and the users file every peer is checked against (Zenoh "usrpwd"
-    authentication: a peer without valid credentials gets no session).
+    authentication: a peer without valid credentials gets no session); team: with the credentials of a member
+    key file (which name every member's Zenoh id), the session takes its member's Zenoh id and runs the team's
+    access-control rules (`access_control`), with gossip scouting off (a peer learnt from another peer would be
+    dialled without a name the rules know) and one link per peer — in peer and router mode; in client mode all
+    traffic goes through a router, whose own config must hold such rules (a config file that enables its own
+    ``access_control`` keeps it).
     """
     listen = [] if listen_endpoint is None else [_check_endpoint("listen_endpoint", listen_endpoint)]
     if isinstance(connect_endpoints, str):
@@ -153,6 +200,14 @@ def zenoh_config(
     if credentials is not None:
         auth = {"user": credentials.user, "password": credentials.password, "dictionary_file": credentials.users_file}
         conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+        if team is not None and credentials.zids and credentials.member is not None:
+            zids = dict(credentials.zids)
+            own_rules = json.loads(conf.get_json("access_control/enabled")) is True  # a config file's own rules
+            if json.loads(conf.get_json("mode")) != "client" and credentials.member in zids and not own_rules:
+                conf.insert_json5("id", json.dumps(zids[credentials.member]))
+                conf.insert_json5("access_control", json.dumps(access_control(team, zids)))
+                conf.insert_json5("scouting/gossip/enabled", "false")
+                conf.insert_json5("transport/unicast/max_links", "1")
     return conf
 
 
@@ -223,6 +278,7 @@ class ZenohTransport:
             mode=mode,
             config_file=config_file,
             credentials=credentials,
+            team=self.team,
         )
         try:
             self._session = zenoh.open(conf)
@@ -285,6 +341,10 @@ class ZenohTransport:
         with self._lock:
             if self._closed:
                 return
+            if channel < 0:  # a put on a wildcard key expression (agent/*/round): bound to no sender
+                if self.gate is not None:
+                    self.gate.reject(Drop.WRONG_CHANNEL)
+                return
             bucket = self._buckets.get(key) if self._key_rate != math.inf else [2.0, now]
             if bucket is None:
                 if len(self._buckets) > 4096:  # bounded: a flood over fresh key expressions resets the table
@@ -305,7 +365,7 @@ class ZenohTransport:
                     self.gate.reject(Drop.BAD_LENGTH)
                 return
             data = payload.to_bytes()
-            if self.gate is not None and not self.gate.admit(data, channel if channel >= 0 else None):
+            if self.gate is not None and not self.gate.admit(data, channel):
                 return
             self._inbox.put(data, channel)
         self._arrived.set()
