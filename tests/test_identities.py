@@ -305,7 +305,9 @@ def test_access_control_lets_a_link_user_put_only_on_its_own_key_expressions(tmp
         ),
     }
     own = link_credentials(files[3])
-    assert own is not None and own.member == 3 and len(own.zids) == len(MEMBERS)
+    assert own is not None
+    assert own.member == 3
+    assert len(own.zids) == len(MEMBERS)
     creds = LinkCredentials(own.user, own.password, own.users_file)  # the rogue picks its own Zenoh id
     rogue, wide_sub, narrow_sub = (zenoh.open(zenoh_config(None, [ep[0], ep[1]], credentials=creds)) for _ in "abc")
     conf = zenoh_config(None, [ep[0], ep[1]], credentials=creds)
@@ -315,8 +317,10 @@ def test_access_control_lets_a_link_user_put_only_on_its_own_key_expressions(tmp
     try:
 
         def linked() -> bool:
-            return {1, 5} <= members[0].alive_peers() and {0, 5} <= members[1].alive_peers() and all(
-                len(list(s.info.peers_zid())) >= 2 for s in sessions[:3]
+            return (
+                {1, 5} <= members[0].alive_peers()
+                and {0, 5} <= members[1].alive_peers()
+                and all(len(list(s.info.peers_zid())) >= 2 for s in sessions[:3])
             )
 
         assert _poll(linked, 10.0)

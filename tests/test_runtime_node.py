@@ -143,7 +143,7 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
     """A rogue peer that has the team's link credentials (so it can reach the members) but other message keys
     floods forged θ on the team's key expressions: lock-step result == simulate, and every member's gate counts
     the forgeries as bad_mac before they take an inbox slot (so the decoders never see them)."""
-    from formation_mpc.runtime.keys import link_credentials
+    from formation_mpc.runtime.keys import LinkCredentials, link_credentials
     from formation_mpc.runtime.messages import MemberKeys, RoundMessage, encode, team_id
     from formation_mpc.runtime.zenoh_transport import ZenohTransport, loopback_endpoint
 
@@ -154,8 +154,10 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
 
     def during(team) -> None:
         if not rogue:  # dial every node and the recorder; flood only once connected (bounded wait)
+            link = link_credentials(team.key_files[1])  # robot 1's user and password, but a Zenoh id of its own
+            own = LinkCredentials(link.user, link.password, link.users_file)
             rogue.append(ZenohTransport("team", 1, None, [loopback_endpoint(p) for p in team.ports], announce=False,
-                                        credentials=link_credentials(team.key_files[1])))  # fmt: skip
+                                        credentials=own))  # fmt: skip
             wrong.append(MemberKeys.derive(b"not-the-team-secret-at-all", 1, team.members))
             end = time.monotonic() + 5.0
             while rogue[0].alive_peers() != {0, 1, 2} and time.monotonic() < end:
