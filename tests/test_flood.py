@@ -6,8 +6,9 @@ formation error, the final waypoint missed, with none of its messages delivered)
 
 * Without the team's link credentials (a keyless process) it gets no session: none of its messages reaches a
   member; lock-step nodes under such a flood reproduce the simulator exactly.
-* With the link credentials but not the message keys (an insider link) its forgeries reach every member and are
-  rejected by the gates before queueing, counted, and reported (a warning line per member, the launch summary).
+* With a robot's link credentials but not the message keys (an insider link) its forgeries on that robot's key
+  expressions reach every other member and are rejected by the gates before queueing, counted, and reported (a
+  warning line per member, the launch summary); the members' access control drops the rest on arrival.
 """
 
 from __future__ import annotations
@@ -153,7 +154,10 @@ def test_a_keyless_flood_changes_nothing_in_lock_step(tmp_path: Path) -> None:
 
 @pytest.mark.network
 def test_a_flood_over_a_team_link_is_rejected_counted_and_reported(tmp_path: Path) -> None:
-    flooded, rogue = _launch(tmp_path / "flood", creds_of=BROADCASTER_ID, seconds=25.0)
+    """With robot 3's link credentials the rogue floods every member's key expressions (GOAL's too): the access
+    control of each member drops on arrival all but robot 3's, so robot 3 itself (which ignores its own key
+    expressions) rejects nothing; the others' gates reject the flood on robot 3's, count and report it."""
+    flooded, rogue = _launch(tmp_path / "flood", creds_of=3, seconds=25.0)
     print("flooded", flooded.summary["formation_mean_distance_m"], "rogue", rogue,
           {k: v for k, v in flooded.security.items() if k != "members"})  # fmt: skip
     assert rogue["peers"] > 0  # it has a link this time
@@ -162,7 +166,8 @@ def test_a_flood_over_a_team_link_is_rejected_counted_and_reported(tmp_path: Pat
     assert sec["floods"] > 0
     assert sec["peak_rejected_per_s"] > 1_000
     assert flooded.summary["rejected_messages"] == sec["rejected"]
-    for i in range(7):
+    assert sec["members"]["3"]["rejected"] == {}  # nothing on the other members' key expressions got through
+    for i in (0, 1, 2, 4, 5, 6):
         err = (tmp_path / "flood" / "nodes" / f"node-{i}.err").read_text()
         assert "warning: flood" in err
     # the run goes on (its quality is not bounded: the flood costs every member CPU; measured on 2 shared cores
