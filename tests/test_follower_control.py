@@ -84,7 +84,11 @@ def test_batched_control_equals_loop_of_single_agents():
 
 def test_limits_array_broadcasts_scalars_and_per_agent_values():
     lim = limits_array(0.1, [1.0, 2.0, 3.0], 0.5, 4.0, 3)
-    np.testing.assert_array_equal(lim, [[0.1, 1.0, 0.5, 4.0], [0.1, 2.0, 0.5, 4.0], [0.1, 3.0, 0.5, 4.0]])
+    inf = np.inf  # no wheel limit: rim speed inf, half axle 0
+    np.testing.assert_array_equal(lim, [[0.1, 1.0, 0.5, 4.0, inf, 0.0], [0.1, 2.0, 0.5, 4.0, inf, 0.0],
+                                        [0.1, 3.0, 0.5, 4.0, inf, 0.0]])  # fmt: skip
+    wheels = limits_array(0.1, 1.0, 0.5, 4.0, 2, [0.2, 0.3], 0.05)
+    np.testing.assert_array_equal(wheels[:, 4:], [[0.2, 0.05], [0.3, 0.05]])
 
 
 # --- closed loops (continuous time, RK4) ---------------------------------------------------------------

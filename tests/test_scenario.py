@@ -198,7 +198,7 @@ def test_defaults_map_onto_the_code_defaults():
     np.testing.assert_array_equal(sc.rho(), [1, 1, 1, 1, 0])
     np.testing.assert_array_equal(sc.free_mask(), [True, True, False, True])
     np.testing.assert_array_equal(sc.bounds_array(), [[-math.pi, math.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
-    np.testing.assert_array_equal(sc.limits(), np.tile([0.1, 1.5, 1.0, 4.0], (7, 1)))
+    np.testing.assert_array_equal(sc.limits(), np.tile([0.1, 1.5, 1.0, 4.0, np.inf, 0.0], (7, 1)))
     np.testing.assert_array_equal(sc.theta0(), [0.0, 1.0, 0.5, 0.0])
     assert sc.obstacles_array().shape == (0, 3)
     assert (sc.mpc.horizon, sc.mpc.dt, sc.mpc.delta_execute, sc.world.plant_dt) == (4.0, 0.05, 0.4, 0.01)
@@ -219,7 +219,7 @@ def test_per_agent_limits_and_explicit_offsets():
     assert sc.n_agents == sc.formation.count == 3
     np.testing.assert_array_equal(sc.limits()[:, 2], [0.5, 0.6, 0.7])
     np.testing.assert_array_equal(sc.limits()[:, 0], [0.2, 0.2, 0.2])
-    assert sc.limits().shape == (3, 4)
+    assert sc.limits().shape == (3, 6)
 
 
 def test_gt_resolves_to_16_agents_and_listed_initial_poses():
@@ -281,8 +281,9 @@ def test_builtin_resolves(builtin):
     assert np.all(np.isfinite(sc.offsets()))
     np.testing.assert_array_equal(sc.offsets(), formation.shape(sc.formation.shape, n, sc.formation.spacing))
     limits = sc.limits()
-    assert limits.shape == (n, 4)
-    assert np.all(limits > 0)
+    assert limits.shape == (n, 6)
+    assert np.all(limits[:, :5] > 0)
+    assert np.all(limits[:, 5] >= 0)
     assert isinstance(sc.field_params(), FieldParams)
     assert sc.rho().shape == (5,)
     assert np.all(sc.rho() >= 0)

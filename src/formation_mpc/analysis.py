@@ -427,8 +427,8 @@ def simulate_tracking(
 ) -> Tracking:
     """Followers (N) tracking their desired points behind a leader on the arc (v_l, ω_l) from leader0.
 
-    tau (N, 2) [m]; leader0 (3,) [m, m, rad]; poses0 (N, 3); limits (N, 4) rows [ε, k_track, v_max, ω_max]
-    (see `follower.limits_array`). The leader pose is the closed-form arc at every time. method:
+    tau (N, 2) [m]; leader0 (3,) [m, m, rad]; poses0 (N, 3); limits (N, 6) or (N, 4) rows [ε, k_track, v_max, ω_max,
+    ...] (see `follower.limits_array`). The leader pose is the closed-form arc at every time. method:
     "exact" — the sampled-data plant: input held for dt, unicycle moved exactly (`unicycle.step_exact`);
     "rk4" / "euler" — the continuous closed loop (input re-evaluated at every stage) integrated at order 4 / 1.
     """
@@ -483,7 +483,7 @@ def simulate_tracking(
         h_fd=np.array(log_h),
         v_fd=np.array(log_v),
         inputs=np.array(log_u),
-        eps=np.broadcast_to(limits, (len(tau), 4))[:, EPS].copy(),
+        eps=np.broadcast_to(limits, (len(tau), limits.shape[-1]))[:, EPS].copy(),
     )
 
 

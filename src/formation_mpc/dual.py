@@ -145,17 +145,24 @@ def clip(a, lo, hi):
 
 
 @_jit
-def saturate_pair(v, w, v_max, w_max):
-    """(s v, s w) with s = min(1, v_max/|v|, w_max/|w|): both inside their bounds, their ratio kept.
+def saturate_pair(v, w, v_max, w_max, wheel_max, half_axle):
+    """(s v, s w) with s = min(1, v_max/|v|, w_max/|w|, wheel_max/(|v| + half_axle |w|)): all inside their
+    bounds, their ratio kept.
 
-    Scaling a unicycle's (v, ω) together keeps the curvature of its path, and for the ε-point map of eq. (9)
-    it keeps the *direction* of the commanded ε-point velocity (only its speed drops). The slope of the
-    active branch is exact (almost everywhere), like a clip's.
+    The last bound is a differential drive's: its wheels move at v ± ω b/2 (b the axle length, half_axle = b/2)
+    and each at most wheel_max [m/s] (inf: no wheel limit). Scaling a unicycle's (v, ω) together keeps the
+    curvature of its path, and for the ε-point map of eq. (9) it keeps the *direction* of the commanded ε-point
+    velocity (only its speed drops). The slope of the active branch is exact (almost everywhere), like a clip's.
     """
     av = abs(v[0])
     aw = abs(w[0])
-    if av <= v_max and aw <= w_max:
+    wheel = av + half_axle * aw
+    if av <= v_max and aw <= w_max and wheel <= wheel_max:
         return v, w
+    # the wheel bound binds first when its ratio is the smallest (never with wheel_max = inf: inf · 0 is nan)
+    if wheel_max * av < v_max * wheel and wheel_max * aw < w_max * wheel:
+        s = div(const(wheel_max), add(v if v[0] > 0.0 else neg(v), scale(w if w[0] > 0.0 else neg(w), half_axle)))
+        return mul(v, s), mul(w, s)
     if av * w_max >= aw * v_max:  # v binds first: s = v_max / |v|, and v lands on its bound exactly
         s = div(const(v_max), v if v[0] > 0.0 else neg(v))
         vs = mul(v, s)

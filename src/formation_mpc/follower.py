@@ -26,8 +26,11 @@ from formation_mpc.leader import desired_motion_h
 from formation_mpc.obstacles import FieldParams, as_obstacles, avoid
 from formation_mpc.unicycle import arc, arc_h
 
-#: Columns of the per-agent limits array (N, 4).
-EPS, K_TRACK, V_MAX, OMEGA_MAX = 0, 1, 2, 3
+#: Columns of the per-agent limits array (N, 6): ε, k_track, v_max, ω_max, and a differential drive's wheel
+#: limit: the largest wheel rim speed [m/s] (inf: none) and half the axle length b/2 [m].
+EPS, K_TRACK, V_MAX, OMEGA_MAX, WHEEL_MAX, HALF_AXLE = 0, 1, 2, 3, 4, 5
+#: Width of the limits array.
+N_LIMITS = 6
 
 
 @d.helper
@@ -35,7 +38,8 @@ def control(qx, qy, psi, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obs
     """Saturated inputs (v [m/s], ω [rad/s]) of one agent, duals.
 
     (qx, qy, ψ): the agent's pose; q_fd, h_fd, v_fd, ω_fd: its desired motion (from `desired_motion`);
-    limits: the agent's row [ε, k_track, v_max, ω_max]; obstacles, active, n_active, field: see `avoid`.
+    limits: the agent's row [ε, k_track, v_max, ω_max, wheel_max, b/2] (`limits_array`); obstacles, active,
+    n_active, field: see `avoid`.
     """
     return control_h(qx, qy, d.cos(psi), d.sin(psi), q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, obstacles,
                      active, n_active, field)  # fmt: skip
@@ -61,7 +65,7 @@ def control_h(qx, qy, c, s, q_fdx, q_fdy, h_fdx, h_fdy, v_fd, omega_fd, limits, 
     # eq. (9): body-frame components, the lateral one scaled by 1/ε
     v = d.add(d.mul(c, ux), d.mul(s, uy))
     w = d.scale(d.sub(d.mul(c, uy), d.mul(s, ux)), 1.0 / eps)
-    return d.saturate_pair(v, w, limits[V_MAX], limits[OMEGA_MAX])
+    return d.saturate_pair(v, w, limits[V_MAX], limits[OMEGA_MAX], limits[WHEEL_MAX], limits[HALF_AXLE])
 
 
 @d.helper
@@ -130,7 +134,8 @@ def follower_control(
     """Saturated inputs (N, 2) [v m/s, ω rad/s] of N agents (eqs. 9–10 plus the obstacle field).
 
     poses (N, 3) [m, m, rad]; q_fd (N, 2) [m]; h_fd (N, 2) unit heading of the desired motion; v_fd (N,)
-    [m/s]; omega_fd (N,) [rad/s]; limits (N, 4) rows [ε, k_track, v_max, ω_max]; obstacles (M, 3).
+    [m/s]; omega_fd (N,) [rad/s]; limits (N, 6) or (N, 4) rows [ε, k_track, v_max, ω_max, ...]
+    (`limits_array`); obstacles (M, 3).
     """
     poses = np.ascontiguousarray(np.atleast_2d(np.asarray(poses, dtype=float)))
     n = poses.shape[0]
@@ -145,7 +150,7 @@ def follower_control(
         np.ascontiguousarray(np.broadcast_to(np.asarray(h_fd, dtype=float), (n, 2))),
         np.ascontiguousarray(np.broadcast_to(np.asarray(v_fd, dtype=float), (n,))),
         np.ascontiguousarray(np.broadcast_to(np.asarray(omega_fd, dtype=float), (n,))),
-        np.ascontiguousarray(np.broadcast_to(np.asarray(limits, dtype=float), (n, 4))),
+        as_limits(limits, n),
         obs,
         active,
         count,
@@ -156,8 +161,28 @@ def follower_control(
 
 
 def limits_array(
-    eps: ArrayLike, k_track: ArrayLike, v_max: ArrayLike, omega_max: ArrayLike, n: int
+    eps: ArrayLike,
+    k_track: ArrayLike,
+    v_max: ArrayLike,
+    omega_max: ArrayLike,
+    n: int,
+    wheel_max: ArrayLike = np.inf,
+    half_axle: ArrayLike = 0.0,
 ) -> NDArray[np.float64]:
-    """Per-agent limits (n, 4) [ε m, k_track 1/s, v_max m/s, ω_max rad/s], each broadcast from a scalar or (n,)."""
-    cols = [np.broadcast_to(np.asarray(x, dtype=float), (n,)) for x in (eps, k_track, v_max, omega_max)]
+    """Per-agent limits (n, 6) [ε m, k_track 1/s, v_max m/s, ω_max rad/s, wheel_max m/s, b/2 m], each broadcast
+    from a scalar or (n,); wheel_max = inf: no wheel limit (a differential drive's wheels turn at v ± ω b/2)."""
+    cols = [np.broadcast_to(np.asarray(x, dtype=float), (n,))
+            for x in (eps, k_track, v_max, omega_max, wheel_max, half_axle)]  # fmt: skip
     return np.ascontiguousarray(np.stack(cols, axis=1))
+
+
+def as_limits(limits: ArrayLike, n: int) -> NDArray[np.float64]:
+    """Limits as a writable C array (n, 6), from rows of 6 or of 4 (no wheel limit), or one row for all."""
+    a = np.asarray(limits, dtype=float)
+    if a.ndim == 1:
+        a = np.broadcast_to(a, (n, a.shape[0]))
+    if a.shape not in ((n, 4), (n, N_LIMITS)):
+        raise ValueError(f"limits: expected shape ({n}, {N_LIMITS}), ({n}, 4) or one row, got {a.shape}")
+    if a.shape[1] == 4:
+        a = np.concatenate([a, np.tile([np.inf, 0.0], (n, 1))], axis=1)
+    return np.array(a, order="C")

@@ -267,7 +267,7 @@ class TeamMPC:
     ) -> None:
         """Step 1b for the cycle ending at t0: the leader estimates at t0 and each agent's rollout problem.
 
-        x0: (N, 3) each agent's predicted pose at t0 (step 1a, by the caller's model); tau (N, 2); limits (N, 4);
+        x0: (N, 3) each agent's predicted pose at t0 (step 1a, by the caller's model); tau (N, 2); limits (N, 6);
         goal (2,) or (N, 2) [m]; obstacles (M, 3); degree: (N,) each agent's number of neighbours this cycle
         (sizes its steps under the jacobi rule).
         """
@@ -277,7 +277,7 @@ class TeamMPC:
         goal_rows = np.array(np.broadcast_to(np.asarray(goal, dtype=float), (n, 2)))
         self.problem = st.problem(np.asarray(x0, dtype=float).reshape(n, 3), self.leader_est,
                                   np.asarray(tau, dtype=float).reshape(n, 2),
-                                  np.asarray(limits, dtype=float).reshape(n, 4), goal_rows, obstacles,
+                                  np.asarray(limits, dtype=float).reshape(n, -1), goal_rows, obstacles,
                                   self.theta_exec)  # fmt: skip
         self.last_problem = self.problem
         self.steps = st.theta_steps(self.problem, self.theta, self.leader_est,

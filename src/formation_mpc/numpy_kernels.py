@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation_mpc.dual import _F, SERIES_TURN
-from formation_mpc.follower import EPS, K_TRACK, OMEGA_MAX, V_MAX
+from formation_mpc.follower import EPS, HALF_AXLE, K_TRACK, OMEGA_MAX, V_MAX, WHEEL_MAX
 from formation_mpc.leader import V_FD_DELTA
 from formation_mpc.obstacles import _TINY, FieldParams
 
@@ -130,24 +130,31 @@ def rotate(f: Array, cs: Array) -> Array:
     return m[..., 0, :, :, :] + m[..., 1, :, :, :]
 
 
-def saturate_pair(v: Array, w: Array, v_max: Array, w_max: Array) -> tuple[Array, Array]:
-    """`dual.saturate_pair` for all rows: (v, ω) scaled together into their limits."""
+def saturate_pair(v: Array, w: Array, v_max: Array, w_max: Array, wheel_max: Array, half_axle: Array):
+    """`dual.saturate_pair` for all rows: (v, ω) scaled together into their limits (the wheels' included)."""
     av = np.abs(v[0])
     aw = np.abs(w[0])
-    sat = (av > v_max) | (aw > w_max)
+    wheel = av + half_axle * aw
+    sat = (av > v_max) | (aw > w_max) | (wheel > wheel_max)
     if not sat.any():
         return v, w
-    v_binds = av * w_max >= aw * v_max
-    # s = v_max/|v| (v binds) or ω_max/|ω|, as duals; rows that do not saturate divide by 1 and are discarded
-    denom = np.where(
-        v_binds[None], np.where(v[0] > 0.0, 1.0, -1.0)[None] * v, np.where(w[0] > 0.0, 1.0, -1.0)[None] * w
-    )
+    with np.errstate(invalid="ignore"):  # inf · 0 is nan: never the wheel branch, as in the kernel
+        w_binds = sat & (wheel_max * av < v_max * wheel) & (wheel_max * aw < w_max * wheel)
+    v_binds = ~w_binds & (av * w_max >= aw * v_max)
+    # s = v_max/|v| (v binds), ω_max/|ω| or wheel_max/(|v| + b/2 |ω|), as duals; rows that do not saturate divide
+    # by 1 and are discarded
+    sv = np.where(v[0] > 0.0, 1.0, -1.0)[None] * v
+    sw = np.where(w[0] > 0.0, 1.0, -1.0)[None] * w
+    denom = np.where(v_binds[None], sv, sw)
+    denom = np.where(w_binds[None], sv + scale(sw, half_axle), denom)
     denom[0] = np.where(sat, denom[0], 1.0)
-    s = div(const(np.where(v_binds, v_max, w_max), v.shape[1], v.shape[0] - 1), denom)
+    top = np.where(w_binds, wheel_max, np.where(v_binds, v_max, w_max))
+    s = div(const(np.where(sat, top, 1.0), v.shape[1], v.shape[0] - 1), denom)
     vs = mul(v, s)
     ws = mul(w, s)
+    omega_binds = ~w_binds & ~v_binds
     vs[0] = np.where(v_binds, np.copysign(v_max, v[0]), vs[0])
-    ws[0] = np.where(v_binds, ws[0], np.copysign(w_max, w[0]))
+    ws[0] = np.where(omega_binds, np.copysign(w_max, w[0]), ws[0])
     return np.where(sat[None], vs, v), np.where(sat[None], ws, w)
 
 
@@ -346,7 +353,7 @@ def follower_step(q: Array, f: Array, q_de: Array, dq_de: Array, limits: Array, 
     if obs.valid.shape[0]:
         u = avoid(pe, u, obs, field)
     v, w = body_inputs(f, u, inv_eps)
-    v, w = saturate_pair(v, w, limits[:, V_MAX], limits[:, OMEGA_MAX])
+    v, w = saturate_pair(v, w, limits[:, V_MAX], limits[:, OMEGA_MAX], limits[:, WHEEL_MAX], limits[:, HALF_AXLE])
     q1, f1, turn = arc_h(q, f, v, w, dt)
     return q1, f1, turn, v, w
 

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
-from formation_mpc.follower import closed_loop_step
+from formation_mpc.follower import HALF_AXLE, N_LIMITS, WHEEL_MAX, as_limits, closed_loop_step
 from formation_mpc.jit import njit, prange
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.unicycle import arc_h
@@ -63,8 +63,11 @@ def plant_step(
 
     poses (N, 3) [m, m, rad]; leader0 (N, 3): each agent's executed leader pose at its switch time;
     theta (N, 4): each agent's executed (Ψ, γ, v_l, ω_l); s (N,): time since that switch [s];
-    tau (N, 2); limits (N, 4); obstacles (M, 3) with per-agent active lists (N, K) and counts (N,).
+    tau (N, 2); limits (N, 6) (`follower.limits_array`); obstacles (M, 3) with per-agent active lists (N, K) and
+    counts (N,).
     """
+    if limits.shape[-1] != N_LIMITS:
+        limits = as_limits(limits, poses.shape[0])
     if backend.current() == "numpy":
         return numpy_kernels.closed_loop_step(poses, leader0, theta, s, float(dt), tau, limits, obstacles, active,
                                               count, field)  # fmt: skip
@@ -169,19 +172,36 @@ class InputDelay:
 class WheelLimits:
     """A differential-drive plant: (v, ω) → wheel speeds v ± ω b/2, each clipped to ±wheel_max [m/s], and back.
 
-    axle: the wheel separation b [m]. Models a robot whose wheels saturate before the controller's limits do.
+    axle: the wheel separation b [m]; both may be one number or one per robot (N,). The plant of a scenario with
+    `agents.limits.wheel` (`default_plant`): the controller's saturation keeps its commands within the wheels'
+    limit, so this plant then moves the robots as the controller's model does. With other limits it models a
+    robot whose wheels saturate before the controller's limits do.
 
     >>> plant = WheelLimits(Unicycle(), axle=0.105, wheel_max=0.2)
     """
 
-    def __init__(self, base: Plant, axle: float, wheel_max: float) -> None:
+    def __init__(self, base: Plant, axle: ArrayLike, wheel_max: ArrayLike) -> None:
         self.base = base
-        self.axle = float(axle)
-        self.wheel_max = float(wheel_max)
+        self.axle = np.asarray(axle, dtype=float)
+        self.wheel_max = np.asarray(wheel_max, dtype=float)
+        if np.any(self.axle <= 0.0) or np.any(self.wheel_max <= 0.0):
+            raise ValueError("WheelLimits needs axle > 0 and wheel_max > 0")
 
     def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
         half = 0.5 * self.axle * inputs[:, 1]
         right = np.clip(inputs[:, 0] + half, -self.wheel_max, self.wheel_max)
         left = np.clip(inputs[:, 0] - half, -self.wheel_max, self.wheel_max)
         u = np.stack([0.5 * (right + left), (right - left) / self.axle], axis=1)
-        return self.base.step(poses, u, dt)
+        # a command within the limits passes unchanged (the round trip through the wheels may move its last bit)
+        inside = (np.abs(inputs[:, 0]) + half * np.sign(inputs[:, 1]) <= self.wheel_max)[:, None]
+        return self.base.step(poses, np.where(inside, inputs, u), dt)
+
+
+def default_plant(limits: ArrayLike) -> Plant:
+    """The plant for robots with these limits (N, 6): `WheelLimits` around the exact unicycle where a wheel limit
+    is set (`agents.limits.wheel`), else the exact unicycle."""
+    lim = np.asarray(limits, dtype=float)
+    if lim.shape[-1] != N_LIMITS or not np.any(np.isfinite(lim[:, WHEEL_MAX])):
+        return Unicycle()
+    return WheelLimits(Unicycle(), axle=np.where(lim[:, HALF_AXLE] > 0.0, 2.0 * lim[:, HALF_AXLE], 1.0),
+                       wheel_max=np.where(np.isfinite(lim[:, WHEEL_MAX]), lim[:, WHEEL_MAX], np.inf))  # fmt: skip

@@ -48,7 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
-from formation_mpc.follower import EPS, V_MAX, follower_step
+from formation_mpc.follower import EPS, V_MAX, as_limits, follower_step
 from formation_mpc.jit import njit, prange
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
 
@@ -93,7 +93,7 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
     """J_i(θ) of one agent as a dual: value and ∂J/∂(Ψ, γ, v_l, ω_l).
 
     x0: (3,) the agent's pose at t_0 [m, m, rad]; leader0: (3,) leader pose at t_0; theta: (4,);
-    tau: (2,) offset [m]; limits: (4,) [ε, k_track, v_max, ω_max]; goal: (2,) [m]; obstacles (M, 3);
+    tau: (2,) offset [m]; limits: (6,) [ε, k_track, v_max, ω_max, wheel_max, b/2]; goal: (2,) [m]; obstacles (M, 3);
     active/n_active: obstacle indices this agent can reach; field: FieldParams; cost: CostParams;
     traj: (H+1, 5) filled with [x, y, ψ, v, ω] per step if it has H+1 rows, else ignored (pass (0, 5)).
     """
@@ -212,7 +212,8 @@ class RolloutProblem:
     """Everything one MPC cycle's rollouts need, for N agents, except θ.
 
     x0: (N, 3) predicted agent poses at t_0 [m, m, rad]; leader0: (N, 3) each agent's leader pose at t_0;
-    tau: (N, 2) offsets [m]; limits: (N, 4) [ε, k_track, v_max, ω_max]; goal: (N, 2) or (2,) [m];
+    tau: (N, 2) offsets [m]; limits: (N, 6) [ε, k_track, v_max, ω_max, wheel_max, b/2] (`follower.limits_array`;
+    rows of 4 mean no wheel limit); goal: (N, 2) or (2,) [m];
     obstacles: (M, 3) [x, y, r]; free: (4,) bool, the components of θ being optimized.
     Obstacles beyond an agent's reach within the horizon (v_max T + ε) are culled once, here.
     """
@@ -239,7 +240,7 @@ class RolloutProblem:
         set_(self, "x0", _rows(x0, n, 3))
         set_(self, "leader0", _rows(self.leader0, n, 3))
         set_(self, "tau", _rows(self.tau, n, 2))
-        set_(self, "limits", _rows(self.limits, n, 4))
+        set_(self, "limits", as_limits(self.limits, n))
         set_(self, "goal", _rows(self.goal, n, 2))
         set_(self, "obstacles", as_obstacles(self.obstacles))
         set_(self, "free", np.asarray(self.free, dtype=bool).reshape(4))

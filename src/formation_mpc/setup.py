@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from formation_mpc.consensus import PIGains
 from formation_mpc.errors import ScenarioError
+from formation_mpc.follower import as_limits
 from formation_mpc.graph import GraphSpec
 from formation_mpc.mpc import OPTIMIZER_METHODS, MPCSettings
 from formation_mpc.rollout import CostParams
@@ -46,7 +47,8 @@ class Fault:
 class TeamSetup:
     """A fully resolved team task (what a scenario file becomes).
 
-    tau (N, 2) offsets [m]; limits (N, 4) [ε, k_track, v_max, ω_max]; poses0 (N, 3) initial poses;
+    tau (N, 2) offsets [m]; limits (N, 6) [ε, k_track, v_max, ω_max, wheel_max, b/2] (rows of 4: no wheel
+    limit); poses0 (N, 3) initial poses;
     leader0 (3,) initial leader pose; theta0 (4,) initial (Ψ, γ, v_l, ω_l); obstacles (M, 3);
     waypoints (W, 2) and their arrival radius [m]; duration and plant_dt [s] (plant_dt is also the step of
     every agent's model of its own closed loop); mpc; graph; seed; optimizer "pi" (distributed) or
@@ -80,6 +82,7 @@ class TeamSetup:
     source: dict[str, Any] = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "limits", as_limits(self.limits, self.tau.shape[0]))
         if self.optimizer not in OPTIMIZER_METHODS:
             choices = ", ".join(OPTIMIZER_METHODS)
             raise ScenarioError(f"optimizer.method {self.optimizer!r} is unknown; use one of {choices}")

@@ -6,7 +6,7 @@
     [0.4, 0.8]
 
 At every plant step k (time `TeamSetup.step_time(k)`) the controller gets the poses and returns the commands,
-and the plant (`plant.Unicycle` by default, or any `plant.Plant`) moves the robots by plant_dt; the controller's
+and the plant (`plant.default_plant` by default, or any `plant.Plant`) moves the robots by plant_dt; the controller's
 switch events fill the per-cycle records. The run ends at the last waypoint or after the duration.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 from formation_mpc.controller import Event, FormationController, SwitchEvent
 from formation_mpc.metrics import min_separation
 from formation_mpc.obstacles import clearance
-from formation_mpc.plant import Plant, Unicycle
+from formation_mpc.plant import Plant, default_plant
 from formation_mpc.result import RunResult
 from formation_mpc.scenario import Scenario
 from formation_mpc.setup import TeamSetup, speed_feasible_limits
@@ -43,7 +43,8 @@ def simulate(
     """Run the team task to the last waypoint or the duration; returns its records.
 
     task: a `TeamSetup` or a `Scenario`; progress(t, duration): called after every switch; plant: what moves
-    the robots (default the exact unicycle); rounds_per_step: the controller's round budget per plant step
+    the robots (default `plant.default_plant`: the exact unicycle, its wheels limited where the scenario sets
+    `agents.limits.wheel`); rounds_per_step: the controller's round budget per plant step
     (default: all rounds at a cycle's first step; the result is the same); controller: one built by the caller
     (e.g. with listeners), else one is built from the task.
 
@@ -53,7 +54,7 @@ def simulate(
     wall0 = _time.perf_counter()
     ctrl = controller or FormationController(task, rounds_per_step=rounds_per_step)
     setup = ctrl.setup
-    plant = plant or Unicycle()
+    plant = plant or default_plant(setup.limits)
     switches: list[SwitchEvent] = []
 
     def on_event(event: Event) -> None:
@@ -141,7 +142,7 @@ def simulate_to_log(
 
     ctrl.listeners.append(on_event)
     try:
-        _plant_loop(ctrl, plant or Unicycle(), add_step)
+        _plant_loop(ctrl, plant or default_plant(setup.limits), add_step)
     finally:
         ctrl.listeners.remove(on_event)
     return bool(ctrl.goal_rule.reached)

@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from formation_mpc.controller import GoalRule, RobotController
 from formation_mpc.errors import RunError, UsageError
-from formation_mpc.plant import Plant, Unicycle
+from formation_mpc.plant import Plant, default_plant
 from formation_mpc.runtime.messages import (
     Decoder,
     Drop,
@@ -118,13 +118,13 @@ class RobotInterface(Protocol):
 
 
 class SimulatedRobot:
-    """Software in the loop: one robot moved by a `plant.Plant` (the exact unicycle by default), one plant step
-    dt per `apply`."""
+    """Software in the loop: one robot moved by a `plant.Plant` (default `plant.default_plant`: the exact unicycle,
+    its wheels limited where the scenario sets them), one plant step dt per `apply`."""
 
     def __init__(self, setup: TeamSetup, agent_id: int, pose0: NDArray[np.float64] | None = None,
                  plant: Plant | None = None) -> None:  # fmt: skip
         self.dt = setup.plant_dt
-        self.plant = plant or Unicycle()
+        self.plant = plant or default_plant(setup.limits[agent_id : agent_id + 1])
         self._pose = np.array(setup.poses0[agent_id] if pose0 is None else pose0, dtype=float).reshape(1, 3)
 
     def pose(self) -> NDArray[np.float64]:

@@ -35,6 +35,7 @@ from formation_mpc.scenario.schema import (
     ScenarioError,
     Waypoints,
     Weights,
+    Wheel,
     World,
     parse_scenario,
 )
@@ -57,6 +58,7 @@ __all__ = [
     "ScenarioError",
     "Waypoints",
     "Weights",
+    "Wheel",
     "World",
     "apply_overrides",
     "builtin_names",

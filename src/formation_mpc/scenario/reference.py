@@ -49,6 +49,8 @@ def _walk_sections(cls: type, path: str) -> list[tuple[str, type]]:
     out = [(path, cls)]
     for name, hint in typing.get_type_hints(cls, vars(schema)).items():
         origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin in (typing.Union, types.UnionType):  # an optional section: `X | None`
+            hint = next((a for a in args if dataclasses.is_dataclass(a)), hint)
         if dataclasses.is_dataclass(hint):
             out += _walk_sections(hint, f"{path}.{name}" if path else name)  # type: ignore[arg-type]
         elif origin is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):

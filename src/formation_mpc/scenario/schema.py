@@ -70,6 +70,18 @@ class World:
 
 
 @dataclass(frozen=True)
+class Wheel:
+    """A differential drive's wheels: the robot's (v, ω) turn its wheels at (v ± ω b/2)/r [rad/s], b the axle
+    length and r the wheel radius, and each wheel turns at most `max_speed`. The controller scales v and ω
+    together until both wheels are within it (as it does for v_max and ω_max), its model and the MPC's rollout
+    do the same, and the simulated robots' wheels are clipped to it."""
+
+    radius: float  #: wheel radius r [m]
+    axle: float  #: axle length b, the distance between the wheels [m]
+    max_speed: float  #: largest wheel speed [rad/s] (the rim then moves at r · max_speed [m/s])
+
+
+@dataclass(frozen=True)
 class Limits:
     """Per-agent controller parameters and input limits; each a number or one number per agent."""
 
@@ -77,6 +89,9 @@ class Limits:
     k_track: PerAgent = 1.5  #: ε-tracking gain of eq. (10) [1/s]
     v_max: PerAgent = 1.0  #: |v| limit [m/s]
     omega_max: PerAgent = 4.0  #: |ω| limit [rad/s]
+    #: differential-drive wheel limits {radius, axle, max_speed} of every agent, with or instead of v_max and
+    #: omega_max (which then default to what the wheels allow); null: none
+    wheel: Wheel | None = None
 
 
 @dataclass(frozen=True)
@@ -278,9 +293,17 @@ class Scenario:
         return _offsets(self.formation)
 
     def limits(self) -> NDArray[np.float64]:
-        """Per-agent limits, shape (N, 4): [ε m, k_track 1/s, v_max m/s, ω_max rad/s] (follower.limits_array)."""
+        """Per-agent limits, shape (N, 6): [ε m, k_track 1/s, v_max m/s, ω_max rad/s, wheel rim speed m/s, b/2 m]
+        (follower.limits_array). With wheels, v_max and ω_max are at most what the wheels allow (r ω_w, 2 r ω_w / b);
+        without, the wheel speed is inf."""
         lim = self.agents.limits
-        return limits_array(lim.eps, lim.k_track, lim.v_max, lim.omega_max, self.n_agents)
+        if lim.wheel is None:
+            return limits_array(lim.eps, lim.k_track, lim.v_max, lim.omega_max, self.n_agents)
+        rim = lim.wheel.radius * lim.wheel.max_speed
+        half = 0.5 * lim.wheel.axle
+        v_max = np.minimum(np.asarray(lim.v_max, dtype=float), rim)
+        omega_max = np.minimum(np.asarray(lim.omega_max, dtype=float), rim / half)
+        return limits_array(lim.eps, lim.k_track, v_max, omega_max, self.n_agents, rim, half)
 
     def field_params(self) -> FieldParams:
         """The obstacle field's and proximity cost's parameters."""
@@ -456,6 +479,7 @@ def _sections() -> dict[str, type]:
         "world": World,
         "agents": Agents,
         "agents.limits": Limits,
+        "agents.limits.wheel": Wheel,
         "formation": Formation,
         "leader": Leader,
         "obstacles[i]": Obstacle,
@@ -783,9 +807,20 @@ def _agents(raw: Any, n_offsets: int) -> Agents:
         raise _fail(noise_path, list(noise), "standard deviations must be >= 0")
     ls = _Section(s.raw.get("limits"), "agents.limits", Limits)
     limits = Limits(
-        **{k: _per_agent(ls.get(k), ls.path_of(k), count) for k in ("eps", "k_track", "v_max", "omega_max")}
+        **{k: _per_agent(ls.get(k), ls.path_of(k), count) for k in ("eps", "k_track", "v_max", "omega_max")},
+        wheel=_wheel(ls.raw.get("wheel")) if ls.has("wheel") else None,
     )
     return Agents(count=count, initial=initial, initial_noise=noise, limits=limits)
+
+
+def _wheel(raw: Any) -> Wheel:
+    s = _Section(raw, "agents.limits.wheel", Wheel)
+    for key in ("radius", "axle", "max_speed"):
+        if not s.has(key):
+            raise ScenarioError(f"{s.path_of(key)} is required: give {{radius: m, axle: m, max_speed: rad/s}}",
+                                s.path_of(key))  # fmt: skip
+    return Wheel(radius=s.number("radius", gt=0.0), axle=s.number("axle", gt=0.0),
+                 max_speed=s.number("max_speed", gt=0.0))  # fmt: skip
 
 
 def _leader(raw: Any) -> Leader:

@@ -1,9 +1,10 @@
 # A line of 5 robots crosses the Robotarium's arena (3.2 m x 2 m) through a gate, sized for its robots:
-# 0.11 m across, wheels at most 0.2 m/s (|v +- 0.055 omega| <= 0.2), 0.033 s steps. The line is 1.2 m wide at
+# 0.11 m across, wheels at most 0.2 m/s at the rim (|v +- 0.055 omega| <= 0.2), 0.033 s steps. The line is 1.2 m wide at
 # gamma = 1 and the gate leaves 0.56 m between the obstacles' surfaces (0.36 m once inflated by the field's
 # margin), so the line must shrink (gamma is kept >= 0.6: robots stay 0.18 m apart) and rotate toward a column
-# to pass. v_max 0.12 m/s and omega_max 1.4 rad/s keep every command inside the wheel limit (0.12 + 0.055 * 1.4
-# < 0.2). The leader drives at 0.08 m/s; the path is ~2.4 m: ~30 s. Run it with `formation-mpc robotarium`.
+# to pass. The controller scales (v, omega) into the wheels' limit (agents.limits.wheel; 12.4 rad/s of the
+# Robotarium's 12.5 leaves room for rounding): straight driving may use 0.198 m/s, turns trade speed for rate.
+# The leader drives at 0.08 m/s; the path is ~2.4 m: ~30 s. Run it with `formation-mpc robotarium`.
 # Units: m, s, rad.
 schema_version: 1
 name: robotarium-line
@@ -17,7 +18,11 @@ agents:
   count: 5
   initial: formation
   initial_noise: [0.0, 0.0]
-  limits: {eps: 0.05, k_track: 1.0, v_max: 0.12, omega_max: 1.4}
+  limits:
+    eps: 0.05
+    k_track: 1.0
+    omega_max: 2.0
+    wheel: {radius: 0.016, axle: 0.11, max_speed: 12.4}   # m, m, rad/s: the GRITSbot's
 formation:
   shape: line
   count: 5
