@@ -1,7 +1,8 @@
 """`FormationController`: Algorithm 1 from measured poses; `simulate` is the plant loop around it.
 
 simulate == a hand loop of `controller.step` over the plant == the same with the rounds spread over the steps
-of each cycle, bit for bit (the runtime tests add: == lock-step nodes).
+of each cycle (the step that begins a cycle running fewer), bit for bit (the runtime tests add: == lock-step
+nodes).
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ from formation_mpc.sim import simulate
 SHORT = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=6.0"]
 
 
-def _hand_loop(setup: TeamSetup, rounds_per_step: int | None) -> tuple[np.ndarray, list[SwitchEvent]]:
+def _hand_loop(setup: TeamSetup, rounds_per_step: int | None, setup_rounds: int = 0) -> tuple[np.ndarray, list]:
     """The plant loop a user writes: poses → controller.step → the exact unicycle; (poses (T, N, 3), switches)."""
-    ctrl = FormationController(setup, rounds_per_step=rounds_per_step)
+    ctrl = FormationController(setup, rounds_per_step=rounds_per_step, setup_rounds=setup_rounds)
     events: list[SwitchEvent] = []
     ctrl.listeners.append(lambda e: events.append(e) if isinstance(e, SwitchEvent) else None)
     plant, poses, out = Unicycle(), setup.poses0.copy(), []
@@ -46,7 +47,7 @@ def _check_equal(overrides: list[str]) -> RunResult:
     one = simulate(setup, rounds_per_step=1)
     _assert_same_run(ref, spread)
     _assert_same_run(ref, one)
-    poses, events = _hand_loop(setup, rounds_per_step=2)
+    poses, events = _hand_loop(setup, rounds_per_step=2, setup_rounds=1)  # a cycle's first step runs one round
     np.testing.assert_array_equal(poses, ref.poses)
     np.testing.assert_array_equal(np.array([e.log.theta for e in events]), ref.theta)
     np.testing.assert_array_equal(np.array([e.time for e in events]), ref.cycle_time)
@@ -131,6 +132,8 @@ def test_step_before_start_and_after_the_end() -> None:
     assert ctrl.step(0.0, setup.poses0).shape == (7, 2)
     with pytest.raises(ValueError, match="rounds_per_step"):
         FormationController(setup, rounds_per_step=0)
+    with pytest.raises(ValueError, match="setup_rounds"):
+        FormationController(setup, setup_rounds=-1)
     u = ctrl.step(0.4, setup.poses0)  # the only cycle's switch: the task is over, the robots stand
     assert ctrl.done
     np.testing.assert_array_equal(u, 0.0)

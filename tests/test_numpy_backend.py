@@ -104,3 +104,15 @@ def test_unknown_backend_is_refused() -> None:
     with pytest.raises(Exception, match="backend must be one of numba, numpy"):
         backend.set_backend("jax")
     assert backend.current() in backend.BACKENDS
+
+
+def test_curvature_of_the_batched_sets_equals_the_kernel() -> None:
+    """On NumPy the curvature's rollouts (θ and θ moved in each free component) are one batch of rows."""
+    problem, theta = _problem("near_obstacles", 12, seed=3)
+    with backend.use("numba"):
+        ref = problem.curvature(theta)
+    with backend.use("numpy"):
+        got = problem.curvature(theta)
+    # measured: at most 1.4e-10 apart, relative (gradient rounding over the difference step of 1e-3)
+    np.testing.assert_allclose(got, ref, rtol=1e-8)
+    assert ref.min() > 0.0

@@ -220,7 +220,9 @@ class FormationController:
     """Algorithm 1 for a team: `step(t, poses)` → commands (N, 2), from measured poses (N, 3).
 
     task: a `TeamSetup` or a `Scenario`; rounds_per_step: communication rounds run per control step (default:
-    all of a cycle's rounds at its first step); n_cycles: cycles to run (default: the scenario's duration),
+    all of a cycle's rounds at its first step); setup_rounds: how many fewer the step that begins a cycle runs
+    (default 0), as its x_0 prediction, graph and each robot's curvature take about that many rounds' time, so
+    that it is not the longest step; n_cycles: cycles to run (default: the scenario's duration),
     after which (or once the last waypoint is reached) `done` is True and the commands are zero.
 
     >>> ctrl = FormationController(load_scenario("paper-line"), rounds_per_step=2)  # doctest: +SKIP
@@ -229,7 +231,12 @@ class FormationController:
     """
 
     def __init__(
-        self, task: TeamSetup | Scenario, *, rounds_per_step: int | None = None, n_cycles: int | None = None
+        self,
+        task: TeamSetup | Scenario,
+        *,
+        rounds_per_step: int | None = None,
+        setup_rounds: int = 0,
+        n_cycles: int | None = None,
     ) -> None:
         setup = _as_setup(task)
         self.setup = setup
@@ -237,7 +244,10 @@ class FormationController:
         n = setup.n_agents
         if rounds_per_step is not None and rounds_per_step < 1:
             raise UsageError(f"rounds_per_step must be >= 1, got {rounds_per_step}")
+        if setup_rounds < 0:
+            raise UsageError(f"setup_rounds must be >= 0, got {setup_rounds}")
         self.rounds_per_step = rounds_per_step or st.rounds
+        self.setup_rounds = int(setup_rounds)
         self.n_cycles = setup.n_cycles if n_cycles is None else int(n_cycles)
         self.rows = np.arange(n, dtype=np.int64)
         self.team = TeamMPC(st, setup.theta0, setup.leader0, n)
@@ -269,10 +279,12 @@ class FormationController:
         x = np.ascontiguousarray(np.asarray(poses, dtype=float).reshape(self.setup.n_agents, 3))
         if not self.done and self.cycle >= 0 and t >= self.t0 - _T_TOL:
             self._switch()
+        budget = self.rounds_per_step
         if not self.done and (self.cycle < 0 or self._rounds_done < 0):
             self._begin(t, x)
+            budget = max(0, budget - self.setup_rounds)
         if not self.done:
-            self._run_rounds(self.rounds_per_step)
+            self._run_rounds(budget)
             u = commands(self.setup, self.team, self.rows, t, x, self._active, self._count)
             u[~self.alive] = 0.0
             return u

@@ -158,12 +158,27 @@ def spread_rounds(setup: TeamSetup) -> int:
     return max(1, math.ceil(setup.mpc.rounds / steps))
 
 
+def setup_rounds(setup: TeamSetup, rounds_per_step: int) -> int:
+    """How many fewer rounds the step that begins a cycle runs (`FormationController`'s setup_rounds): its
+    curvature (the "jacobi" step rule: one more rollout per free component of θ, batched on the NumPy backend)
+    and x_0 prediction take about as long as that many rounds; at most rounds_per_step − 1, and none when the
+    cycle's gradient rounds would then not fit in its steps (agreement rounds, which roll nothing out, may run
+    at the switch)."""
+    st = setup.mpc
+    if st.gains.step_rule != "jacobi":
+        return 0
+    steps = max(1, round(st.delta_execute / TIME_STEP))
+    n = min(int(np.count_nonzero(st.free)), rounds_per_step - 1)
+    return n if steps * rounds_per_step - n >= st.pi_rounds else 0
+
+
 @dataclass
 class RobotariumRun:
     """A run on the Robotarium: its records (`result`), the start-up's length and the violations counted.
 
     errors: the Robotarium object's counts if it keeps them (`FakeRobotarium.errors`), else {}; step_time:
-    the controller's compute time of each control step [s] (on the testbed a step has TIME_STEP for it).
+    the controller's compute time of each control step [s] (on the testbed a step has TIME_STEP for it), wall
+    clock; step_cpu_time: the same in this process's CPU time (without the waits for a core of a busy machine).
     """
 
     result: RunResult
@@ -171,6 +186,7 @@ class RobotariumRun:
     steps: int
     errors: dict[str, int] = field(default_factory=dict)
     step_time: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    step_cpu_time: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
 
 def run_on_robotarium(
@@ -184,7 +200,8 @@ def run_on_robotarium(
 ) -> RobotariumRun:
     """Drive the robots onto the start poses (unless not `startup`), then run the team task to its end.
 
-    rounds_per_step: default `spread_rounds` (the result does not depend on it, the longest step does).
+    rounds_per_step: default `spread_rounds`, the step that begins a cycle running `setup_rounds` fewer (the
+    result does not depend on it, the longest step does).
 
     on_step(t, poses (N, 3), commands (N, 2)): called with what each control step read and sent. Does not call
     `call_at_scripts_end()` (the experiment's script does, once, at its very end).
@@ -197,7 +214,10 @@ def run_on_robotarium(
         startup_steps, x = drive_to_poses(r, setup.poses0)
     else:
         startup_steps, x = 0, np.asarray(r.get_poses(), dtype=float).T.copy()
-    ctrl = controller or FormationController(setup, rounds_per_step=rounds_per_step or spread_rounds(setup))
+    if controller is None:
+        budget = rounds_per_step or spread_rounds(setup)
+        controller = FormationController(setup, rounds_per_step=budget, setup_rounds=setup_rounds(setup, budget))
+    ctrl = controller
     switches: list[SwitchEvent] = []
 
     def on_event(event: Event) -> None:
@@ -209,12 +229,13 @@ def run_on_robotarium(
     max_steps = math.ceil(setup.duration / TIME_STEP) + 1
     k = 0
     t = 0.0
-    step_time = []
+    step_time, step_cpu = [], []
     while True:
         t = k * TIME_STEP
-        tic = _time.perf_counter()
+        tic, cpu = _time.perf_counter(), _time.process_time()
         u = ctrl.step(t, x)
         step_time.append(_time.perf_counter() - tic)
+        step_cpu.append(_time.process_time() - cpu)
         if ctrl.done or k >= max_steps:
             break
         if on_step is not None:
@@ -249,7 +270,7 @@ def run_on_robotarium(
         meta={"scenario": setup.source, "seed": setup.seed, "optimizer": setup.optimizer,
               "log_every": setup.log_every},
     )  # fmt: skip
-    return RobotariumRun(result, startup_steps, k, errors, np.array(step_time[:k]))
+    return RobotariumRun(result, startup_steps, k, errors, np.array(step_time[:k]), np.array(step_cpu[:k]))
 
 
 def run_command(scn: Scenario, out: Path | None, *, force: bool = False,

@@ -207,6 +207,11 @@ def _rows(x: ArrayLike, n: int, width: int) -> NDArray[np.float64]:
     return np.ascontiguousarray(a) if a.flags.writeable else np.array(a, order="C")
 
 
+def _tile(a: NDArray, k: int) -> NDArray:
+    """k copies of the rows of a, one after the other."""
+    return a if k == 1 else np.concatenate([a] * k)
+
+
 @dataclass(frozen=True)
 class RolloutProblem:
     """Everything one MPC cycle's rollouts need, for N agents, except θ.
@@ -270,17 +275,32 @@ class RolloutProblem:
         (see `bound_gradient`). Both include the change term ½ Σ_c w_c (θ_c − θ̄_c)².
         """
         th = _rows(theta, self.n_agents, 4)
+        j, g = self._evaluate_sets(th[None], leader0)
+        return j[0], g[0]
+
+    def _evaluate_sets(self, thetas: NDArray[np.float64], leader0: ArrayLike | None) -> tuple[NDArray, NDArray]:
+        """`evaluate` at S sets of per-agent parameters thetas (S, N, 4): (J (S, N), ∇_θ J (S, N, 4)).
+
+        On the NumPy backend the S sets go through one rollout of S N rows (its cost is per call, not per
+        row, at a few agents); on numba one call per set. Either way each row is its own rollout."""
+        n_sets = thetas.shape[0]
         lead = self.leader0 if leader0 is None else _rows(leader0, self.n_agents, 3)
         if backend.current() == "numpy":
-            out_j, out_g = numpy_kernels.rollout_batch(self.x0, lead, th, self.tau, self.limits, self.goal,
-                                                       self.obstacles, self.active, self.count, self.field,
-                                                       self.cost)  # fmt: skip
+            k = n_sets
+            out_j, out_g = numpy_kernels.rollout_batch(_tile(self.x0, k), _tile(lead, k), thetas.reshape(-1, 4),
+                                                       _tile(self.tau, k), _tile(self.limits, k), _tile(self.goal, k),
+                                                       self.obstacles, _tile(self.active, k), _tile(self.count, k),
+                                                       self.field, self.cost)  # fmt: skip
+            out_j = out_j.reshape(n_sets, self.n_agents)
+            out_g = out_g.reshape(n_sets, self.n_agents, 4)
         else:
-            out_j, out_g = self._evaluate_numba(th, lead)
-        diff = th - self.theta_ref
-        out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=1)
+            pairs = [self._evaluate_numba(np.ascontiguousarray(th), lead) for th in thetas]
+            out_j = np.stack([jg[0] for jg in pairs]) if n_sets > 1 else pairs[0][0][None]
+            out_g = np.stack([jg[1] for jg in pairs]) if n_sets > 1 else pairs[0][1][None]
+        diff = thetas - self.theta_ref
+        out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=-1)
         out_g += self.change_weight * diff
-        out_g[:, ~self.free] = 0.0
+        out_g[..., ~self.free] = 0.0
         return out_j, out_g
 
     def _evaluate_numba(self, th: NDArray[np.float64], lead: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
@@ -310,14 +330,15 @@ class RolloutProblem:
         It sizes the optimizer's steps (`consensus.jacobi_steps`); zero in the components that are not free.
         """
         th = _rows(theta, self.n_agents, 4).copy()
-        _, g0 = self.evaluate(th, leader0)
+        free = np.flatnonzero(self.free)
+        sets = np.repeat(th[None], 1 + free.size, axis=0)  # θ, then θ moved in each free component
+        steps = rel_step * np.maximum(1.0, np.abs(th[:, free]))  # per agent, so a row does not depend on the others
+        for k, c in enumerate(free):
+            sets[1 + k, :, c] += steps[:, k]
+        _, g = self._evaluate_sets(sets, leader0)
         out = np.zeros_like(th)
-        for c in np.flatnonzero(self.free):
-            h = rel_step * np.maximum(1.0, np.abs(th[:, c]))  # per agent, so a row does not depend on the others
-            th_c = th.copy()
-            th_c[:, c] += h
-            _, g1 = self.evaluate(th_c, leader0)
-            out[:, c] = np.maximum(np.abs(g1[:, c] - g0[:, c]) / h, self.change_weight[c])
+        for k, c in enumerate(free):
+            out[:, c] = np.maximum(np.abs(g[1 + k, :, c] - g[0, :, c]) / steps[:, k], self.change_weight[c])
         return out
 
     def trajectory(self, i: int, theta: ArrayLike) -> NDArray[np.float64]:
