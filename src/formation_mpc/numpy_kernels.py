@@ -288,29 +288,51 @@ def _near(q: Array, obs: Obstacles, band: float) -> NDArray[np.bool_]:
 
 
 def avoid(pe: Array, u: Array, obs: Obstacles, field: FieldParams) -> Array:
-    """`obstacles.avoid` for all rows and all obstacle columns at once: the ε-point command u (2, 1 + P, R) after
-    the field, at the ε-point pe (2, 1 + P, R)."""
+    """`obstacles.avoid` for all rows and all obstacle columns at once, then the walls: the ε-point command u
+    (2, 1 + P, R) after the field, at the ε-point pe (2, 1 + P, R)."""
     take = _near(pe, obs, field.d_inf)
-    if not take.any():
-        return u  # every row outside every band: the kernel skips them all
-    u_norm = sqrt(addc(dot(u, u), _TINY))
-    dd = pe - obs.shift  # (K, 2, 1 + P, R)
-    dist = sqrt(addc(dot(dd, dd), _TINY))
-    w = addc(-smoothstep(scale(addc(dist, -obs.r), 1.0 / field.d_inf)), 1.0)
-    nrm = div(dd, dist[:, None])
-    tng = perp(nrm)
-    u_t = div(dot(u, tng), u_norm)
-    sgn = tanh(addc(scale(u_t, 1.0 / field.kappa), field.bias))
-    g = mul(tng, sgn[:, None]) + scale(nrm, field.k_n)
-    g_norm = sqrt(dot(g, g))
-    wu = div(mul(w, u_norm), g_norm)
-    t = take[:, None, :]
-    push = np.where(t[:, None], mul(g, wu[:, None]), 0.0).sum(axis=0)
-    keep = addc(np.where(t, -w, 0.0), 1.0)  # 1 − w, or the constant 1 where the row skips the column
-    kept = keep[0]
-    for k in range(1, keep.shape[0]):
-        kept = mul(kept, keep[k])
-    return mul(u, kept) + push
+    if take.any():  # else every row is outside every band: the kernel skips them all
+        u_norm = sqrt(addc(dot(u, u), _TINY))
+        dd = pe - obs.shift  # (K, 2, 1 + P, R)
+        dist = sqrt(addc(dot(dd, dd), _TINY))
+        w = addc(-smoothstep(scale(addc(dist, -obs.r), 1.0 / field.d_inf)), 1.0)
+        nrm = div(dd, dist[:, None])
+        tng = perp(nrm)
+        u_t = div(dot(u, tng), u_norm)
+        sgn = tanh(addc(scale(u_t, 1.0 / field.kappa), field.bias))
+        g = mul(tng, sgn[:, None]) + scale(nrm, field.k_n)
+        g_norm = sqrt(dot(g, g))
+        wu = div(mul(w, u_norm), g_norm)
+        t = take[:, None, :]
+        push = np.where(t[:, None], mul(g, wu[:, None]), 0.0).sum(axis=0)
+        keep = addc(np.where(t, -w, 0.0), 1.0)  # 1 − w, or the constant 1 where the row skips the column
+        kept = keep[0]
+        for k in range(1, keep.shape[0]):
+            kept = mul(kept, keep[k])
+        u = mul(u, kept) + push
+    walls = _walls(field)
+    if not walls:
+        return u
+    # `obstacles.avoid`'s walls: u' = u + w (k_n ‖u‖ − u·n) n, wall by wall
+    w_norm = sqrt(addc(dot(u, u), _TINY))
+    for nx0, ny0, off in walls:
+        near = ~(nx0 * pe[0, 0] + ny0 * pe[1, 0] - off - field.margin >= field.d_inf)
+        if not near.any():
+            continue
+        clear = addc(scale(pe[0], nx0) + scale(pe[1], ny0), -(off + field.margin))
+        w = addc(-smoothstep(scale(clear, 1.0 / field.d_inf)), 1.0)
+        u_n = scale(u[0], nx0) + scale(u[1], ny0)
+        push = mul(w, scale(w_norm, field.k_n) - u_n)
+        moved = np.stack([u[0] + scale(push, nx0), u[1] + scale(push, ny0)])
+        u = np.where(near[None, None], moved, u)
+    return u
+
+
+def _walls(field: FieldParams) -> list[tuple[float, float, float]]:
+    """`obstacles._wall` of the four walls, (n_x, n_y, offset) each, if any is set (an absent one is never near)."""
+    if not field.has_walls:
+        return []
+    return [(1.0, 0.0, field.xmin), (-1.0, 0.0, -field.xmax), (0.0, 1.0, field.ymin), (0.0, -1.0, -field.ymax)]
 
 
 def body_inputs(f: Array, u: Array, inv_eps: Array) -> tuple[Array, Array]:
@@ -350,7 +372,7 @@ def follower_step(q: Array, f: Array, q_de: Array, dq_de: Array, limits: Array, 
     position q (2, 1 + P, R) and the heading's frame f (2, 2, 1 + P, R); q_de, dq_de this step's `Track`."""
     pe = q + scale(f[0], limits[:, EPS])
     u = dq_de + scale(q_de - pe, limits[:, K_TRACK])
-    if obs.valid.shape[0]:
+    if obs.valid.shape[0] or field.has_walls:
         u = avoid(pe, u, obs, field)
     v, w = body_inputs(f, u, inv_eps)
     v, w = saturate_pair(v, w, limits[:, V_MAX], limits[:, OMEGA_MAX], limits[:, WHEEL_MAX], limits[:, HALF_AXLE])
@@ -359,14 +381,23 @@ def follower_step(q: Array, f: Array, q_de: Array, dq_de: Array, limits: Array, 
 
 
 def stage_cost(traj: Array, obs: Obstacles, field: FieldParams) -> Array:
-    """Σ_k `obstacles.proximity_cost` of the positions traj (H, 2, 1 + P, R), all steps and columns at once."""
+    """Σ_k `obstacles.proximity_cost` of the positions traj (H, 2, 1 + P, R), all steps and columns at once (and
+    the walls, wall by wall)."""
+    total = np.zeros(traj.shape[2:])
     take = _near(traj, obs, field.d_cost)  # (H, K, R)
-    if not take.any():
-        return np.zeros(traj.shape[2:])
-    dd = traj[:, None] - obs.shift
-    clear = addc(sqrt(addc(dot(dd, dd), _TINY)), -obs.r)
-    cost = hinge_sq(addc(-scale(clear, 1.0 / field.d_cost), 1.0))
-    return np.where(take[:, :, None], cost, 0.0).sum(axis=(0, 1))
+    if take.any():
+        dd = traj[:, None] - obs.shift
+        clear = addc(sqrt(addc(dot(dd, dd), _TINY)), -obs.r)
+        cost = hinge_sq(addc(-scale(clear, 1.0 / field.d_cost), 1.0))
+        total = np.where(take[:, :, None], cost, 0.0).sum(axis=(0, 1))
+    for nx0, ny0, off in _walls(field):
+        near = ~(nx0 * traj[:, 0, 0] + ny0 * traj[:, 1, 0] - off - field.margin >= field.d_cost)  # (H, R)
+        if not near.any():
+            continue
+        clear = addc(scale(traj[:, 0], nx0) + scale(traj[:, 1], ny0), -(off + field.margin))
+        cost = hinge_sq(addc(-scale(clear, 1.0 / field.d_cost), 1.0))
+        total = total + np.where(near[:, None], cost, 0.0).sum(axis=0)
+    return total
 
 
 def robust_sq(half_sq: Array, delta: float) -> Array:
@@ -433,7 +464,7 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
     q = np.zeros((2, 1 + p, n))
     q[:, 0] = x0[:, :2].T
     f = frame(const(x0[:, 2], n, p))
-    with_obstacles = cost.rho_obstacle != 0.0 and int(count.max(initial=0)) > 0
+    with_obstacles = cost.rho_obstacle != 0.0 and (int(count.max(initial=0)) > 0 or field.has_walls)
     obs = obstacle_columns(obstacles, active, count, field, p)
     inv_eps = 1.0 / limits[:, EPS]
     traj = np.empty((steps, 2, 1 + p, n))

@@ -19,6 +19,18 @@ agent slides *around* an obstacle instead of stalling in front of it. Everything
 
 **The cost** (ρ_1, docs/math.md §3) is a squared hinge of the centre's clearance inside a band d_cost,
 ½ max(0, 1 − c/d_cost)², summed over obstacles: bounded with a bounded gradient, never a barrier.
+
+**Walls** (`world.bounds`) are obstacles of the same bands whose surface is a straight line: the wall x = xmin
+has the clearance c = x − xmin − margin and the normal n = (1, 0) into the arena, the other three likewise. A
+wall acts on the command after the obstacles: with the same weight w it blends the command's normal component
+u·n towards the inward k_n ‖u‖ and keeps its tangential one,
+
+    u' = u + w (k_n ‖u‖ − u·n) n,
+
+so on the (margin-inflated) wall the ε-point moves inwards at k_n ‖u‖ and slides along the wall the way it was
+going (in a corner both walls push it in; a tangential field of each would add up to a push out of the corner).
+The ε-point never crosses the inflated wall, and with margin ≥ ε neither does the robot's centre. The cost
+counts a wall as an obstacle: ½ max(0, 1 − c/d_cost)².
 """
 
 from __future__ import annotations
@@ -34,7 +46,7 @@ from formation_mpc import dual as d
 
 
 class FieldParams(NamedTuple):
-    """Parameters of the avoidance field and proximity cost (shared by all agents)."""
+    """Parameters of the avoidance field and proximity cost (shared by all agents), and the arena's walls."""
 
     d_inf: float = 0.5  #: width of the field's influence band [m]
     margin: float = 0.15  #: inflation of every obstacle radius: robot body plus ε [m]
@@ -42,6 +54,17 @@ class FieldParams(NamedTuple):
     kappa: float = 0.2  #: width of the smooth sign [-]
     bias: float = 0.1  #: tie-break towards counter-clockwise for a head-on approach [-]
     d_cost: float = 0.6  #: width of the proximity-cost band [m]
+    #: the arena's walls x = xmin, x = xmax, y = ymin, y = ymax [m] (world.bounds; ±inf: none), moved inwards by
+    #: the margin like an obstacle's surface
+    xmin: float = -math.inf
+    xmax: float = math.inf
+    ymin: float = -math.inf
+    ymax: float = math.inf
+
+    @property
+    def has_walls(self) -> bool:
+        """Whether any wall is set."""
+        return bool(np.isfinite([self.xmin, self.xmax, self.ymin, self.ymax]).any())
 
 
 _TINY = 1e-12
@@ -65,13 +88,34 @@ def _clearance(px, py, obstacles, o, margin):
 
 
 @d.helper
+def _wall(k, field):
+    """Wall k (0..3: xmin, xmax, ymin, ymax) as (n_x, n_y, offset): clearance n · p − offset − margin, n inwards.
+
+    An absent wall (±inf) has offset −inf: every point is beyond any band of it."""
+    if k == 0:
+        return 1.0, 0.0, field.xmin
+    if k == 1:
+        return -1.0, 0.0, -field.xmax
+    if k == 2:
+        return 0.0, 1.0, field.ymin
+    return 0.0, -1.0, -field.ymax
+
+
+@d.helper
+def _wall_clear(px, py, nx, ny, off, margin):
+    """Clearance (a dual) of point p (duals) to a wall's margin-inflated line n · p = offset."""
+    return d.addc(d.add(d.scale(px, nx), d.scale(py, ny)), -(off + margin))
+
+
+@d.helper
 def avoid(px, py, ux, uy, obstacles, active, n_active, field):
     """Command (u'_x, u'_y) [m/s] of the ε-point after the obstacle field; all duals.
 
     px, py: ε-point [m]; ux, uy: nominal ε-point command [m/s]; obstacles (M, 3) [x, y, r];
     active: indices into obstacles, the first n_active of which are considered; field: FieldParams.
     """
-    if n_active == 0:
+    walls = field.xmin > -math.inf or field.xmax < math.inf or field.ymin > -math.inf or field.ymax < math.inf
+    if n_active == 0 and not walls:
         return ux, uy
     u_norm = d.sqrt(d.addc(d.add(d.mul(ux, ux), d.mul(uy, uy)), _TINY))
     keep = d.const(1.0)
@@ -97,12 +141,31 @@ def avoid(px, py, ux, uy, obstacles, active, n_active, field):
         sx = d.add(sx, d.mul(wu, gx))
         sy = d.add(sy, d.mul(wu, gy))
         keep = d.mul(keep, d.addc(d.neg(w), 1.0))
-    return d.add(d.mul(keep, ux), sx), d.add(d.mul(keep, uy), sy)
+    if n_active > 0:
+        ux, uy = d.add(d.mul(keep, ux), sx), d.add(d.mul(keep, uy), sy)
+    if not walls:
+        return ux, uy
+    # the walls act on the command after the obstacles: each blends the command's normal component u_n towards the
+    # inward k_n ‖u‖ and keeps the tangential one, u' = u + w (k_n ‖u‖ − u_n) n, in the order xmin, xmax, ymin,
+    # ymax (axis-aligned: an x wall changes u_x only, a y wall u_y only)
+    w_norm = d.sqrt(d.addc(d.add(d.mul(ux, ux), d.mul(uy, uy)), _TINY))
+    for k in range(4):
+        nx0, ny0, off = _wall(k, field)
+        if nx0 * px[0] + ny0 * py[0] - off - field.margin >= field.d_inf:
+            continue  # outside the band (always for an absent wall)
+        clear = _wall_clear(px, py, nx0, ny0, off, field.margin)
+        w = d.addc(d.neg(d.smoothstep(d.scale(clear, inv_band))), 1.0)
+        u_n = d.add(d.scale(ux, nx0), d.scale(uy, ny0))
+        push = d.mul(w, d.sub(d.scale(w_norm, field.k_n), u_n))
+        ux = d.add(ux, d.scale(push, nx0))
+        uy = d.add(uy, d.scale(push, ny0))
+    return ux, uy
 
 
 @d.helper
 def proximity_cost(qx, qy, obstacles, active, n_active, field):
-    """Σ_o ½ max(0, 1 − c_o/d_cost)², c_o the clearance of the agent centre (qx, qy) [m]; a dual."""
+    """Σ_o ½ max(0, 1 − c_o/d_cost)², c_o the clearance of the agent centre (qx, qy) [m] to obstacle o or a wall;
+    a dual."""
     total = d.const(0.0)
     inv_band = 1.0 / field.d_cost
     for k in range(n_active):
@@ -110,6 +173,13 @@ def proximity_cost(qx, qy, obstacles, active, n_active, field):
         if _beyond(qx, qy, obstacles, o, field.margin, field.d_cost):
             continue  # outside the cost band: the hinge and its slope are exactly zero
         _, _, _, clear = _clearance(qx, qy, obstacles, o, field.margin)
+        total = d.add(total, d.hinge_sq(d.addc(d.neg(d.scale(clear, inv_band)), 1.0)))
+    walls = field.xmin > -math.inf or field.xmax < math.inf or field.ymin > -math.inf or field.ymax < math.inf
+    for k in range(4 if walls else 0):
+        nx0, ny0, off = _wall(k, field)
+        if nx0 * qx[0] + ny0 * qy[0] - off - field.margin >= field.d_cost:
+            continue
+        clear = _wall_clear(qx, qy, nx0, ny0, off, field.margin)
         total = d.add(total, d.hinge_sq(d.addc(d.neg(d.scale(clear, inv_band)), 1.0)))
     return total
 

@@ -5,7 +5,7 @@ Sec. III-A, docs/math.md §3) over H steps of dt from its predicted state x_0^i 
 pose at t_0: leader arc → desired point → ε-point control with obstacle field and saturation →
 exact unicycle step — the very `follower.closed_loop_step` the plant runs. The cost is
 
-    J_i = ρ_1 Σ_k Σ_o c(clearance_o(q_k))             obstacle proximity, summed over the horizon's H steps
+    J_i = ρ_1 Σ_k Σ_o c(clearance_o(q_k))             obstacle (and wall) proximity, summed over the horizon's H steps
         + ρ_2 ½ (γ − γ_desired)²                       scaling
         + ρ_3 φ_δ(‖q(T) − q_fd(T)‖)                    formation tracking at the horizon's end
         + ρ_4 (1 − h(ψ_l(T)) · ĝ(T))                   leader heading toward the goal, ĝ the unit vector q_l → goal
@@ -123,6 +123,8 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
         traj[0, 1] = x0[1]
         traj[0, 2] = x0[2]
     j_obs = d.const(0.0)
+    walls = field.xmin > -math.inf or field.xmax < math.inf or field.ymin > -math.inf or field.ymax < math.inf
+    proximity = cost.rho_obstacle != 0.0 and (n_active > 0 or walls)
     for k in range(cost.steps):
         ca, sa = d.rotate(cl, sl, c_Psi, s_Psi)  # h(ψ_l + Ψ)
         qx, qy, c, s, turn, v, w = follower_step(
@@ -133,7 +135,7 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
         q_ly = d.add(q_ly, d.mul(step_l, d.add(d.mul(S_l, sl), d.mul(C_l, cl))))
         cl, sl = d.rotate(cl, sl, ct_l, st_l)
         psi += turn[0]
-        if cost.rho_obstacle != 0.0 and n_active > 0:
+        if proximity:
             j_obs = d.add(j_obs, proximity_cost(qx, qy, obstacles, active, n_active, field))
         if record:
             traj[k, 3] = v[0]

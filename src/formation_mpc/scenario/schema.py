@@ -61,7 +61,9 @@ class World:
 
     duration: float = 60.0  #: max simulated time [s]; the run stops earlier at the last waypoint
     plant_dt: float = 0.01  #: plant integration step [s]
-    bounds: tuple[float, float, float, float] | None = None  #: arena walls (xmin, xmax, ymin, ymax) [m]
+    #: arena walls (xmin, xmax, ymin, ymax) [m]: the avoidance field and the proximity cost keep the robots inside
+    #: (walls are obstacles of the `field` section, their surface moved inwards by field.margin); null: none
+    bounds: tuple[float, float, float, float] | None = None
     log_every: int = 1  #: record every k-th plant step (large teams: keep run.npz small)
     #: per-robot runtime: epoch time [s] of cycle 0, so nodes started apart (one per robot, `formation-mpc node`)
     #: align their cycles to start_time + c δ_execute; null: given by `node --start-at` or a START line on stdin
@@ -306,8 +308,12 @@ class Scenario:
         return limits_array(lim.eps, lim.k_track, v_max, omega_max, self.n_agents, rim, half)
 
     def field_params(self) -> FieldParams:
-        """The obstacle field's and proximity cost's parameters."""
-        return FieldParams(**dataclasses.asdict(self.field))
+        """The obstacle field's and proximity cost's parameters, with the arena's walls (world.bounds) if set."""
+        params = FieldParams(**dataclasses.asdict(self.field))
+        if self.world.bounds is None:
+            return params
+        xmin, xmax, ymin, ymax = self.world.bounds
+        return params._replace(xmin=xmin, xmax=xmax, ymin=ymin, ymax=ymax)
 
     def obstacles_array(self) -> NDArray[np.float64]:
         """Obstacles, shape (M, 3): rows [x, y, r] [m], world frame; M = 0 allowed."""
@@ -1113,6 +1119,11 @@ def _check_together(sc: Scenario) -> None:
     if sc.world.bounds is not None:
         xmin, xmax, ymin, ymax = sc.world.bounds
         box = f"world.bounds = {show(list(sc.world.bounds))}"
+        eps = float(np.max(sc.limits()[:, 0]))
+        if sc.field.margin < eps:
+            raise _fail("field.margin", sc.field.margin, f"must be >= agents.limits.eps = {eps:g} with {box}: the "
+                        "walls hold each robot's ε-point field.margin inside, so its centre stays in the arena only "
+                        "then")  # fmt: skip
         out = (starts[:, 0] < xmin) | (starts[:, 0] > xmax) | (starts[:, 1] < ymin) | (starts[:, 1] > ymax)
         if out.any():
             i = int(np.argmax(out))
