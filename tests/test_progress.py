@@ -138,8 +138,9 @@ def test_the_bar_says_the_run_is_finishing_its_records(monkeypatch, capsys) -> N
 
 
 def test_the_compile_check_covers_every_kernel_a_run_compiles() -> None:
-    """In a fresh interpreter, the kernels a short run compiles or loads are exactly `warmup.RUN_KERNELS`, so
-    `ensure_compiled` cannot miss one (and leave a first run compiling silently inside its first cycle)."""
+    """In a fresh interpreter, the kernels a short run compiles or loads and calls from Python are exactly
+    `warmup.RUN_KERNELS`, so `ensure_compiled` cannot miss one (and leave a first run compiling silently inside its
+    first cycle). The helpers compiled code calls have no Python entry and are compiled with their kernels."""
     code = (
         "import importlib, pkgutil, formation_mpc\n"
         "from numba.core.registry import CPUDispatcher\n"
@@ -152,7 +153,9 @@ def test_the_compile_check_covers_every_kernel_a_run_compiles() -> None:
         "    except ImportError:\n"
         "        continue\n"
         "    for k, v in vars(mod).items():\n"
-        "        if isinstance(v, CPUDispatcher) and v.__module__ == m.name and v.signatures:\n"
+        "        if not isinstance(v, CPUDispatcher) or v.targetoptions.get('no_cpython_wrapper'):\n"
+        "            continue  # not a kernel, or one that only compiled code calls\n"
+        "        if v.__module__ == m.name and v.signatures:\n"
         "            seen.add(m.name + ':' + k)\n"
         "print(sorted(seen))\n"
     )

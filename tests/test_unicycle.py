@@ -11,6 +11,7 @@ import pytest
 from formation_mpc.analysis import euler_step, rk4_step
 from formation_mpc.dual import SERIES_TURN, _arc_series
 from formation_mpc.geometry import J, h
+from formation_mpc.jit import njit
 from formation_mpc.leader import leader_pose
 from formation_mpc.unicycle import rhs, step_exact
 
@@ -48,12 +49,17 @@ def _taylor_reference(x: float) -> list[Decimal]:
     return [sin / X, (X * cos - sin) / X**2, (1 - cos) / X, (X * sin - (1 - cos)) / X**2, sin, cos]
 
 
+@njit
+def _compiled_arc_series(x):  # the helper as compiled (kernels call it from compiled code only)
+    return _arc_series(x)
+
+
 def test_arc_series_is_correct_to_the_last_bits():
     """The series of `dual.arc_terms_trig` (no sin/cos calls) match a 50-digit reference within 3 ulp, all six."""
     for x in np.linspace(-SERIES_TURN, SERIES_TURN, 401):
         if x == 0.0:
             continue
-        got = _arc_series(float(x))
+        got = _compiled_arc_series(float(x))
         for g, ref in zip(got, _taylor_reference(float(x)), strict=True):
             assert abs(float((Decimal(g) - ref) / ref)) < 6.7e-16
 

@@ -36,14 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from formation_mpc import backend, numpy_kernels
-from formation_mpc import dual as d
 from formation_mpc.centralized import solve_centralized
 from formation_mpc.errors import UsageError
-from formation_mpc.follower import closed_loop_step
 from formation_mpc.formation import desired_points
 from formation_mpc.graph import Graph, build_graph, graph_from_edges, load_edge_list, round_mask
-from formation_mpc.jit import njit, prange
 from formation_mpc.mpc import AgentMPC, CycleLog, TeamMPC
 from formation_mpc.obstacles import reachable
 from formation_mpc.optimality import cycle_gap
@@ -56,25 +52,6 @@ _T_TOL = 1e-9  # [s] a step at t0 − 1e-9 counts as t0 (times are sums of plant
 
 
 # ------------------------------------------------------------------------------------------ the control law
-
-
-@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
-def _command_one(pose, leader0, theta, s, tau, limits, obstacles, active, count, field, out):
-    # the inputs of the closed loop the model and the rollout step (`follower.closed_loop_step`), at the pose
-    _, _, _, v, w = closed_loop_step(
-        d.const(pose[0]), d.const(pose[1]), d.const(pose[2]), leader0,
-        d.const(theta[0]), d.const(theta[1]), d.const(theta[2]), d.const(theta[3]),
-        s, 0.0, tau, limits, obstacles, active, count, field,
-    )  # fmt: skip
-    out[0] = v[0]
-    out[1] = w[0]
-
-
-@njit(cache=True, parallel=True)
-def _command_batch(poses, leader0, theta, s, tau, limits, obstacles, active, count, field, out):
-    for i in prange(poses.shape[0]):
-        _command_one(poses[i], leader0[i], theta[i], s[i], tau[i], limits[i], obstacles, active[i], count[i], field,
-                     out[i])  # fmt: skip
 
 
 def commands(
@@ -92,14 +69,10 @@ def commands(
     obstacles. Each robot follows its own executed values (its leader arc since its last switch).
     """
     s = t - np.full(rows.shape[0], team.t_switch)
-    if backend.current() == "numpy":
-        return numpy_kernels.closed_loop_step(np.asarray(poses, dtype=float), team.leader_exec, team.theta_exec, s, 0.0,
-                                              setup.tau[rows], setup.limits[rows], setup.obstacles, active, count,
-                                              setup.mpc.field)[1]  # fmt: skip
-    out = np.empty((rows.shape[0], 2))
-    _command_batch(np.ascontiguousarray(poses, dtype=float), team.leader_exec, team.theta_exec, s, setup.tau[rows],
-                   setup.limits[rows], setup.obstacles, active, count, setup.mpc.field, out)  # fmt: skip
-    return out
+    # the inputs of the model's closed-loop step (`plant.plant_step`, its step of length 0 moves nobody)
+    _, u = plant_step(np.ascontiguousarray(poses, dtype=float), team.leader_exec, team.theta_exec, s, 0.0,
+                      setup.tau[rows], setup.limits[rows], setup.obstacles, active, count, setup.mpc.field)  # fmt: skip
+    return u
 
 
 def cull(setup: TeamSetup, rows: NDArray[np.int64], poses: NDArray[np.float64]) -> tuple[NDArray, NDArray]:

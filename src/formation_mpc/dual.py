@@ -14,6 +14,7 @@ with constant duals (zero derivatives) and reads the value.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from formation_mpc.jit import njit
 
@@ -38,9 +39,18 @@ KERNEL_FASTMATH = {"contract", "arcp", "nsz", "afn"}
 #: code but re-types the helper's whole call tree at every call site: the first run then compiled for 70 s of
 #: CPU (paper-line) instead of about 15. Without the LLVM attribute the larger helpers stay calls, and the
 #: rollout gradient takes 1.75x and the plant step 3x as long (derivative slots that are constant zero in the
-#: caller are no longer folded away).
-helper = njit(cache=True, fastmath=KERNEL_FASTMATH, forceinline=True)
+#: caller are no longer folded away). Only compiled code calls the helpers, so they have no Python or C entry:
+#: numba would build, optimize and compile one per helper, which took half of the helpers' compile time (6.1 of
+#: paper-line's first-run 13.5 s of CPU went to the 33 helpers, 3.1 s without the entries). To call one from
+#: Python, call it from an `njit` function of your own.
+_NO_ENTRY: dict[str, Any] = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+helper = njit(cache=True, fastmath=KERNEL_FASTMATH, forceinline=True, **_NO_ENTRY)
 _jit = helper
+
+#: The decorator of the per-agent body of a `prange` kernel (`plant._step_one`, `follower._control_one`): the
+#: kernels' fast-math flags, no Python or C entry (only the kernel calls it), not inlined (numba's parfor analysis
+#: cannot see through the inlined tuple code).
+agent_body = njit(cache=True, fastmath=KERNEL_FASTMATH, **_NO_ENTRY)
 
 
 @_jit
@@ -49,7 +59,8 @@ def const(x):
     return (x, 0.0, 0.0, 0.0, 0.0)
 
 
-@_jit
+# an explicit signature: otherwise each literal slot number the rollout passes is a specialization of its own
+@njit("UniTuple(float64, 5)(float64, int64)", cache=True, fastmath=KERNEL_FASTMATH, forceinline=True, **_NO_ENTRY)
 def seed(x, k):
     """The independent variable number k (0..3) with value x: derivative 1 in slot k."""
     return (x, 1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0, 1.0 if k == 3 else 0.0)

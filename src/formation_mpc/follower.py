@@ -103,9 +103,8 @@ def closed_loop_step(
     return qx1, qy1, d.add(psi, turn), v, w
 
 
-@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
+@d.agent_body
 def _control_one(pose, q_fd, h_fd, v_fd, omega_fd, limits, obstacles, active, count, field, out):
-    # not inlined into the prange loop: numba's parfor analysis cannot see through the inlined tuple code
     v, w = control(
         d.const(pose[0]), d.const(pose[1]), d.const(pose[2]), d.const(q_fd[0]), d.const(q_fd[1]),
         d.const(h_fd[0]), d.const(h_fd[1]), d.const(v_fd), d.const(omega_fd), limits, obstacles, active, count, field,

@@ -11,6 +11,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 try:
     from numba import njit, prange
 
@@ -30,4 +33,11 @@ except ImportError:  # pragma: no cover - exercised by the exported experiment's
         return wrap
 
 
-__all__ = ["HAVE_NUMBA", "njit", "prange"]
+def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
+    """`a` as a writable C-contiguous float64 array, the one layout the kernels are compiled for (copied only if
+    needed): a read-only or strided array is another numba type, and each one more compilation on a first run."""
+    out = np.ascontiguousarray(a, dtype=np.float64)
+    return out if out.flags.writeable else out.copy()
+
+
+__all__ = ["HAVE_NUMBA", "kernel_array", "njit", "prange"]

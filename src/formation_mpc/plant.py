@@ -21,12 +21,11 @@ from formation_mpc import dual as d
 from formation_mpc.follower import HALF_AXLE, N_LIMITS, WHEEL_MAX, as_limits, closed_loop_step
 from formation_mpc.jit import njit, prange
 from formation_mpc.obstacles import FieldParams
-from formation_mpc.unicycle import arc_h
+from formation_mpc.unicycle import arc_step
 
 
-@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
+@d.agent_body
 def _step_one(pose, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_pose, out_input):
-    # a separate (not inlined) function: numba's parfor analysis cannot see through the inlined tuple code
     qx, qy, psi, v, w = closed_loop_step(
         d.const(pose[0]), d.const(pose[1]), d.const(pose[2]), leader0,
         d.const(theta[0]), d.const(theta[1]), d.const(theta[2]), d.const(theta[3]),
@@ -71,7 +70,7 @@ def plant_step(
     if backend.current() == "numpy":
         return numpy_kernels.closed_loop_step(poses, leader0, theta, s, float(dt), tau, limits, obstacles, active,
                                               count, field)  # fmt: skip
-    out_poses = np.empty_like(poses)
+    out_poses = np.empty((poses.shape[0], 3))
     out_inputs = np.empty((poses.shape[0], 2))
     _step_batch(poses, leader0, theta, s, float(dt), tau, limits, obstacles, active, count, field, out_poses,
                 out_inputs)  # fmt: skip
@@ -95,23 +94,6 @@ class Plant(Protocol):
     def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]: ...
 
 
-@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
-def _arc_one(pose, u, dt, out):
-    # the exact arc of the closed loop's step (`follower.follower_step`: arc_h from cos ψ, sin ψ, then ψ + ω dt)
-    psi = d.const(pose[2])
-    qx, qy, _, _, turn = arc_h(d.const(pose[0]), d.const(pose[1]), d.cos(psi), d.sin(psi), d.const(u[0]),
-                               d.const(u[1]), dt)  # fmt: skip
-    out[0] = qx[0]
-    out[1] = qy[0]
-    out[2] = d.add(psi, turn)[0]
-
-
-@njit(cache=True, parallel=True)
-def _arc_batch(poses, inputs, dt, out):
-    for i in prange(poses.shape[0]):
-        _arc_one(poses[i], inputs[i], dt, out[i])
-
-
 class Unicycle:
     """The exact unicycle: each robot moves on the arc of its (v, ω) held over the step (zero-order hold).
 
@@ -123,10 +105,7 @@ class Unicycle:
     def step(self, poses: NDArray[np.float64], inputs: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
         if backend.current() == "numpy":
             return numpy_kernels.arc_step(np.asarray(poses, dtype=float), np.asarray(inputs, dtype=float), float(dt))
-        out = np.empty_like(poses)
-        _arc_batch(np.ascontiguousarray(poses, dtype=float), np.ascontiguousarray(inputs, dtype=float), float(dt),
-                   out)  # fmt: skip
-        return out
+        return arc_step(poses, inputs, dt)
 
 
 class ActuatorNoise:

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
-from formation_mpc.jit import njit
+from formation_mpc.jit import kernel_array, njit
 
 
 @d.helper
@@ -48,19 +48,28 @@ def arc_h(qx, qy, c, sn, v, omega, s):
 
 
 @njit(cache=True)
-def _arc_values(poses, v, omega, s, out):
+def _arc_values(poses, inputs, s, out):
+    # poses (N, 3), inputs (N, 2) [v, ω], s (N,), out (N, 3): the one exact-arc kernel (step_exact, arc_step)
     for k in range(poses.shape[0]):
         qx, qy, psi = arc(
             d.const(poses[k, 0]),
             d.const(poses[k, 1]),
             d.const(poses[k, 2]),
-            d.const(v[k]),
-            d.const(omega[k]),
+            d.const(inputs[k, 0]),
+            d.const(inputs[k, 1]),
             s[k],
         )
         out[k, 0] = qx[0]
         out[k, 1] = qy[0]
         out[k, 2] = psi[0]
+
+
+def arc_step(poses: ArrayLike, inputs: ArrayLike, dt: float) -> NDArray[np.float64]:
+    """Poses (N, 3) after dt [s] on the exact arcs of the inputs (N, 2) [v m/s, ω rad/s] held over it."""
+    p = kernel_array(poses)
+    out = np.empty_like(p)
+    _arc_values(p, kernel_array(inputs), np.full(p.shape[0], float(dt)), out)
+    return out
 
 
 def step_exact(poses: ArrayLike, v: ArrayLike, omega: ArrayLike, dt: ArrayLike) -> NDArray[np.float64]:
@@ -72,14 +81,8 @@ def step_exact(poses: ArrayLike, v: ArrayLike, omega: ArrayLike, dt: ArrayLike) 
     vv = np.broadcast_to(np.asarray(v, dtype=float), lead).reshape(n)
     ww = np.broadcast_to(np.asarray(omega, dtype=float), lead).reshape(n)
     ss = np.broadcast_to(np.asarray(dt, dtype=float), lead).reshape(n)
-    out = np.empty_like(flat)
-    _arc_values(
-        np.ascontiguousarray(flat),
-        np.ascontiguousarray(vv),
-        np.ascontiguousarray(ww),
-        np.ascontiguousarray(ss),
-        out,
-    )
+    out = np.empty((n, 3))
+    _arc_values(kernel_array(flat), np.stack([vv, ww], axis=1), kernel_array(ss), out)
     return out.reshape(poses.shape)
 
 

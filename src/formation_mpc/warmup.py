@@ -18,8 +18,6 @@ from typing import Any
 RUN_KERNELS = (
     "formation_mpc.rollout:rollout_batch",
     "formation_mpc.plant:_step_batch",
-    "formation_mpc.plant:_arc_batch",
-    "formation_mpc.controller:_command_batch",
     "formation_mpc.consensus:_average_kernel",
     "formation_mpc.consensus:_leader_consensus_kernel",
     "formation_mpc.graph:_laplacian_masked_kernel",
