@@ -123,6 +123,16 @@ def dot(a: Array, b: Array) -> Array:
     return m[..., 0, :, :] + m[..., 1, :, :]
 
 
+def norm(a: Array, tiny: float = 0.0) -> Array:
+    """√(a · a + tiny) of pairs a (..., 2, 1 + P, R), a dual (..., 1 + P, R) (`sqrt(addc(dot(a, a), tiny))`)."""
+    m = a * a[..., :1, :]  # a_0² in slot 0, a_0 a' in the others
+    s = m[..., 0, :, :] + m[..., 1, :, :]
+    r = np.sqrt(s[..., :1, :] + tiny)
+    out = s / r
+    out[..., :1, :] = r
+    return out
+
+
 def rotate(f: Array, cs: Array) -> Array:
     """h(ψ + r) = cos r h(ψ) + sin r J h(ψ) from the frame f (..., 2, 2, 1 + P, R) of ψ (see `frame`) and the pair
     cs = (cos r, sin r) (2, 1 + P, R) (angle addition, the kernels' `dual.rotate`)."""
@@ -130,41 +140,63 @@ def rotate(f: Array, cs: Array) -> Array:
     return m[..., 0, :, :, :] + m[..., 1, :, :, :]
 
 
-def saturate_pair(v: Array, w: Array, v_max: Array, w_max: Array, wheel_max: Array, half_axle: Array):
-    """`dual.saturate_pair` for all rows: (v, ω) scaled together into their limits (the wheels' included)."""
-    av = np.abs(v[0])
-    aw = np.abs(w[0])
+class Limits(NamedTuple):
+    """Each row's limits (`follower.limits_array`'s columns), taken apart once per rollout: ε, k_track, 1/ε,
+    v_max, ω_max, the wheels' wheel_max and half axle; wheeled: wheel_max is finite, wheel_finite: wheel_max
+    where it is, else 0 (`saturate`)."""
+
+    eps: Array
+    k_track: Array
+    inv_eps: Array
+    v_max: Array
+    w_max: Array
+    wheel_max: Array
+    half_axle: Array
+    wheeled: NDArray[np.bool_]
+    wheel_finite: Array
+
+
+def limits_of(limits: Array) -> Limits:
+    """`Limits` of the rows of a limits array (R, ·)."""
+    wheel = limits[:, WHEEL_MAX]
+    wheeled = np.isfinite(wheel)
+    return Limits(limits[:, EPS], limits[:, K_TRACK], 1.0 / limits[:, EPS], limits[:, V_MAX], limits[:, OMEGA_MAX],
+                  wheel, limits[:, HALF_AXLE], wheeled, np.where(wheeled, wheel, 0.0))  # fmt: skip
+
+
+def saturate(vw: Array, lim: Limits) -> Array:
+    """`dual.saturate_pair` for all rows of vw = (v, ω) (2, 1 + P, R): scaled together into their limits (the
+    wheels' included)."""
+    v_max, w_max, wheel_max, half_axle = lim.v_max, lim.w_max, lim.wheel_max, lim.half_axle
+    av, aw = np.abs(vw[:, 0])
     wheel = av + half_axle * aw
     sat = (av > v_max) | (aw > w_max) | (wheel > wheel_max)
     if not sat.any():
-        return v, w
-    with np.errstate(invalid="ignore"):  # inf · 0 is nan: never the wheel branch, as in the kernel
-        w_binds = sat & (wheel_max * av < v_max * wheel) & (wheel_max * aw < w_max * wheel)
+        return vw
+    # the wheel bound binds first when its ratio is the smallest (never where wheel_max = inf, as in the kernel)
+    w_binds = sat & lim.wheeled & (lim.wheel_finite * av < v_max * wheel) & (lim.wheel_finite * aw < w_max * wheel)
     v_binds = ~w_binds & (av * w_max >= aw * v_max)
-    # s = v_max/|v| (v binds), ω_max/|ω| or wheel_max/(|v| + b/2 |ω|), as duals; rows that do not saturate divide
-    # by 1 and are discarded
-    sv = np.where(v[0] > 0.0, 1.0, -1.0)[None] * v
-    sw = np.where(w[0] > 0.0, 1.0, -1.0)[None] * w
-    denom = np.where(v_binds[None], sv, sw)
-    denom = np.where(w_binds[None], sv + scale(sw, half_axle), denom)
-    denom[0] = np.where(sat, denom[0], 1.0)
+    # s = v_max/|v| (v binds), ω_max/|ω| or wheel_max/(|v| + b/2 |ω|), as a dual; rows that do not saturate
+    # divide by 1 and are discarded
+    mag = np.where(vw[:, :1] > 0.0, vw, -vw)  # (|v|, |ω|) as duals
+    denom = np.where(w_binds, mag[0] + half_axle * mag[1], np.where(v_binds, mag[0], mag[1]))
+    inv = 1.0 / np.where(sat, denom[0], 1.0)
     top = np.where(w_binds, wheel_max, np.where(v_binds, v_max, w_max))
-    s = div(const(np.where(sat, top, 1.0), v.shape[1], v.shape[0] - 1), denom)
-    vs = mul(v, s)
-    ws = mul(w, s)
-    omega_binds = ~w_binds & ~v_binds
-    vs[0] = np.where(v_binds, np.copysign(v_max, v[0]), vs[0])
-    ws[0] = np.where(omega_binds, np.copysign(w_max, w[0]), ws[0])
-    return np.where(sat[None], vs, v), np.where(sat[None], ws, w)
+    q = np.where(sat, top, 1.0) * inv
+    s = denom * (-q * inv)
+    s[0] = q
+    out = mul(vw, s)
+    out[0, 0] = np.where(v_binds, np.copysign(v_max, vw[0, 0]), out[0, 0])
+    out[1, 0] = np.where(~w_binds & ~v_binds, np.copysign(w_max, vw[1, 0]), out[1, 0])
+    return np.where(sat, out, vw)
 
 
-def smoothstep(a: Array) -> Array:
-    s = a[..., 0, :]
-    out = chain(a, s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s))
-    out *= (s > 0.0)[..., None, :]
-    out[..., 0, :][s >= 1.0] = 1.0
-    out[..., 1:, :] *= (s < 1.0)[..., None, :]
-    return out
+def field_weight(dist: Array, r: Array, band: float) -> Array:
+    """1 − smoothstep((dist − r)/band) of duals dist (..., 1 + P, R): the weight of the avoidance field (as the
+    kernels' `obstacles.avoid` forms it), with the smoothstep's branches as a clip of its argument to [0, 1]."""
+    inv = 1.0 / band
+    s = np.minimum(np.maximum((dist[..., 0, :] - r) * inv, 0.0), 1.0)
+    return chain(dist, 1.0 - s * s * (3.0 - 2.0 * s), (-6.0 * inv) * s * (1.0 - s))
 
 
 def hinge_sq(a: Array) -> Array:
@@ -245,13 +277,13 @@ def arc_terms_frame(a: Array) -> Array:
 # ---------------------------------------------------------------------------------------------- the models
 
 
-def arc_h(q: Array, f: Array, v: Array, omega: Array, s: float | Array) -> tuple[Array, Array, Array]:
-    """`unicycle.arc_h`: (position, frame, ω s) after s [s] (a float or per row) at constant (v, ω), from the
-    position q (2, 1 + P, R) and the frame f (2, 2, 1 + P, R) of the heading (see `frame`)."""
-    turn = scale(omega, s)
+def arc_h(q: Array, f: Array, vw: Array, s: float | Array) -> tuple[Array, Array, Array]:
+    """`unicycle.arc_h`: (position, frame, ω s) after s [s] (a float or per row) at constant vw = (v, ω)
+    (2, 1 + P, R), from the position q (2, 1 + P, R) and the frame f (2, 2, 1 + P, R) of the heading (`frame`)."""
+    ds, turn = scale(vw, s)
     m = mul(arc_terms_frame(turn)[:, :, None], f[None])  # (3, 2, 2, ·)
     m = m[:, 0] + m[:, 1]  # the arc's direction, the new frame
-    return q + mul(m[0], scale(v, s)), m[1:], turn
+    return q + mul(m[0], ds), m[1:], turn
 
 
 class Obstacles(NamedTuple):
@@ -292,16 +324,17 @@ def avoid(pe: Array, u: Array, obs: Obstacles, field: FieldParams) -> Array:
     (2, 1 + P, R) after the field, at the ε-point pe (2, 1 + P, R)."""
     take = _near(pe, obs, field.d_inf)
     if take.any():  # else every row is outside every band: the kernel skips them all
-        u_norm = sqrt(addc(dot(u, u), _TINY))
+        u_norm = norm(u, _TINY)
         dd = pe - obs.shift  # (K, 2, 1 + P, R)
-        dist = sqrt(addc(dot(dd, dd), _TINY))
-        w = addc(-smoothstep(scale(addc(dist, -obs.r), 1.0 / field.d_inf)), 1.0)
+        dist = norm(dd, _TINY)
+        w = field_weight(dist, obs.r, field.d_inf)
         nrm = div(dd, dist[:, None])
         tng = perp(nrm)
         u_t = div(dot(u, tng), u_norm)
-        sgn = tanh(addc(scale(u_t, 1.0 / field.kappa), field.bias))
+        sig = np.tanh(u_t[:, 0] * (1.0 / field.kappa) + field.bias)
+        sgn = chain(u_t, sig, (1.0 - sig * sig) * (1.0 / field.kappa))  # tanh(u_t / κ + bias)
         g = mul(tng, sgn[:, None]) + scale(nrm, field.k_n)
-        g_norm = sqrt(dot(g, g))
+        g_norm = norm(g)
         wu = div(mul(w, u_norm), g_norm)
         t = take[:, None, :]
         push = np.where(t[:, None], mul(g, wu[:, None]), 0.0).sum(axis=0)
@@ -314,13 +347,12 @@ def avoid(pe: Array, u: Array, obs: Obstacles, field: FieldParams) -> Array:
     if not walls:
         return u
     # `obstacles.avoid`'s walls: u' = u + w (k_n ‖u‖ − u·n) n, wall by wall
-    w_norm = sqrt(addc(dot(u, u), _TINY))
+    w_norm = norm(u, _TINY)
     for nx0, ny0, off in walls:
         near = ~(nx0 * pe[0, 0] + ny0 * pe[1, 0] - off - field.margin >= field.d_inf)
         if not near.any():
             continue
-        clear = addc(scale(pe[0], nx0) + scale(pe[1], ny0), -(off + field.margin))
-        w = addc(-smoothstep(scale(clear, 1.0 / field.d_inf)), 1.0)
+        w = field_weight(scale(pe[0], nx0) + scale(pe[1], ny0), off + field.margin, field.d_inf)
         u_n = scale(u[0], nx0) + scale(u[1], ny0)
         push = mul(w, scale(w_norm, field.k_n) - u_n)
         moved = np.stack([u[0] + scale(push, nx0), u[1] + scale(push, ny0)])
@@ -335,11 +367,13 @@ def _walls(field: FieldParams) -> list[tuple[float, float, float]]:
     return [(1.0, 0.0, field.xmin), (-1.0, 0.0, -field.xmax), (0.0, 1.0, field.ymin), (0.0, -1.0, -field.ymax)]
 
 
-def body_inputs(f: Array, u: Array, inv_eps: Array) -> tuple[Array, Array]:
-    """Eq. (9): (v, ω) of the ε-point command u (2, 1 + P, R) in the frame f of the heading: its body-frame
-    components h · u and J h · u, the lateral one scaled by 1/ε."""
+def body_inputs(f: Array, u: Array, inv_eps: Array) -> Array:
+    """Eq. (9): (v, ω) (2, 1 + P, R) of the ε-point command u (2, 1 + P, R) in the frame f of the heading: its
+    body-frame components h · u and J h · u, the lateral one scaled by 1/ε."""
     m = mul(f, u[None])
-    return m[0, 0] + m[0, 1], (m[1, 0] + m[1, 1]) * inv_eps
+    vw = m[:, 0] + m[:, 1]
+    vw[1] *= inv_eps
+    return vw
 
 
 class Track(NamedTuple):
@@ -358,7 +392,7 @@ def desired_track(q_l: Array, h_l: Array, a: Array, gamma: Array, v_l: Array, om
     g = (gamma[None] * tau.T[:, None, :])[None]  # (1, 2, 1 + P, R): γ τ
     r = mul(a, g[:, :1]) + mul(perp(a), g[:, 1:])  # R(ψ_l + Ψ) γ τ
     vel = mul(h_l, v_l) + mul(perp(r), omega_l)  # v_l h(ψ_l) + ω_l J r
-    v_fd = sqrt(addc(dot(vel, vel), V_FD_DELTA * V_FD_DELTA))[:, None]
+    v_fd = norm(vel, V_FD_DELTA * V_FD_DELTA)[:, None]
     h_fd = div(vel, v_fd)
     q_fd = q_l + r
     q_de = q_fd + scale(h_fd, eps)
@@ -366,18 +400,17 @@ def desired_track(q_l: Array, h_l: Array, a: Array, gamma: Array, v_l: Array, om
     return Track(q_de, dq_de), q_fd
 
 
-def follower_step(q: Array, f: Array, q_de: Array, dq_de: Array, limits: Array, inv_eps: Array, obs: Obstacles,
-                  field: FieldParams, dt: float) -> tuple[Array, Array, Array, Array, Array]:  # fmt: skip
-    """`follower.follower_step` after its desired motion: (position, frame, turn, v, ω) after dt [s], from the
+def follower_step(q: Array, f: Array, q_de: Array, dq_de: Array, lim: Limits, obs: Obstacles,
+                  field: FieldParams, dt: float) -> tuple[Array, Array, Array, Array]:  # fmt: skip
+    """`follower.follower_step` after its desired motion: (position, frame, turn, (v, ω)) after dt [s], from the
     position q (2, 1 + P, R) and the heading's frame f (2, 2, 1 + P, R); q_de, dq_de this step's `Track`."""
-    pe = q + scale(f[0], limits[:, EPS])
-    u = dq_de + scale(q_de - pe, limits[:, K_TRACK])
+    pe = q + scale(f[0], lim.eps)
+    u = dq_de + scale(q_de - pe, lim.k_track)
     if obs.valid.shape[0] or field.has_walls:
         u = avoid(pe, u, obs, field)
-    v, w = body_inputs(f, u, inv_eps)
-    v, w = saturate_pair(v, w, limits[:, V_MAX], limits[:, OMEGA_MAX], limits[:, WHEEL_MAX], limits[:, HALF_AXLE])
-    q1, f1, turn = arc_h(q, f, v, w, dt)
-    return q1, f1, turn, v, w
+    vw = saturate(body_inputs(f, u, lim.inv_eps), lim)
+    q1, f1, turn = arc_h(q, f, vw, dt)
+    return q1, f1, turn, vw
 
 
 def stage_cost(traj: Array, obs: Obstacles, field: FieldParams) -> Array:
@@ -387,7 +420,7 @@ def stage_cost(traj: Array, obs: Obstacles, field: FieldParams) -> Array:
     take = _near(traj, obs, field.d_cost)  # (H, K, R)
     if take.any():
         dd = traj[:, None] - obs.shift
-        clear = addc(sqrt(addc(dot(dd, dd), _TINY)), -obs.r)
+        clear = addc(norm(dd, _TINY), -obs.r)
         cost = hinge_sq(addc(-scale(clear, 1.0 / field.d_cost), 1.0))
         total = np.where(take[:, :, None], cost, 0.0).sum(axis=(0, 1))
     for nx0, ny0, off in _walls(field):
@@ -466,10 +499,10 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
     f = frame(const(x0[:, 2], n, p))
     with_obstacles = cost.rho_obstacle != 0.0 and (int(count.max(initial=0)) > 0 or field.has_walls)
     obs = obstacle_columns(obstacles, active, count, field, p)
-    inv_eps = 1.0 / limits[:, EPS]
+    lim = limits_of(limits)
     traj = np.empty((steps, 2, 1 + p, n))
     for k in range(steps):
-        q, f, _, _, _ = follower_step(q, f, track.q_de[k], track.dq_de[k], limits, inv_eps, obs, field, dt)
+        q, f, _, _ = follower_step(q, f, track.q_de[k], track.dq_de[k], lim, obs, field, dt)
         traj[k] = q
     # 4. the costs
     total = scale(stage_cost(traj, obs, field), cost.rho_obstacle) if with_obstacles else np.zeros((1 + p, n))
@@ -480,13 +513,13 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
 def closed_loop_step(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field):
     """`follower.closed_loop_step` of N agents in values: (poses after dt (N, 3), inputs (N, 2))."""
     n, p = poses.shape[0], 0
-    v_l = const(theta[:, 2], n, p)
-    omega_l = const(theta[:, 3], n, p)
+    vw_l = theta[:, 2:].T[:, None, :].copy()  # (v_l, ω_l) as constant duals
+    v_l, omega_l = vw_l
     # the leader at s: the exact arc from its pose at the switch (`unicycle.arc`)
     psi0 = const(leader0[:, 2], n, p)
     q_l0 = np.zeros((2, 1 + p, n))
     q_l0[:, 0] = leader0[:, :2].T
-    q_l, _, turn_l = arc_h(q_l0, frame(psi0), v_l, omega_l, s)
+    q_l, _, turn_l = arc_h(q_l0, frame(psi0), vw_l, s)
     psi_l = psi0 + turn_l
     h_l = frame(psi_l)[0]
     a = frame(psi_l + const(theta[:, 0], n, p))[0]
@@ -496,10 +529,9 @@ def closed_loop_step(poses, leader0, theta, s, dt, tau, limits, obstacles, activ
     q = np.zeros((2, 1 + p, n))
     q[:, 0] = poses[:, :2].T
     obs = obstacle_columns(obstacles, active, count, field, p)
-    q1, _, turn, v, w = follower_step(q, frame(psi), track.q_de[0], track.dq_de[0], limits, 1.0 / limits[:, EPS], obs,
-                                      field, dt)  # fmt: skip
+    q1, _, turn, vw = follower_step(q, frame(psi), track.q_de[0], track.dq_de[0], limits_of(limits), obs, field, dt)
     out_poses = np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
-    return out_poses, np.stack([v[0], w[0]], axis=1)
+    return out_poses, np.ascontiguousarray(vw[:, 0].T)
 
 
 def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
@@ -507,7 +539,7 @@ def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     n = poses.shape[0]
     psi = const(poses[:, 2], n, 0)
     q = poses[:, :2].T[:, None, :].copy()
-    q1, _, turn = arc_h(q, frame(psi), const(inputs[:, 0], n, 0), const(inputs[:, 1], n, 0), dt)
+    q1, _, turn = arc_h(q, frame(psi), inputs.T[:, None, :].copy(), dt)
     return np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
 
 
