@@ -42,7 +42,9 @@ def _problem(kind: str, n: int, seed: int) -> tuple[RolloutProblem, np.ndarray]:
     goal = rng.uniform(3.0, 8.0, (n, 2))
     robust = 0.5 if kind == "robust_change" else 0.0
     cost = CostParams(1.0, 1.0, 1.0, 1.0, 0.2, 1.0, 60, 0.05, robust)
-    extra = {}
+    extra: dict = {}
+    if kind == "saturated":
+        extra = {"free": np.array([True, True, False, True])}  # derivative slots for the free components only
     if kind == "robust_change":
         extra = {"theta_ref": theta + rng.normal(scale=0.1, size=theta.shape), "change_weight": [0.5, 1.0, 2.0, 0.7]}
     problem = RolloutProblem(x0, leader0, tau, limits, goal, obstacles, FieldParams(), cost, **extra)

@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
+from formation_mpc import backend
 from formation_mpc.centralized import solve_centralized, team_cost
 from formation_mpc.follower import follower_control, limits_array
 from formation_mpc.formation import desired_points
@@ -64,8 +65,18 @@ def _configs(kind: str, n: int, seed: int):
     return RolloutProblem(x0, leader0, tau, limits, goal, obstacles, FIELD, cost), theta
 
 
-@pytest.mark.parametrize("kind", ["generic", "near_obstacles", "omega_near_zero", "saturated"])
-def test_gradient_matches_central_differences(kind: str) -> None:
+@pytest.mark.parametrize(
+    ("kind", "backend_name"),
+    # the NumPy backend too on the kinds with branches (the field's band, the saturation)
+    [(k, "numba") for k in ("generic", "near_obstacles", "omega_near_zero", "saturated")]
+    + [("near_obstacles", "numpy"), ("saturated", "numpy")],
+)
+def test_gradient_matches_central_differences(kind: str, backend_name: str) -> None:
+    with backend.use(backend_name):
+        _check_gradient_against_central_differences(kind)
+
+
+def _check_gradient_against_central_differences(kind: str) -> None:
     n = 64
     # a fixed seed per kind (str hashes are randomized per process)
     seed = {"generic": 1, "near_obstacles": 2, "omega_near_zero": 3, "saturated": 4}[kind]

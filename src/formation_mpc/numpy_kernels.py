@@ -484,10 +484,18 @@ def terminal_cost(total: Array, q: Array, q_fd: Array, q_l: Array, h_l: Array, g
 # ---------------------------------------------------------------------------------------------- entry points
 
 
-def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost) -> tuple[Array, Array]:
-    """`rollout.rollout_batch`: (J (N,), ∂J/∂θ (N, 4)) of N agents, each at its own θ_i, by one batched rollout."""
-    n, p, steps, dt = x0.shape[0], 4, cost.steps, cost.dt
-    Psi, gamma, v_l, omega_l = (seed(theta[:, k], k, p) for k in range(4))
+def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost,
+                  free: NDArray[np.bool_] | None = None) -> tuple[Array, Array]:  # fmt: skip
+    """`rollout.rollout_batch`: (J (N,), ∂J/∂θ (N, 4)) of N agents, each at its own θ_i, by one batched rollout.
+
+    free (4,): the components of θ to differentiate by (default all); the others' derivatives are 0. Each
+    costs a derivative slot in every operation of the rollout."""
+    n, steps, dt = x0.shape[0], cost.steps, cost.dt
+    slots = np.flatnonzero(np.ones(4, dtype=bool) if free is None else free)
+    p = slots.size
+    Psi, gamma, v_l, omega_l = (const(theta[:, c], n, p) for c in range(4))
+    for k, c in enumerate(slots):
+        (Psi, gamma, v_l, omega_l)[c][1 + k] = 1.0
     # 1. the leader, and 2. what the desired motion makes of it, at every step
     q_l, f_l = leader_track(leader0, v_l, omega_l, dt, steps)
     h_l = f_l[:, 0]
@@ -507,7 +515,9 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
     # 4. the costs
     total = scale(stage_cost(traj, obs, field), cost.rho_obstacle) if with_obstacles else np.zeros((1 + p, n))
     total = terminal_cost(total, q, q_fd[steps], q_l[steps], h_l[steps], gamma, goal, cost)
-    return total[0].copy(), np.ascontiguousarray(total[1:].T)
+    grad = np.zeros((n, 4))
+    grad[:, slots] = total[1:].T
+    return total[0].copy(), grad
 
 
 def closed_loop_step(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field):

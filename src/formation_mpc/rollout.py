@@ -292,7 +292,7 @@ class RolloutProblem:
             out_j, out_g = numpy_kernels.rollout_batch(_tile(self.x0, k), _tile(lead, k), thetas.reshape(-1, 4),
                                                        _tile(self.tau, k), _tile(self.limits, k), _tile(self.goal, k),
                                                        self.obstacles, _tile(self.active, k), _tile(self.count, k),
-                                                       self.field, self.cost)  # fmt: skip
+                                                       self.field, self.cost, self.free)  # fmt: skip
             out_j = out_j.reshape(n_sets, self.n_agents)
             out_g = out_g.reshape(n_sets, self.n_agents, 4)
         else:
