@@ -191,7 +191,7 @@ def saturate(vw: Array, lim: Limits) -> Array:
     return np.where(sat, out, vw)
 
 
-def field_weight(dist: Array, r: Array, band: float) -> Array:
+def field_weight(dist: Array, r: Array | float, band: float) -> Array:
     """1 − smoothstep((dist − r)/band) of duals dist (..., 1 + P, R): the weight of the avoidance field (as the
     kernels' `obstacles.avoid` forms it), with the smoothstep's branches as a clip of its argument to [0, 1]."""
     inv = 1.0 / band
