@@ -85,6 +85,30 @@ def jacobi_steps(curvature: NDArray[np.float64], deg: ArrayLike, gains: PIGains)
     return gains.damping / (gains.k_G * curvature + gains.k_P * d[:, None])
 
 
+#: The most a round's secant may raise an agent's curvature estimate (`secant_curvature`), a factor.
+SECANT_GROWTH_MAX = 100.0
+
+
+def secant_curvature(
+    curvature: NDArray[np.float64], d_theta: NDArray[np.float64], d_grad: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Each agent's curvature estimate (N, 4) after its last step: scaled by the curvature met along the step.
+
+    curvature: (N, 4) the estimate C_i (diagonal, ≥ 0) that sized the steps; d_theta, d_grad: (N, 4) the change of
+    the agent's own θ^i and of its own gradient ∇J_i between its last two PI rounds (zero in fixed components).
+    The ratio κ_i = Δθᵀ Δg / Δθᵀ C_i Δθ is the curvature of J_i along the step relative to the estimate; where
+    κ_i > 1 the whole row is multiplied by min(κ_i, `SECANT_GROWTH_MAX`), where κ_i ≤ 1 it is kept. The estimate
+    of a cycle only grows, so its steps only shrink: the warm start's forward difference misses a proximity term
+    that switches on during the rounds (measured: 20 → 376 in ω_l for one robot passing an obstacle), and the
+    steps it sized then overshoot and circle. Along the step, not per component, so that a component that barely
+    moved is not blamed for a gradient change the others caused. Needs nothing but the agent's own values.
+    """
+    den = (d_theta * curvature * d_theta).sum(axis=1)
+    num = (d_theta * d_grad).sum(axis=1)
+    kappa = np.divide(num, den, out=np.zeros_like(num), where=den > 0.0)
+    return curvature * np.clip(kappa, 1.0, SECANT_GROWTH_MAX)[:, None]
+
+
 def pi_step_batch(
     theta: NDArray[np.float64],
     z: NDArray[np.float64],

@@ -34,6 +34,7 @@ from formation_mpc.consensus import (
     jacobi_steps,
     leader_consensus_batch,
     pi_step_batch,
+    secant_curvature,
     spread,
 )
 from formation_mpc.errors import ScenarioError
@@ -99,12 +100,12 @@ class MPCSettings:
         return RolloutProblem(x0, leader0, tau, limits, goal, obstacles, self.field, self.cost, self.free,
                               theta_ref=theta_exec, change_weight=self.change_weight)  # fmt: skip
 
-    def theta_steps(self, problem: RolloutProblem, theta, leader0, deg) -> NDArray[np.float64] | None:
-        """The cycle's per-agent θ steps (N, 4) under the "jacobi" rule (None under "fixed"), from the agents'
-        curvature at their warm start and their degrees (N,)."""
+    def curvature(self, problem: RolloutProblem, theta, leader0) -> NDArray[np.float64] | None:
+        """The agents' curvature at their warm start (N, 4), which sizes their first steps under the "jacobi"
+        rule (None under "fixed")."""
         if self.gains.step_rule == "fixed":
             return None
-        return jacobi_steps(problem.curvature(theta, leader0), deg, self.gains)
+        return problem.curvature(theta, leader0)
 
 
 def trust_region(settings: MPCSettings, theta_exec: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -135,12 +136,26 @@ Evaluate = Callable[[NDArray[np.float64], NDArray[np.float64]], tuple[NDArray[np
 
 @dataclass
 class Negotiation:
-    """The values a team's rounds change: θ^i and z^i (N, 4), leader estimates (N, 3), flood owners (N,)."""
+    """The values a team's rounds change: θ^i and z^i (N, 4), leader estimates (N, 3), flood owners (N,); under
+    the jacobi step rule also each agent's curvature estimate (N, 4) and its θ^i and ∇J_i at its last PI round
+    (None before the cycle's first)."""
 
     theta: NDArray[np.float64]
     z: NDArray[np.float64]
     leader: NDArray[np.float64]
     owner: NDArray[np.int64]
+    curvature: NDArray[np.float64] | None = None
+    last_theta: NDArray[np.float64] | None = None
+    last_grad: NDArray[np.float64] | None = None
+
+    def rows(self, k: int) -> Negotiation:
+        """A copy of the first k rows."""
+
+        def cut(a):
+            return None if a is None else a[:k].copy()
+
+        return Negotiation(self.theta[:k].copy(), self.z[:k].copy(), self.leader[:k].copy(), self.owner[:k].copy(),
+                           cut(self.curvature), cut(self.last_theta), cut(self.last_grad))  # fmt: skip
 
 
 def negotiation_round(
@@ -153,17 +168,18 @@ def negotiation_round(
     heard: NDArray[np.bool_],
     bounds: NDArray[np.float64],
     live: NDArray[np.bool_],
-    steps: NDArray[np.float64] | None = None,
+    cycle_deg: NDArray[np.int64] | None = None,
 ) -> float | None:
     """Round r of a cycle for the agents of `state`, in place; returns Σ_live J_i in a PI round, else None.
 
     Rounds below `st.pi_rounds` take a PI step with each agent's bounded gradient (`evaluate(θ, leader)` →
     (J (N,), ∇J (N, 4))) and a leader-consensus step; later ones only agree: average θ and the leader pose, or
     (agreement "flood") adopt θ and the leader estimate of the lowest owner id heard. nbr (N, K) padded −1, deg
-    (N,), heard (N, K): who hears whom this round, in ascending id order; bounds (4, 2) or (N, 4, 2); steps:
-    the cycle's per-agent θ steps (N, 4) (jacobi rule) or None (fixed step); agents with live False keep their
-    values. The one implementation of a round: the team simulator and each robot
-    (on its local team) call it.
+    (N,), heard (N, K): who hears whom this round, in ascending id order; bounds (4, 2) or (N, 4, 2); cycle_deg:
+    (N,) the agents' degrees this cycle, which with `state.curvature` size their θ steps under the jacobi rule
+    (`consensus.jacobi_steps`; the curvature grows by `consensus.secant_curvature` from round to round);
+    agents with live False keep their values. The one implementation of a round: the team simulator and each
+    robot (on its local team) call it.
     """
     if r >= st.pi_rounds and st.agreement == "flood":
         both = np.concatenate([state.theta, state.leader], axis=1)
@@ -176,6 +192,14 @@ def negotiation_round(
     if r < st.pi_rounds:
         j, g = evaluate(state.theta, state.leader)
         cost = float(j[live].sum())
+        steps = None
+        if st.gains.step_rule == "jacobi":
+            if state.curvature is None or cycle_deg is None:
+                raise ValueError("the jacobi step rule needs the cycle's curvature and degrees (begin_cycle)")
+            if state.last_grad is not None and state.last_theta is not None:
+                state.curvature = secant_curvature(state.curvature, state.theta - state.last_theta, g - state.last_grad)
+            state.last_theta, state.last_grad = state.theta.copy(), g.copy()
+            steps = jacobi_steps(state.curvature, cycle_deg, st.gains)
         g = bound_gradient(g, st.gradient_clip)
         theta, z = pi_step_batch(state.theta, state.z, g, nbr, deg, heard, st.gains, st.free, bounds, steps)
     else:
@@ -216,7 +240,8 @@ class TeamMPC:
         self.t_switch = float(t0)
         self.problem: RolloutProblem | None = None
         self.bounds = settings.bounds
-        self.steps: NDArray[np.float64] | None = None
+        #: (N,) each agent's degree this cycle (sizes its steps under the jacobi rule)
+        self.cycle_deg = np.zeros(n_agents, dtype=np.int64)
         self.cost = float("nan")
         #: the last cycle's rollout problem (for optimality checks against the centralized optimum)
         self.last_problem: RolloutProblem | None = None
@@ -280,8 +305,9 @@ class TeamMPC:
                                   np.asarray(limits, dtype=float).reshape(n, -1), goal_rows, obstacles,
                                   self.theta_exec)  # fmt: skip
         self.last_problem = self.problem
-        self.steps = st.theta_steps(self.problem, self.theta, self.leader_est,
-                                    np.broadcast_to(np.asarray(degree), (n,)))  # fmt: skip
+        self.cycle_deg = np.array(np.broadcast_to(np.asarray(degree, dtype=np.int64), (n,)))
+        self.state.curvature = st.curvature(self.problem, self.theta, self.leader_est)
+        self.state.last_theta = self.state.last_grad = None
         self.bounds = self.cycle_bounds()
         self.state.owner = self.ids.copy()
         self.cost = float("nan")
@@ -292,7 +318,7 @@ class TeamMPC:
             raise RuntimeError("TeamMPC.round called before begin_cycle")
         live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
         cost = negotiation_round(self.settings, r, self.state, self.problem.evaluate, graph.nbr, graph.deg, heard,
-                                 self.bounds, live, self.steps)  # fmt: skip
+                                 self.bounds, live, self.cycle_deg)  # fmt: skip
         if cost is not None:
             self.cost = cost
 
@@ -372,10 +398,17 @@ class AgentMPC(TeamMPC):
             if r >= st.pi_rounds and st.agreement == "flood":
                 raise ValueError("flood agreement rounds need the neighbours' owners (owners_nbrs)")
             owners_nbrs = np.full(k, np.iinfo(np.int64).max)
+
+        def pad(a, fill):  # this agent's row, then rows for the neighbours that are not kept
+            return None if a is None else np.concatenate([a, np.full((k, 4), fill)])
+
+        mine = self.state
         local = Negotiation(
-            np.concatenate([self.state.theta, th]), np.concatenate([self.state.z, np.zeros((k, 4))]),
-            np.concatenate([self.state.leader, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)]),
-            np.concatenate([self.state.owner, np.asarray(owners_nbrs, dtype=np.int64).reshape(k)]),
+            np.concatenate([mine.theta, th]), np.concatenate([mine.z, np.zeros((k, 4))]),
+            np.concatenate([mine.leader, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)]),
+            np.concatenate([mine.owner, np.asarray(owners_nbrs, dtype=np.int64).reshape(k)]),
+            pad(mine.curvature, 1.0), None if mine.last_theta is None else np.concatenate([mine.last_theta, th]),
+            pad(mine.last_grad, 0.0),
         )  # fmt: skip
         nbr = np.full((k + 1, max(k, 1)), -1, dtype=np.int64)
         nbr[0, :k] = np.arange(1, k + 1)
@@ -389,11 +422,10 @@ class AgentMPC(TeamMPC):
             j, g = problem.evaluate(theta[:1], leader[:1])
             return np.concatenate([j, np.zeros(k)]), np.concatenate([g, np.zeros((k, 4))])
 
-        # bounds: (4, 2) or this agent's (1, 4, 2); steps: this agent's row (the neighbours' rows are not kept)
-        steps = None if self.steps is None else np.concatenate([self.steps, np.ones((k, 4))])
-        cost = negotiation_round(st, r, local, evaluate, nbr, deg, nbr >= 0, self.bounds, live, steps)
-        self.state = Negotiation(local.theta[:1].copy(), local.z[:1].copy(), local.leader[:1].copy(),
-                                 local.owner[:1].copy())  # fmt: skip
+        # bounds: (4, 2) or this agent's (1, 4, 2); degrees: this agent's row (the neighbours' rows are not kept)
+        cycle_deg = np.concatenate([self.cycle_deg, np.ones(k, dtype=np.int64)])
+        cost = negotiation_round(st, r, local, evaluate, nbr, deg, nbr >= 0, self.bounds, live, cycle_deg)
+        self.state = local.rows(1)
         if cost is not None:
             self.cost = cost
 

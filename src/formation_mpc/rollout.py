@@ -239,6 +239,8 @@ class RolloutProblem:
     change_weight: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(4))
     active: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
     count: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
+    #: the last evaluation (backend, θ, leader poses, J, ∇J)
+    _memo: tuple | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         x0 = np.ascontiguousarray(np.atleast_2d(np.asarray(self.x0, dtype=float)))
@@ -277,6 +279,13 @@ class RolloutProblem:
         (see `bound_gradient`). Both include the change term ½ Σ_c w_c (θ_c − θ̄_c)².
         """
         th = _rows(theta, self.n_agents, 4)
+        # the last evaluation (of the first set) is kept: a cycle's first round asks again for the point its
+        # curvature estimate started from (`curvature`), which is one batched rollout of about 34 per cycle
+        memo = self._memo
+        lead = self.leader0 if leader0 is None else _rows(leader0, self.n_agents, 3)
+        if memo is not None and memo[0] == backend.current() and np.array_equal(memo[1], th) and \
+                np.array_equal(memo[2], lead):  # fmt: skip
+            return memo[3].copy(), memo[4].copy()
         j, g = self._evaluate_sets(th[None], leader0)
         return j[0], g[0]
 
@@ -303,6 +312,8 @@ class RolloutProblem:
         out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=-1)
         out_g += self.change_weight * diff
         out_g[..., ~self.free] = 0.0
+        object.__setattr__(self, "_memo", (backend.current(), thetas[0].copy(), lead.copy(), out_j[0].copy(),
+                                           out_g[0].copy()))  # fmt: skip
         return out_j, out_g
 
     def _evaluate_numba(self, th: NDArray[np.float64], lead: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
