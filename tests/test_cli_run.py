@@ -89,12 +89,19 @@ def test_run_json_records_versions_command_and_commit(tmp_path: Path, capsys: py
     assert on_disk["post_time_s"] == summary["post_time_s"]
 
 
-def test_close_pair_warning(capsys: pytest.CaptureFixture) -> None:
-    cli._warn_close_pair({"min_agent_separation_m": 0.0004, "closest_pair": [3, 9], "closest_pair_time_s": 12.0})
-    err = capsys.readouterr().err
-    assert err.startswith("warning: agents 3 and 9 came within 0.0004 m")
-    assert "t = 12.0 s" in err
-    cli._warn_close_pair({"min_agent_separation_m": 0.2, "closest_pair": [0, 1], "closest_pair_time_s": 1.0})
+def test_violation_warning_is_one_line_on_stderr(capsys: pytest.CaptureFixture) -> None:
+    closest = [{"pair": [3, 9], "min_distance_m": 0.0004}]
+    near = {"near_collision_steps": 4, "near_collision_pairs": 1, "near_collision_distance_m": 0.11,
+            "near_collision_first_time_s": 12.0, "boundary_violation_steps": None,
+            "violations": {"near_collisions": closest, "boundary": []}}  # fmt: skip
+    cli._warn_violations(near, "formation-mpc launch")
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.startswith("formation-mpc launch: warning: 1 robot pair(s) closer than 0.110 m")
+    assert "robots 3 and 9 at 0.000 m" in captured.err
+    assert "t = 12.00 s" in captured.err
+    assert captured.err.count("\n") == 1
+    cli._warn_violations({**near, "near_collision_steps": 0, "boundary_violation_steps": 0})
     assert capsys.readouterr().err == ""
 
 

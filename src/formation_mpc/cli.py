@@ -401,7 +401,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     summary, out = run_scenario(args.scenario, overrides, args.out, optimizer=args.optimizer,
                                 log_every=args.log_every, force=args.force, command=_command_line(),
                                 check_optimality=args.check_optimality)  # fmt: skip
-    _warn_close_pair(summary)
+    _warn_violations(summary)
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -427,17 +427,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-#: Agents closer than this [m] get a warning after a run (the controller has no inter-agent avoidance).
-CLOSE_PAIR_M = 0.01
+def _warn_violations(summary: dict[str, Any], prog: str = "formation-mpc run") -> None:
+    """One line on stderr when the run had near-collisions or left world.bounds (`io.violation_warning`)."""
+    from formation_mpc.io import violation_warning
 
-
-def _warn_close_pair(summary: dict[str, Any]) -> None:
-    d = summary.get("min_agent_separation_m")
-    if d is not None and d < CLOSE_PAIR_M:
-        i, j = summary["closest_pair"]
-        print(f"warning: agents {i} and {j} came within {d:.4f} m of each other at t = "
-              f"{summary.get('closest_pair_time_s', float('nan')):.1f} s (the controller has no collision avoidance "
-              "between agents)", file=sys.stderr)  # fmt: skip
+    line = violation_warning(summary)
+    if line is not None:
+        print(f"{prog}: {line}", file=sys.stderr)
 
 
 _ARGV: list[str] = []
@@ -484,6 +480,7 @@ def _cmd_robotarium(args: argparse.Namespace) -> int:
         if args.out is None:
             return 0
     summary, out, errors = robotarium.run_command(scn, args.out, force=args.force, command=_command_line())
+    _warn_violations(summary, "formation-mpc robotarium")
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -984,6 +981,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         print(f"formation-mpc launch: robot {i} died (node exit code {code}), last heard at "
               f"{'-' if heard is None else f't = {heard:.2f} s'}; its poses are left out of the formation error",
               file=sys.stderr)  # fmt: skip
+    _warn_violations(s, "formation-mpc launch")
     if args.json:
         print(json.dumps(s))
         return 1 if res.dead else 0

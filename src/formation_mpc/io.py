@@ -28,7 +28,14 @@ import numpy as np
 
 from formation_mpc import __version__
 from formation_mpc.errors import UsageError
-from formation_mpc.metrics import closest_pair, formation_error, min_clearance
+from formation_mpc.metrics import (
+    closest_pair,
+    formation_error,
+    min_clearance,
+    near_collision_distance,
+    outside_bounds,
+    pairs_within,
+)
 from formation_mpc.result import RunResult
 from formation_mpc.runlog import RunView, memory_view
 
@@ -66,9 +73,24 @@ SUMMARY_KEYS = {
     "real_time_factor": "simulated seconds per wall second of the control loop",
     "partial": "true if the run did not end (interrupted, killed, a full disk, a failed recorder): the numbers "
     "cover the part that was logged",
+    "near_collision_distance_m": "the distance between two robots' centres under which they count as a "
+    "near-collision [m]: safety.min_distance, else 2 × the robot radius",
+    "near_collision_steps": "logged steps in which two robots' centres were closer than near_collision_distance_m",
+    "near_collision_pairs": "robot pairs that came closer than near_collision_distance_m at some logged step",
+    "near_collision_first_time_s": "the first time two robots were that close [s] (null: never)",
+    "boundary_violation_steps": "logged steps with a robot's centre outside world.bounds (null: no bounds)",
+    "boundary_violation_robots": "robots whose centre left world.bounds at some logged step (null: no bounds)",
+    "boundary_violation_first_time_s": "the first time a robot's centre was outside world.bounds [s] (null: never)",
+    "violations": "the details, at most MAX_LISTED of each: near_collisions (the closest pairs: pair, first_time_s, "
+    "steps, min_distance_m, min_time_s) and boundary (the first robots out: robot, first_time_s, steps, "
+    "max_outside_m)",
     "dead_robots": "robots whose node died (no pose heard for the last cycles of a launch): the formation and "
     "naive measures leave their frozen poses out",
 }
+
+#: At most this many near-collision pairs and boundary-violating robots are listed in summary.json
+#: ("violations"; the worst pairs, the earliest robots); the counts cover all of them.
+MAX_LISTED = 20
 
 #: Agent-samples per chunk of the robust formation measure (one progress step).
 _FIT_CHUNK = 20_000
@@ -116,10 +138,85 @@ def _naive_summary(view: RunView, keep: np.ndarray) -> dict[str, float]:
 
 
 def _min_clearance(view: RunView) -> float:
+    if view.min_clearance is not None and view.min_clearance.shape == view.time.shape:
+        return float(view.min_clearance.min()) if view.min_clearance.size else math.inf  # logged per step
     out = math.inf
     for block in view.steps(["poses"], 1):
         out = min(out, min_clearance(block["poses"][:, :, :2], view.obstacles))
     return out
+
+
+def _boundary_violations(view: RunView, bounds: Any) -> dict[str, Any]:
+    """Logged steps with a robot centre outside world.bounds, and per robot that left: its first time, its steps
+    outside and how far out it went; None values without bounds."""
+    if not (isinstance(bounds, list | tuple) and len(bounds) == 4):
+        return {"boundary_violation_steps": None, "boundary_violation_robots": None,
+                "boundary_violation_first_time_s": None, "boundary": []}  # fmt: skip
+    n = view.n_agents
+    first = np.full(n, np.nan)
+    steps_out = np.zeros(n, dtype=np.int64)
+    worst = np.zeros(n)
+    n_steps = 0
+    for block in view.steps(["poses", "time"], 1):
+        out = outside_bounds(block["poses"][:, :, :2], bounds)  # (Tc, N)
+        hit = out > 0.0
+        n_steps += int(hit.any(axis=1).sum())
+        steps_out += hit.sum(axis=0)
+        worst = np.maximum(worst, out.max(axis=0, initial=0.0))
+        new = np.isnan(first) & hit.any(axis=0)
+        first[new] = block["time"][np.argmax(hit[:, new], axis=0)]
+    robots = np.flatnonzero(steps_out)
+    listed = sorted(robots.tolist(), key=lambda j: (first[j], j))[:MAX_LISTED]
+    return {
+        "boundary_violation_steps": n_steps,
+        "boundary_violation_robots": int(robots.size),
+        "boundary_violation_first_time_s": float(np.nanmin(first)) if robots.size else None,
+        "boundary": [
+            {
+                "robot": int(j),
+                "first_time_s": float(first[j]),
+                "steps": int(steps_out[j]),
+                "max_outside_m": float(worst[j]),
+            }
+            for j in listed
+        ],
+    }
+
+
+def _near_collisions(view: RunView, d_min: float) -> dict[str, Any]:
+    """Logged steps with two robot centres closer than d_min, and per such pair: its first time, its steps and
+    its closest approach (with when). Only the steps whose closest pair is under d_min are searched."""
+    sep = view.min_separation
+    close = sep < d_min
+    n_steps = int(close.sum())
+    pairs: dict[tuple[int, int], list[float]] = {}  # (i, j) → [first time, steps, min distance, its time]
+    if n_steps:
+        start = 0
+        for block in view.steps(["poses", "time"], 1):
+            rows = block["time"].shape[0]
+            for k in np.flatnonzero(close[start : start + rows]):
+                t = float(block["time"][k])
+                ij, d = pairs_within(block["poses"][k, :, :2], d_min)
+                for (i, j), dd in zip(ij.tolist(), d.tolist(), strict=True):
+                    rec = pairs.get((i, j))
+                    if rec is None:
+                        pairs[(i, j)] = [t, 1, dd, t]
+                    else:
+                        rec[1] += 1
+                        if dd < rec[2]:
+                            rec[2], rec[3] = dd, t
+            start += rows
+    listed = sorted(pairs.items(), key=lambda kv: (kv[1][2], kv[1][0]))[:MAX_LISTED]
+    return {
+        "near_collision_distance_m": float(d_min),
+        "near_collision_steps": n_steps,
+        "near_collision_pairs": len(pairs),
+        "near_collision_first_time_s": float(view.time[np.argmax(close)]) if n_steps else None,
+        "near_collisions": [
+            {"pair": [i, j], "first_time_s": r[0], "steps": int(r[1]), "min_distance_m": r[2], "min_time_s": r[3]}
+            for (i, j), r in listed
+        ],
+    }
 
 
 def summarize(
@@ -177,7 +274,31 @@ def summarize(
         "partial": bool(view.partial),
         "dead_robots": [int(x) for x in dead],
     }
+    near = _near_collisions(view, near_collision_distance(view.scenario))
+    wall_hits = _boundary_violations(view, (view.scenario.get("world") or {}).get("bounds"))
+    out["violations"] = {"near_collisions": near.pop("near_collisions"), "boundary": wall_hits.pop("boundary")}
+    out.update(near)
+    out.update(wall_hits)
     return {k: _jsonable(v) for k, v in out.items()}
+
+
+def violation_warning(summary: dict[str, Any]) -> str | None:
+    """One line about a summary's near-collisions and boundary violations, or None when it has neither."""
+    parts = []
+    if summary.get("near_collision_steps"):
+        closest = (summary.get("violations") or {}).get("near_collisions") or [{}]
+        pair, d = closest[0].get("pair"), closest[0].get("min_distance_m")
+        worst = f"; closest: robots {pair[0]} and {pair[1]} at {d:.3f} m" if pair and d is not None else ""
+        parts.append(f"{summary.get('near_collision_pairs', 0)} robot pair(s) closer than "
+                     f"{summary['near_collision_distance_m']:.3f} m in {summary['near_collision_steps']} logged "
+                     f"step(s), first at t = {summary['near_collision_first_time_s']:.2f} s{worst}")  # fmt: skip
+    if summary.get("boundary_violation_steps"):
+        parts.append(f"{summary['boundary_violation_robots']} robot(s) outside world.bounds in "
+                     f"{summary['boundary_violation_steps']} logged step(s), first at t = "
+                     f"{summary['boundary_violation_first_time_s']:.2f} s")  # fmt: skip
+    if not parts:
+        return None
+    return "warning: " + "; and ".join(parts) + " (summary.json: violations)"
 
 
 def _gap_summary(gap: np.ndarray) -> dict[str, float | None]:

@@ -21,7 +21,9 @@ is invariant to moving and rotating the team and scales with the team's size.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,17 +32,22 @@ from scipy.spatial import cKDTree
 from formation_mpc.geometry import wrap_angle
 from formation_mpc.obstacles import clearance
 
-#: Pairs tried by LMedS: all pairs while N(N−1)/2 ≤ MAX_PAIRS (N ≤ 100), else MAX_PAIRS pairs drawn with a fixed
-#: seed. Cost per time ∝ pairs × N. With an outlier fraction ε a drawn pair is clean with probability (1 − ε)²,
-#: so at ε = 0.4 the chance that 5000 draws hold no clean pair is 0.64⁵⁰⁰⁰ ≈ 0; the LS step then removes the
-#: dependence on which clean pair won.
+#: Pairs tried by LMedS: all pairs while N(N−1)/2 ≤ MAX_PAIRS (N ≤ 100); beyond, `sampled_pairs(N)` pairs drawn
+#: with a fixed seed, so that the search costs about PAIR_BUDGET squared residuals per time whatever N.
 MAX_PAIRS = 5_000
+#: Squared residuals (pairs × agents) the LMedS search of one time evaluates when pairs are drawn.
+PAIR_BUDGET = 200_000
+#: Fewest pairs drawn. With an outlier fraction ε a drawn pair is clean with probability (1 − ε)², so the chance
+#: that P draws hold no clean pair is (1 − (1 − ε)²)^P: at P = 200 and ε = 0.4 it is 0.64²⁰⁰ ≈ 1e-39, and even
+#: just under the breakdown point (ε = 0.49) 0.74²⁰⁰ ≈ 1e-26. The least-squares step then removes the dependence
+#: on which clean pair won.
+MIN_DRAWS = 200
 #: Inlier cut: residual distance ≤ INLIER_CUT · σ̂ (Rousseeuw & Leroy's 2.5).
 INLIER_CUT = 2.5
 #: Relative floor of the inlier cut (× rms radius of the positions), so exact formations are all inliers.
 _REL_FLOOR = 1e-9
 #: Complex elements per temporary (T_chunk, P_chunk, N) array in the LMedS search (≈ 32 MB).
-_CHUNK = 1 << 21
+_CHUNK = 1 << 18
 #: Median of a χ²₂ variable: |r|² = σ² χ²₂ for an isotropic Gaussian residual of σ per coordinate.
 _MED_CHI2_2 = 2.0 * math.log(2.0)
 
@@ -131,12 +138,21 @@ class FormationError(ErrorSeries):
         )
 
 
-def fit_similarity(positions: ArrayLike, tau: ArrayLike, max_pairs: int = MAX_PAIRS, seed: int = 0) -> SimilarityFit:
+def sampled_pairs(n: int) -> int:
+    """The pairs LMedS tries for a team of n agents: every pair while n(n−1)/2 ≤ MAX_PAIRS, else
+    max(MIN_DRAWS, min(MAX_PAIRS, PAIR_BUDGET // n)) drawn pairs (1,980 at n = 101, 200 from n = 1,000 on)."""
+    if n * (n - 1) // 2 <= MAX_PAIRS:
+        return n * (n - 1) // 2
+    return max(MIN_DRAWS, min(MAX_PAIRS, PAIR_BUDGET // n))
+
+
+def fit_similarity(positions: ArrayLike, tau: ArrayLike, max_pairs: int | None = None, seed: int = 0) -> SimilarityFit:
     """The robust similarity fit of positions (N, 2) [m] world to offsets tau (N, 2) [m] leader frame.
 
     1. LMedS: every pair (i, j) with τ_i ≠ τ_j gives the exact a, b through both; the pair with the smallest
        median over all agents of the squared residual |p_k − a τ_k − b|² wins (first one on ties). All pairs
-       while N(N−1)/2 ≤ max_pairs; beyond, max_pairs pairs drawn with `seed` (the same pairs at every time).
+       while N(N−1)/2 ≤ max_pairs; beyond, max_pairs pairs drawn with `seed` (the same pairs at every time);
+       max_pairs None: `sampled_pairs(N)`.
        Breakdown: the fit is right while the median falls among agents in formation, i.e. while fewer than
        half the agents are out of formation.
     2. Robust scale (Rousseeuw & Leroy, with their small-sample correction, in complex/2-D form):
@@ -166,7 +182,7 @@ def formation_error(
     positions: ArrayLike,
     tau: ArrayLike,
     times: ArrayLike | None = None,
-    max_pairs: int = MAX_PAIRS,
+    max_pairs: int | None = None,
     seed: int = 0,
 ) -> FormationError:
     """The formation-performance measure of a run: `fit_similarity` at every logged time, batched.
@@ -260,6 +276,47 @@ def min_clearance(positions: ArrayLike, obstacles: ArrayLike | None) -> float:
     return float(min(clearance(flat[k : k + step], obs).min() for k in range(0, flat.shape[0], step)))
 
 
+#: Robot radius [m] used for the near-collision distance when a scenario gives no `safety` section: the
+#: Robotarium's robots are 0.11 m across, so two of them touch at 0.11 m between centres.
+DEFAULT_ROBOT_RADIUS = 0.055
+
+
+def near_collision_distance(scenario: Mapping[str, Any] | None) -> float:
+    """The distance [m] between two robots' centres under which a summary counts a near-collision, from a resolved
+    scenario (run.json's "scenario"): safety.min_distance if given, else 2 × safety.robot_radius, else
+    2 × DEFAULT_ROBOT_RADIUS."""
+    safety = (scenario or {}).get("safety")
+    if isinstance(safety, Mapping):
+        for key, factor in (("min_distance", 1.0), ("robot_radius", 2.0)):
+            value = safety.get(key)
+            if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
+                return factor * float(value)
+    return 2.0 * DEFAULT_ROBOT_RADIUS
+
+
+def outside_bounds(positions: ArrayLike, bounds: ArrayLike) -> NDArray[np.float64]:
+    """How far [m] each position (..., 2) lies outside the box bounds (xmin, xmax, ymin, ymax): the Euclidean
+    distance to the box, 0 inside or on its edge; shape (...)."""
+    p = np.asarray(positions, dtype=float)
+    xmin, xmax, ymin, ymax = (float(b) for b in np.asarray(bounds, dtype=float).reshape(4))
+    dx = np.maximum(np.maximum(xmin - p[..., 0], p[..., 0] - xmax), 0.0)
+    dy = np.maximum(np.maximum(ymin - p[..., 1], p[..., 1] - ymax), 0.0)
+    return np.hypot(dx, dy)
+
+
+def pairs_within(positions: ArrayLike, distance: float) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The agent pairs (K, 2), i < j, whose centres are closer than `distance` [m] (strictly), and their
+    distances (K,), for positions (N, 2). k-d tree (scipy cKDTree.query_pairs), no N × N array."""
+    p = _check_points(positions, "positions")
+    if p.shape[0] < 2 or not distance > 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0)
+    pairs = cKDTree(p).query_pairs(float(distance), output_type="ndarray").astype(np.int64).reshape(-1, 2)
+    pairs.sort(axis=1)
+    d = np.linalg.norm(p[pairs[:, 0]] - p[pairs[:, 1]], axis=-1)
+    keep = d < distance
+    return pairs[keep], d[keep]
+
+
 # --- internals -------------------------------------------------------------------------------------------
 
 
@@ -272,10 +329,10 @@ class _Batch:
     sigma: NDArray[np.float64]  # (T,)
 
 
-def _fit_batch(z: NDArray[np.complex128], w: NDArray[np.complex128], max_pairs: int, seed: int) -> _Batch:
+def _fit_batch(z: NDArray[np.complex128], w: NDArray[np.complex128], max_pairs: int | None, seed: int) -> _Batch:
     """The robust fit at every time: z (T, N) positions, w (N,) offsets, both complex."""
     n_t, n = z.shape
-    ii, jj = _pairs(w, max_pairs, seed)
+    ii, jj = _pairs(w, sampled_pairs(n) if max_pairs is None else max_pairs, seed)
     if ii.size == 0:
         raise ValueError("tau must contain at least two distinct offsets to fix a scale and rotation")
     dw = w[ii] - w[jj]
@@ -285,19 +342,25 @@ def _fit_batch(z: NDArray[np.complex128], w: NDArray[np.complex128], max_pairs: 
     n_p = ii.size
     t_step = max(1, _CHUNK // (n_p * n))
     p_step = max(1, _CHUNK // (t_step * n))
+    kth = sorted({(n - 1) // 2, n // 2})  # the order statistics whose mean is the median (np.median's)
     for t0 in range(0, n_t, t_step):
         zc = z[t0 : t0 + t_step]
         best_med = np.full(zc.shape[0], np.inf)
         best_a = np.zeros(zc.shape[0], dtype=complex)
         best_b = np.zeros(zc.shape[0], dtype=complex)
+        rows = np.arange(zc.shape[0])
         for k0 in range(0, n_p, p_step):
             ik, jk = ii[k0 : k0 + p_step], jj[k0 : k0 + p_step]
             a = (zc[:, ik] - zc[:, jk]) / dw[k0 : k0 + p_step]  # (Tc, Pc)
             b = zc[:, ik] - a * w[ik]
-            res = zc[:, None, :] - a[:, :, None] * w - b[:, :, None]  # (Tc, Pc, N)
-            med = np.median(res.real**2 + res.imag**2, axis=-1)
+            res = a[:, :, None] * w  # (Tc, Pc, N): z − a τ − b, in place, in that order
+            np.subtract(zc[:, None, :], res, out=res)
+            res -= b[:, :, None]
+            sq = np.square(res.real)
+            sq += np.square(res.imag)
+            sq.partition(kth, axis=-1)  # in place: no copy as np.median makes
+            med = 0.5 * (sq[..., kth[0]] + sq[..., kth[-1]])
             k = np.argmin(med, axis=-1)
-            rows = np.arange(med.shape[0])
             better = med[rows, k] < best_med  # strict: the first pair wins ties, across chunks too
             best_med = np.where(better, med[rows, k], best_med)
             best_a = np.where(better, a[rows, k], best_a)

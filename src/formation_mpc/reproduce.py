@@ -9,11 +9,12 @@ from __future__ import annotations
 import csv
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from formation_mpc.io import check_out_dir, load_run
+from formation_mpc.io import check_out_dir, load_run, violation_warning
 from formation_mpc.runner import run_scenario
 
 #: The trials: name → cost weights ρ = (obstacle, scale, formation, heading) of Sec. III-C.
@@ -192,6 +193,9 @@ def reproduce(
             summary, _ = run_scenario(formation, trial_overrides(trial, duration), out / formation / trial,
                                       force=True, label=f"{formation} {trial} ({i}/{n_runs})",
                                       check_optimality=True)  # fmt: skip
+            warning = violation_warning(summary)
+            if verbose and warning is not None:
+                print(f"formation-mpc reproduce: {formation} / {trial}: {warning}", file=sys.stderr, flush=True)
             rows.append(_row(formation, trial, summary))
         figures[formation] = write_figures(out / formation, formation, fmt, dpi)
     _write_results(out, rows, figures, duration)

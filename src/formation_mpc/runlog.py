@@ -401,9 +401,12 @@ class RunView:
     def __init__(self, *, time_: np.ndarray, min_separation: np.ndarray, cycles: dict[str, np.ndarray],
                  tau: np.ndarray, obstacles: np.ndarray, reached: bool, wall_time: float, partial: bool,
                  steps: Callable[[Sequence[str], int], Iterator[dict[str, np.ndarray]]],
-                 n_agents: int) -> None:  # fmt: skip
+                 n_agents: int, min_clearance: np.ndarray | None = None,
+                 scenario: dict[str, Any] | None = None) -> None:  # fmt: skip
         self.time = time_
         self.min_separation = min_separation
+        self.min_clearance = min_clearance  # (T,) per logged step, or None (then computed from the poses)
+        self.scenario = scenario if isinstance(scenario, dict) else {}  # the resolved scenario, {} if unknown
         self.cycles = cycles
         self.tau, self.obstacles, self.reached = tau, obstacles, reached
         self.wall_time, self.partial = wall_time, partial
@@ -427,7 +430,8 @@ def run_view(run: ChunkedRun, meta: dict[str, Any]) -> RunView:
     cycles["optimality_gap"] = gap[~np.isnan(gap)]
     return RunView(time_=run.time, min_separation=run.step_field("min_separation"), cycles=cycles,
                    tau=run.static["tau"], obstacles=run.static["obstacles"], reached=run.reached, wall_time=0.0,
-                   partial=bool(meta.get("partial", not run.complete)), steps=run.steps, n_agents=run.n)  # fmt: skip
+                   partial=bool(meta.get("partial", not run.complete)), steps=run.steps, n_agents=run.n,
+                   min_clearance=run.step_field("min_clearance"), scenario=meta.get("scenario"))  # fmt: skip
 
 
 def memory_view(result: Any, block: int = 4096) -> RunView:
@@ -449,4 +453,6 @@ def memory_view(result: Any, block: int = 4096) -> RunView:
     return RunView(time_=result.time, min_separation=sep, cycles=cycles, tau=result.tau, obstacles=result.obstacles,
                    reached=bool(result.reached), wall_time=float(result.wall_time),
                    partial=bool(result.meta.get("partial", False)), steps=steps,
-                   n_agents=int(result.poses.shape[1]))  # fmt: skip
+                   n_agents=int(result.poses.shape[1]), scenario=result.meta.get("scenario"),
+                   min_clearance=result.min_clearance if result.min_clearance.shape == result.time.shape
+                   else None)  # fmt: skip

@@ -252,6 +252,8 @@ def run_point(
 def _flatten(summary: Mapping[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in summary.items():
+        if isinstance(v, dict):  # details (summary.json "violations") stay in each run's summary.json
+            continue
         if isinstance(v, list):
             for i, x in enumerate(v):
                 out[f"{k}[{i}]"] = x
