@@ -118,7 +118,9 @@ def test_sweep_runs_every_combination_and_tables_the_summaries(
         )
         summary = json.loads((folder / "summary.json").read_text())
         for key, value in summary.items():
-            if isinstance(value, list):
+            if isinstance(value, dict):  # details ("violations") stay in summary.json
+                assert key not in row
+            elif isinstance(value, list):
                 assert [_cast(row[f"{key}[{i}]"], v) for i, v in enumerate(value)] == value
             else:
                 assert _cast(row[key], value) == value, key
