@@ -130,9 +130,10 @@ def _recount(run_dir: Path, d_min: float, box: list[float]) -> tuple[int, set[tu
 
 
 def test_real_run_matches_a_brute_force_recount_and_warns_once(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    """open-field with robot 2 starting 0.046 m from robot 0 and robot 4 inside the box but with its desired point
-    0.07 m below it: it drives out."""
-    box = [-2.0, 9.0, -0.5, 9.0]
+    """open-field with robot 2 starting 0.046 m from robot 0, in an arena: the summary's counts equal a brute-force
+    recount of run.npz, and one warning line is printed. Then the same trajectories against a box that they cross
+    (the front robot moves past its start): the boundary counts equal the recount, first time and all."""
+    box = [-2.0, 9.0, -0.7, 9.0]
     starts = "[[0.491,0,0],[0.082,0.287,0],[0.45,-0.02,0],[-0.328,0.574,0],[-0.328,-0.45,0]]"
     out = tmp_path / "run"
     argv = ["run", "open-field", "--set", "world.duration=1.2", "--set", f"world.bounds={json.dumps(box)}",
@@ -145,10 +146,21 @@ def test_real_run_matches_a_brute_force_recount_and_warns_once(tmp_path: Path, c
     s = json.loads((out / "summary.json").read_text())
     near_steps, pairs, out_steps, robots = _recount(out, s["near_collision_distance_m"], box)
     assert near_steps > 0
-    assert out_steps > 0
     assert s["near_collision_steps"] == near_steps
     assert {tuple(p["pair"]) for p in s["violations"]["near_collisions"]} == pairs == {(0, 2)}
     assert s["near_collision_first_time_s"] == 0.0
     assert s["boundary_violation_steps"] == out_steps
-    assert {r["robot"] for r in s["violations"]["boundary"]} == robots == {4}
-    assert 0.0 < s["boundary_violation_first_time_s"] < 1.2
+    assert {r["robot"] for r in s["violations"]["boundary"]} == robots
+
+    result = RunResult.load(out)
+    x = result.poses[:, :, 0]
+    assert x.max() > x[0].max() + 0.01  # the team moves ahead
+    tight = [-2.0, 0.5 * float(x[0].max() + x.max()), -9.0, 9.0]  # the front robot crosses xmax halfway
+    result.meta["scenario"]["world"]["bounds"] = tight
+    again = summarize(result)
+    _, _, out_steps, robots = _recount(out, s["near_collision_distance_m"], tight)
+    assert out_steps > 0
+    assert again["boundary_violation_steps"] == out_steps
+    assert {r["robot"] for r in again["violations"]["boundary"]} == robots
+    first = result.time[np.argmax(x.max(axis=1) > tight[1])]
+    assert again["boundary_violation_first_time_s"] == first
