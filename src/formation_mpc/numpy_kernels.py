@@ -289,12 +289,14 @@ def arc_h(q: Array, f: Array, vw: Array, s: float | Array) -> tuple[Array, Array
 class Obstacles(NamedTuple):
     """Each row's culled obstacles as K columns (the kernels' `active` lists, padded): column k of row i is its
     k-th obstacle if k < count_i (`valid`). xy (K, 2, R) centres, r (K, R) radii inflated by the margin,
-    shift (K, 2, 1 + P, R) the centres as duals (constant), for p − centre in one subtraction."""
+    shift (K, 2, 1 + P, R) the centres as duals (constant), for p − centre in one subtraction. walls (W, 3): the
+    arena's walls that are set (`obstacles._wall`, in its order), (n_x, n_y, offset + margin) each."""
 
     valid: NDArray[np.bool_]
     xy: Array
     r: Array
     shift: Array
+    walls: Array
 
 
 def obstacle_columns(obstacles: Array, active: NDArray[np.int64], count: NDArray[np.int64], field: FieldParams,
@@ -308,7 +310,17 @@ def obstacle_columns(obstacles: Array, active: NDArray[np.int64], count: NDArray
     xy = np.ascontiguousarray(ob[..., :2].transpose(0, 2, 1))
     shift = np.zeros((k, 2, 1 + p, n))
     shift[:, :, 0] = xy
-    return Obstacles(valid, xy, ob[..., 2] + field.margin, shift)
+    walls = np.array([(1.0, 0.0, field.xmin), (-1.0, 0.0, -field.xmax), (0.0, 1.0, field.ymin),
+                      (0.0, -1.0, -field.ymax)])  # fmt: skip
+    walls = walls[np.isfinite(walls[:, 2])]  # an absent wall is never near
+    walls[:, 2] += field.margin
+    return Obstacles(valid, xy, ob[..., 2] + field.margin, shift, walls)
+
+
+def _wall_clearance(q: Array, walls: Array) -> Array:
+    """(W, ...) the clearance n · q − offset − margin of the points q (2, ..., R) (values) from each wall."""
+    shape = (walls.shape[0],) + (1,) * (q.ndim - 1)
+    return walls[:, 0].reshape(shape) * q[0] + walls[:, 1].reshape(shape) * q[1] - walls[:, 2].reshape(shape)
 
 
 def _near(q: Array, obs: Obstacles, band: float) -> NDArray[np.bool_]:
@@ -343,28 +355,22 @@ def avoid(pe: Array, u: Array, obs: Obstacles, field: FieldParams) -> Array:
         for k in range(1, keep.shape[0]):
             kept = mul(kept, keep[k])
         u = mul(u, kept) + push
-    walls = _walls(field)
-    if not walls:
+    if not obs.walls.shape[0]:
+        return u
+    near_walls = ~(_wall_clearance(pe[:, 0], obs.walls) >= field.d_inf)  # (W, R)
+    if not near_walls.any():
         return u
     # `obstacles.avoid`'s walls: u' = u + w (k_n ‖u‖ − u·n) n, wall by wall
     w_norm = norm(u, _TINY)
-    for nx0, ny0, off in walls:
-        near = ~(nx0 * pe[0, 0] + ny0 * pe[1, 0] - off - field.margin >= field.d_inf)
-        if not near.any():
-            continue
-        w = field_weight(scale(pe[0], nx0) + scale(pe[1], ny0), off + field.margin, field.d_inf)
+    for j in np.flatnonzero(near_walls.any(axis=1)):
+        nx0, ny0, r = obs.walls[j]
+        near = near_walls[j]
+        w = field_weight(scale(pe[0], nx0) + scale(pe[1], ny0), r, field.d_inf)
         u_n = scale(u[0], nx0) + scale(u[1], ny0)
         push = mul(w, scale(w_norm, field.k_n) - u_n)
         moved = np.stack([u[0] + scale(push, nx0), u[1] + scale(push, ny0)])
         u = np.where(near[None, None], moved, u)
     return u
-
-
-def _walls(field: FieldParams) -> list[tuple[float, float, float]]:
-    """`obstacles._wall` of the four walls, (n_x, n_y, offset) each, if any is set (an absent one is never near)."""
-    if not field.has_walls:
-        return []
-    return [(1.0, 0.0, field.xmin), (-1.0, 0.0, -field.xmax), (0.0, 1.0, field.ymin), (0.0, -1.0, -field.ymax)]
 
 
 def body_inputs(f: Array, u: Array, inv_eps: Array) -> Array:
@@ -406,7 +412,7 @@ def follower_step(q: Array, f: Array, q_de: Array, dq_de: Array, lim: Limits, ob
     position q (2, 1 + P, R) and the heading's frame f (2, 2, 1 + P, R); q_de, dq_de this step's `Track`."""
     pe = q + scale(f[0], lim.eps)
     u = dq_de + scale(q_de - pe, lim.k_track)
-    if obs.valid.shape[0] or field.has_walls:
+    if obs.valid.shape[0] or obs.walls.shape[0]:
         u = avoid(pe, u, obs, field)
     vw = saturate(body_inputs(f, u, lim.inv_eps), lim)
     q1, f1, turn = arc_h(q, f, vw, dt)
@@ -423,11 +429,13 @@ def stage_cost(traj: Array, obs: Obstacles, field: FieldParams) -> Array:
         clear = addc(norm(dd, _TINY), -obs.r)
         cost = hinge_sq(addc(-scale(clear, 1.0 / field.d_cost), 1.0))
         total = np.where(take[:, :, None], cost, 0.0).sum(axis=(0, 1))
-    for nx0, ny0, off in _walls(field):
-        near = ~(nx0 * traj[:, 0, 0] + ny0 * traj[:, 1, 0] - off - field.margin >= field.d_cost)  # (H, R)
-        if not near.any():
-            continue
-        clear = addc(scale(traj[:, 0], nx0) + scale(traj[:, 1], ny0), -(off + field.margin))
+    if not obs.walls.shape[0]:
+        return total
+    near_walls = ~(_wall_clearance(traj[:, :, 0].swapaxes(0, 1), obs.walls) >= field.d_cost)  # (W, H, R)
+    for k in np.flatnonzero(near_walls.any(axis=(1, 2))):
+        nx0, ny0, r = obs.walls[k]
+        near = near_walls[k]
+        clear = addc(scale(traj[:, 0], nx0) + scale(traj[:, 1], ny0), -r)
         cost = hinge_sq(addc(-scale(clear, 1.0 / field.d_cost), 1.0))
         total = total + np.where(near[:, None], cost, 0.0).sum(axis=0)
     return total
