@@ -1,8 +1,8 @@
 """`FormationController`: Algorithm 1 from measured poses; `simulate` is the plant loop around it.
 
 simulate == a hand loop of `controller.step` over the plant == the same with the rounds spread over the steps
-of each cycle (the step that begins a cycle running fewer), bit for bit (the runtime tests add: == lock-step
-nodes).
+of each cycle (the step that begins a cycle running fewer, the agreement rounds not counted), bit for bit (the
+runtime tests add: == lock-step nodes).
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ from formation_mpc.sim import simulate
 SHORT = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=6.0"]
 
 
-def _hand_loop(setup: TeamSetup, rounds_per_step: int | None, setup_rounds: int = 0) -> tuple[np.ndarray, list]:
+def _hand_loop(setup: TeamSetup, rounds_per_step: int | None, **schedule: object) -> tuple[np.ndarray, list]:
     """The plant loop a user writes: poses → controller.step → the exact unicycle; (poses (T, N, 3), switches)."""
-    ctrl = FormationController(setup, rounds_per_step=rounds_per_step, setup_rounds=setup_rounds)
+    ctrl = FormationController(setup, rounds_per_step=rounds_per_step, **schedule)  # type: ignore[arg-type]
     events: list[SwitchEvent] = []
     ctrl.listeners.append(lambda e: events.append(e) if isinstance(e, SwitchEvent) else None)
     plant, poses, out = Unicycle(), setup.poses0.copy(), []
@@ -47,7 +47,8 @@ def _check_equal(overrides: list[str]) -> RunResult:
     one = simulate(setup, rounds_per_step=1)
     _assert_same_run(ref, spread)
     _assert_same_run(ref, one)
-    poses, events = _hand_loop(setup, rounds_per_step=2, setup_rounds=1)  # a cycle's first step runs one round
+    # a cycle's first step runs one round, the agreement rounds run with the last gradient rounds
+    poses, events = _hand_loop(setup, rounds_per_step=2, setup_rounds=1, free_agreement=True)
     np.testing.assert_array_equal(poses, ref.poses)
     np.testing.assert_array_equal(np.array([e.log.theta for e in events]), ref.theta)
     np.testing.assert_array_equal(np.array([e.time for e in events]), ref.cycle_time)

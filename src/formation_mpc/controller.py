@@ -195,8 +195,10 @@ class FormationController:
     task: a `TeamSetup` or a `Scenario`; rounds_per_step: communication rounds run per control step (default:
     all of a cycle's rounds at its first step); setup_rounds: how many fewer the step that begins a cycle runs
     (default 0), as its x_0 prediction, graph and each robot's curvature take about that many rounds' time, so
-    that it is not the longest step; n_cycles: cycles to run (default: the scenario's duration),
-    after which (or once the last waypoint is reached) `done` is True and the commands are zero.
+    that it is not the longest step; free_agreement: the agreement rounds (which roll nothing out) do not count
+    against rounds_per_step: they run in the step that ends the gradient rounds (default False); n_cycles:
+    cycles to run (default: the scenario's duration), after which (or once the last waypoint is reached) `done`
+    is True and the commands are zero.
 
     >>> ctrl = FormationController(load_scenario("paper-line"), rounds_per_step=2)  # doctest: +SKIP
     >>> ctrl.listeners.append(print)  # doctest: +SKIP
@@ -209,6 +211,7 @@ class FormationController:
         *,
         rounds_per_step: int | None = None,
         setup_rounds: int = 0,
+        free_agreement: bool = False,
         n_cycles: int | None = None,
     ) -> None:
         setup = _as_setup(task)
@@ -221,6 +224,7 @@ class FormationController:
             raise UsageError(f"setup_rounds must be >= 0, got {setup_rounds}")
         self.rounds_per_step = rounds_per_step or st.rounds
         self.setup_rounds = int(setup_rounds)
+        self.free_agreement = bool(free_agreement)
         self.n_cycles = setup.n_cycles if n_cycles is None else int(n_cycles)
         self.rows = np.arange(n, dtype=np.int64)
         self.team = TeamMPC(st, setup.theta0, setup.leader0, n)
@@ -294,6 +298,8 @@ class FormationController:
             self._rounds_done = st.rounds
             return
         end = min(st.rounds, self._rounds_done + budget)
+        if self.free_agreement and end >= st.pi_rounds:
+            end = st.rounds
         for r in range(self._rounds_done, end):
             team.round(r, graph, round_mask(graph, self.rng, symmetric=team.settings.symmetric_drops), self.alive)
         self._rounds_done = end

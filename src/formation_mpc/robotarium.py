@@ -152,10 +152,11 @@ def initial_conditions(setup: TeamSetup, offset: float = 0.04, heading: float = 
     return np.ascontiguousarray(ic.T, dtype=float)
 
 
-def spread_rounds(setup: TeamSetup) -> int:
-    """Rounds per Robotarium step that spread a cycle's rounds over its steps (no step does a cycle's work)."""
+def spread_rounds(setup: TeamSetup, free_agreement: bool = False) -> int:
+    """Rounds per Robotarium step that spread a cycle's rounds over its steps (no step does a cycle's work);
+    with free_agreement only its gradient rounds (`FormationController`'s free_agreement)."""
     steps = max(1, round(setup.mpc.delta_execute / TIME_STEP))
-    return max(1, math.ceil(setup.mpc.rounds / steps))
+    return max(1, math.ceil((setup.mpc.pi_rounds if free_agreement else setup.mpc.rounds) / steps))
 
 
 def setup_rounds(setup: TeamSetup, rounds_per_step: int) -> int:
@@ -200,8 +201,9 @@ def run_on_robotarium(
 ) -> RobotariumRun:
     """Drive the robots onto the start poses (unless not `startup`), then run the team task to its end.
 
-    rounds_per_step: default `spread_rounds`, the step that begins a cycle running `setup_rounds` fewer (the
-    result does not depend on it, the longest step does).
+    rounds_per_step: default `spread_rounds` of the gradient rounds, the agreement rounds free (they roll
+    nothing out) and the step that begins a cycle running `setup_rounds` fewer (the result does not depend on
+    it, the longest step does).
 
     on_step(t, poses (N, 3), commands (N, 2)): called with what each control step read and sent. Does not call
     `call_at_scripts_end()` (the experiment's script does, once, at its very end).
@@ -215,8 +217,9 @@ def run_on_robotarium(
     else:
         startup_steps, x = 0, np.asarray(r.get_poses(), dtype=float).T.copy()
     if controller is None:
-        budget = rounds_per_step or spread_rounds(setup)
-        controller = FormationController(setup, rounds_per_step=budget, setup_rounds=setup_rounds(setup, budget))
+        budget = rounds_per_step or spread_rounds(setup, free_agreement=True)
+        controller = FormationController(setup, rounds_per_step=budget, setup_rounds=setup_rounds(setup, budget),
+                                         free_agreement=True)  # fmt: skip
     ctrl = controller
     switches: list[SwitchEvent] = []
 
