@@ -278,11 +278,11 @@ def test_links_need_the_team_credentials_and_key_expressions_are_rate_limited(tm
 
 @pytest.mark.network
 def test_access_control_lets_a_link_user_put_only_on_its_own_key_expressions(tmp_path: Path) -> None:
-    """A process with robot 3's link credentials (and its keys) links to the team, but the members' Zenoh
-    access-control rules drop on arrival whatever it puts on robot 5's key expressions, on the goal
-    broadcaster's (GOAL) or on wildcards, its liveliness token for robot 6, and its subscription to the whole
-    team prefix; what robot 3 may do (put on its own key expressions, declare its own token, subscribe to the
-    POSE key expressions) still goes through. Claiming robot 5's Zenoh id while robot 5 is linked gets no link."""
+    """Processes with robot 3's link credentials (and its keys) link to the team, one of them under the Zenoh id
+    of robot 5's key file, but the members' Zenoh access-control rules drop on arrival whatever they put on
+    robot 5's key expressions, on the goal broadcaster's (GOAL) or on wildcards, and their liveliness token for
+    robot 6; what robot 3 may do (put on its own key expressions, declare its own token) still goes through.
+    A member's listening session only receives: a process that dials it gets none of the team's messages."""
     import zenoh
 
     from formation_mpc.runtime.keys import LinkCredentials, link_credentials
@@ -308,46 +308,42 @@ def test_access_control_lets_a_link_user_put_only_on_its_own_key_expressions(tmp
     assert own is not None
     assert own.member == 3
     assert len(own.zids) == len(MEMBERS)
-    creds = LinkCredentials(own.user, own.password, own.users_file)  # the rogue picks its own Zenoh id
-    rogue, wide_sub, narrow_sub = (zenoh.open(zenoh_config(None, [ep[0], ep[1]], credentials=creds)) for _ in "abc")
+    creds = LinkCredentials(own.user, own.password, own.users_file)  # robot 3's user name and password
+    rogue, listener = (zenoh.open(zenoh_config(None, [ep[0], ep[1]], credentials=creds)) for _ in "ab")
     conf = zenoh_config(None, [ep[0], ep[1]], credentials=creds)
     conf.insert_json5("id", json.dumps(dict(own.zids)[5]))
     imposter = zenoh.open(conf)
-    sessions = [rogue, wide_sub, narrow_sub, imposter]
+    sessions = [rogue, listener, imposter]
     try:
 
         def linked() -> bool:
             return (
                 {1, 5} <= members[0].alive_peers()
                 and {0, 5} <= members[1].alive_peers()
-                and all(len(list(s.info.peers_zid())) >= 2 for s in sessions[:3])
+                and all(len(list(s.info.peers_zid())) >= 2 for s in sessions)
             )
 
         assert _poll(linked, 10.0)
-        wide: list[str] = []
-        narrow: list[str] = []
-        wide_sub.declare_subscriber("fmpc/team/**", lambda s: wide.append(str(s.key_expr)))
-        narrow_sub.declare_subscriber(pose_key("team", "*"), lambda s: narrow.append(str(s.key_expr)))
+        heard: list[str] = []
+        listener.declare_subscriber("fmpc/team/**", lambda s: heard.append(str(s.key_expr)))
         tokens = [rogue.liveliness().declare_token(alive_key("team", k)) for k in (6, 3)]
         time.sleep(0.5)
         forged = m.encode(_round(3), KEYS[3])  # robot 3's authentic message, on key expressions not its own
-        for key in (round_key("team", 5), pose_key("team", 5), round_key("team", BROADCASTER_ID),
-                    pose_key("team", BROADCASTER_ID), round_key("team", "*"), "fmpc/team/**"):  # fmt: skip
-            rogue.put(key, forged)
-        rogue.put(round_key("team", 3), m.encode(_round(3, seq=2), KEYS[3]))  # its own: allowed
-        members[5].publish_round(m.encode(_round(5), KEYS[5]))
-        members[0].publish_pose(m.encode(_round(0), KEYS[0]))  # peers do not forward: 0 sends to the rogue's
-        assert _poll(lambda: len(narrow) >= 1, 5.0)
-        time.sleep(0.3)
-        for i, expected in ((0, [3, 5]), (1, [0, 3, 5])):
+        for seq, session in ((2, rogue), (3, imposter)):
+            for key in (round_key("team", 5), pose_key("team", 5), round_key("team", BROADCASTER_ID),
+                        pose_key("team", BROADCASTER_ID), round_key("team", "*"), "fmpc/team/**"):  # fmt: skip
+                session.put(key, forged)
+            session.put(round_key("team", 3), m.encode(_round(3, seq=seq), KEYS[3]))  # its own: allowed
+        for i in (0, 1, 5):
+            members[i].publish_round(m.encode(_round(i), KEYS[i]))
+        time.sleep(0.5)
+        for i, expected in ((0, [1, 3, 3, 5]), (1, [0, 3, 3, 5])):
             got = members[i].receive()
             senders = sorted(struct.unpack_from("<I", d, 10)[0] for d in got)
-            assert senders == expected, (i, senders)  # robot 3's own put and the members' ones, nothing else
+            assert senders == expected, (i, senders)  # robot 3's own puts and the members', nothing else
             assert sum(members[i].gate.rejected.values()) == 0  # the rest never reached the gate
             assert members[i]._peers & {3, 6} == {3}  # its own token only
-        assert narrow == [pose_key("team", 0)]  # what robot 3 may subscribe to arrives
-        assert wide == []  # the subscription to the whole team prefix was dropped
-        assert list(imposter.info.peers_zid()) == []  # robot 5's id is taken: no link for the imposter
+        assert heard == []  # dialling a member's listening session yields none of the team's messages
         for token in tokens:
             token.undeclare()
     finally:
@@ -355,3 +351,45 @@ def test_access_control_lets_a_link_user_put_only_on_its_own_key_expressions(tmp
             s.close()
         for t in members.values():
             t.close()
+
+
+def test_member_sessions_get_the_team_rules_by_role(tmp_path: Path) -> None:
+    """With a member key file: a receiving session listens only and names peers by user name alone, a sending
+    one dials only and takes no message, a single session takes its member's Zenoh id; gossip is off in all.
+    Client mode (a router's rules apply) and credentials without the team's ids get no rules."""
+    from formation_mpc.runtime.keys import LinkCredentials, link_credentials
+    from formation_mpc.runtime.zenoh_transport import zenoh_config
+
+    files = write_member_files(tmp_path / "keys", SECRET, MEMBERS)
+    creds = link_credentials(files[2])
+    assert creds is not None
+
+    def get(conf, key):
+        return json.loads(conf.get_json(key))
+
+    def conf(role: str, **kw):
+        return zenoh_config("tcp/127.0.0.1:7001", ["tcp/127.0.0.1:7002"], credentials=creds, team="team", role=role,
+                            **kw)  # fmt: skip
+
+    rx, tx, both = conf("receive"), conf("send"), conf("both")
+    assert get(rx, "listen/endpoints") == ["tcp/127.0.0.1:7001"]
+    assert get(rx, "connect/endpoints") == []
+    assert get(tx, "listen/endpoints") == []
+    assert get(tx, "connect/endpoints") == ["tcp/127.0.0.1:7002"]
+    for c in (rx, tx, both):
+        assert get(c, "access_control/enabled") is True
+        assert get(c, "access_control/default_permission") == "deny"
+        assert get(c, "scouting/gossip/enabled") is False
+    rx_subjects = [s for s in get(rx, "access_control/subjects") if s.get("zids")]
+    assert rx_subjects == []  # a receiving session knows its peers by user name only
+    assert {s["id"] for s in get(rx, "access_control/subjects")} == {"anyone", *(f"user-{k}" for k in MEMBERS)}
+    tx_rules = get(tx, "access_control/rules")
+    assert not any("put" in r["messages"] or "liveliness_token" in r["messages"]
+                   for r in tx_rules if "ingress" in r["flows"])  # fmt: skip
+    assert get(both, "id") == dict(creds.zids)[2]
+    assert len([s for s in get(both, "access_control/subjects") if s.get("zids")]) == len(MEMBERS)
+    assert get(conf("both", mode="client"), "access_control/enabled") is False
+    plain = LinkCredentials(creds.user, creds.password, creds.users_file)
+    assert get(zenoh_config(None, [], credentials=plain, team="team"), "access_control/enabled") is False
+    with pytest.raises(ValueError, match="role must be one of"):
+        conf("listen")

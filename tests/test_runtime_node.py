@@ -160,7 +160,7 @@ def test_zenoh_rogue_without_the_key_changes_nothing(tmp_path: Path) -> None:
                                         credentials=own))  # fmt: skip
             wrong.append(MemberKeys.derive(b"not-the-team-secret-at-all", 1, team.members))
             end = time.monotonic() + 5.0
-            while rogue[0].alive_peers() != {0, 1, 2} and time.monotonic() < end:
+            while len(list(rogue[0]._rx.info.peers_zid())) < len(team.ports) and time.monotonic() < end:
                 time.sleep(0.001)
         if sent[0] < 2000:
             for c in range(3):

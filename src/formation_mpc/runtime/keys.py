@@ -14,9 +14,9 @@ A *member key file* (what `write_member_files` writes, one per member, mode 0600
 
 `link` holds this member's Zenoh user name and password, the file of every member's credentials that a
 Zenoh session checks peers against (``user:password`` lines, mode 0600): a process without them cannot open
-a link to any member, and every member's Zenoh id, which the team's access-control rules name (see
-`zenoh_transport.zenoh_config` and `zenoh_transport.access_control`). All are derived from the team secret,
-which only the launcher holds and never writes.
+a link to any member, and every member's Zenoh id, which the team's access-control rules of a member with a
+single session name (see `zenoh_transport.zenoh_config` and `zenoh_transport.access_control`). All are
+derived from the team secret, which only the launcher holds and never writes.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`Transport` over Eclipse Zenoh: one peer-mode session per robot process, liveliness for join/leave.
+"""`Transport` over Eclipse Zenoh: peer-mode sessions per robot process, liveliness for join/leave.
 
 Key expressions (team names are restricted to ``[A-Za-z0-9_-]``, see `messages.check_team_name`)::
 
@@ -11,9 +11,11 @@ Three layers keep others out (docs/security.md):
 * **link**: with `LinkCredentials` every session requires Zenoh's user/password authentication of each peer
   against the team's users file, so a process without the team's credentials cannot open a link to any member
   and nothing it publishes reaches them;
-* **access control** (member key files): each session runs Zenoh's access-control rules of the team
-  (`access_control`): a peer may put only on its own member's key expressions and declare only its own
-  liveliness token, and subscribe only to what a member needs; anything else is dropped by Zenoh on arrival;
+* **access control** (member key files): Zenoh's access-control rules of the team (`access_control`): a peer
+  may put only on its own member's key expressions and declare only its own liveliness token; anything else is
+  dropped by Zenoh on arrival. Zenoh's user/password authentication tells only the accepting side who dialled,
+  so a member that listens receives on a session that only accepts links and sends on one that only dials
+  and takes no message (`zenoh_config` roles "receive" and "send");
 * **receiving thread**: each key expression may deliver at most `KEY_RATE` messages per second (burst
   `KEY_BURST`), the rest is dropped before it is even copied; then a `messages.Gate` checks the layout, that the
   sender inside the message is the one of the key expression (a put on a wildcard key expression names none:
@@ -38,7 +40,7 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import zenoh
 
@@ -106,12 +108,14 @@ _ACL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "decla
                  "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]  # fmt: skip
 
 
-def access_control(team: str, zids: Mapping[int, str]) -> dict[str, Any]:
-    """Returns the Zenoh ``access_control`` config of a team whose members (id → Zenoh id) are `zids`.
+def access_control(team: str, zids: Mapping[int, str], *, by_zid: bool = True) -> dict[str, Any]:
+    """Returns the Zenoh ``access_control`` config of a team whose members (id → Zenoh id) are `zids`, for a
+    session that receives the team's messages (by_zid False: one that only accepts links, see `zenoh_config`).
 
     Every message not allowed is denied (``default_permission: deny``). A peer is identified by the user name
     it authenticated with (``m<id>``, known to the side that accepted its link) or by its Zenoh id (the only
-    thing known of a peer this session dialled: Zenoh's user/password authentication is one-way). A peer
+    thing known of a peer this session dialled: Zenoh's user/password authentication is one-way; with by_zid
+    False only the user name, so a peer claiming another member's id gains nothing). A peer
     identified as member k may, towards this session, put only on k's key expressions (`round_key`,
     `pose_key`: so GOAL, which the goal broadcaster sends on its own, comes from it alone), declare only k's
     liveliness token (`alive_key`), and subscribe to the team's ROUND and POSE key expressions and liveliness
@@ -134,10 +138,35 @@ def access_control(team: str, zids: Mapping[int, str]) -> dict[str, Any]:
                    "key_exprs": [round_key(team, k), pose_key(team, k)]},
                   {"id": f"token-{k}", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
                    "key_exprs": [alive_key(team, k)]}]  # fmt: skip
-        subjects += [{"id": f"user-{k}", "usernames": [member_user(k)]}, {"id": f"zid-{k}", "zids": [zids[k]]}]
+        subjects.append({"id": f"user-{k}", "usernames": [member_user(k)]})
+        if by_zid:
+            subjects.append({"id": f"zid-{k}", "zids": [zids[k]]})
         policies.append({"rules": [f"put-{k}", f"token-{k}", "subscribe", "liveliness"],
-                         "subjects": [f"user-{k}", f"zid-{k}"]})  # fmt: skip
+                         "subjects": [f"user-{k}", f"zid-{k}"] if by_zid else [f"user-{k}"]})  # fmt: skip
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def sender_access_control(team: str) -> dict[str, Any]:
+    """Returns the Zenoh ``access_control`` config of a member's sending session (`zenoh_config` role "send"):
+    it takes no message from anyone, only the subscriptions (ROUND, POSE, liveliness) of the sessions it dials,
+    and may send anything on the team's key expressions."""
+    rules = [
+        {"id": "out", "messages": _ACL_MESSAGES, "flows": ["egress"], "permission": "allow",
+         "key_exprs": [f"fmpc/{check_team_name(team)}/**"]},
+        {"id": "subscriptions", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [round_key(team, "*"), pose_key(team, "*")]},
+        {"id": "liveliness", "messages": ["declare_liveliness_subscriber", "liveliness_query"], "flows": ["ingress"],
+         "permission": "allow", "key_exprs": [alive_key(team, "*")]},
+    ]  # fmt: skip
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": [{"id": "anyone"}],
+            "policies": [{"rules": ["out", "subscriptions", "liveliness"], "subjects": ["anyone"]}]}  # fmt: skip
+
+
+#: Roles of a session (`zenoh_config`): a member's only session, or its receiving or its sending one.
+ROLES = ("both", "receive", "send")
+#: How fast a sending session dials a listener again that is not (or no longer) up [ms]: a restarted member is
+#: reached within about the maximum.
+_RETRY = {"period_init_ms": 100, "period_max_ms": 400, "period_increase_factor": 2}
 
 
 def zenoh_config(
@@ -150,6 +179,7 @@ def zenoh_config(
     config_file: str | Path | None = None,
     credentials: LinkCredentials | None = None,
     team: str | None = None,
+    role: str = "both",
 ) -> zenoh.Config:
     """Returns the session configuration used by `ZenohTransport` (peer mode unless `mode` says otherwise).
 
@@ -162,12 +192,58 @@ def zenoh_config(
     (an endpoint list only when non-empty, multicast only when True, mode only when given); credentials: this
     member's user and password, and the users file every peer is checked against (Zenoh "usrpwd"
     authentication: a peer without valid credentials gets no session); team: with the credentials of a member
-    key file (which name every member's Zenoh id), the session takes its member's Zenoh id and runs the team's
-    access-control rules (`access_control`), with gossip scouting off (a peer learnt from another peer would be
-    dialled without a name the rules know) and one link per peer — in peer and router mode; in client mode all
-    traffic goes through a router, whose own config must hold such rules (a config file that enables its own
-    ``access_control`` keeps it).
+    key file (which name every member's Zenoh id), the session runs the team's access-control rules, with
+    gossip scouting off (a peer learnt from another peer would be dialled, so not authenticated) and one link
+    per peer; not in client mode, where all traffic goes through a router whose own config must hold such rules,
+    nor when a config file enables its own ``access_control``; role (with the team's rules): "receive", a
+    session that only listens (every link accepted, so every peer known by the user name it authenticated with:
+    `access_control` with by_zid False), "send", one that only dials and takes no message
+    (`sender_access_control`) — the pair `ZenohTransport` opens for a member that listens in peer mode — or
+    "both", one session that listens and dials, under its member's Zenoh id (`access_control` naming dialled
+    peers by theirs).
     """
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+    conf = _base_config(listen_endpoint, connect_endpoints, multicast, lease_ms, mode, config_file, credentials)
+    zids = _team_zids(conf, credentials, team)
+    if zids is None or credentials is None or team is None:
+        return conf
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("transport/unicast/max_links", "1")
+    if role == "both":
+        conf.insert_json5("id", json.dumps(zids[cast(int, credentials.member)]))
+        conf.insert_json5("access_control", json.dumps(access_control(team, zids)))
+    elif role == "receive":
+        conf.insert_json5("connect/endpoints", "[]")
+        conf.insert_json5("access_control", json.dumps(access_control(team, zids, by_zid=False)))
+    else:
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("connect/retry", json.dumps(_RETRY))
+        conf.insert_json5("access_control", json.dumps(sender_access_control(team)))
+    return conf
+
+
+def _team_zids(conf: zenoh.Config, credentials: LinkCredentials | None, team: str | None) -> dict[int, str] | None:
+    """Every member's Zenoh id if the team's access-control rules apply to `conf` (a member key file's
+    credentials, a team, not client mode, no rules of a config file's own), else None."""
+    if team is None or credentials is None or not credentials.zids or credentials.member is None:
+        return None
+    zids = dict(credentials.zids)
+    own_rules = json.loads(conf.get_json("access_control/enabled")) is True
+    if json.loads(conf.get_json("mode")) == "client" or credentials.member not in zids or own_rules:
+        return None
+    return zids
+
+
+def _base_config(
+    listen_endpoint: str | None,
+    connect_endpoints: Sequence[str],
+    multicast: bool,
+    lease_ms: int | None,
+    mode: str | None,
+    config_file: str | Path | None,
+    credentials: LinkCredentials | None,
+) -> zenoh.Config:
     listen = [] if listen_endpoint is None else [_check_endpoint("listen_endpoint", listen_endpoint)]
     if isinstance(connect_endpoints, str):
         raise UsageError("connect_endpoints must be a list of endpoints, got a single string: wrap it in a list")
@@ -200,19 +276,12 @@ def zenoh_config(
     if credentials is not None:
         auth = {"user": credentials.user, "password": credentials.password, "dictionary_file": credentials.users_file}
         conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
-        if team is not None and credentials.zids and credentials.member is not None:
-            zids = dict(credentials.zids)
-            own_rules = json.loads(conf.get_json("access_control/enabled")) is True  # a config file's own rules
-            if json.loads(conf.get_json("mode")) != "client" and credentials.member in zids and not own_rules:
-                conf.insert_json5("id", json.dumps(zids[credentials.member]))
-                conf.insert_json5("access_control", json.dumps(access_control(team, zids)))
-                conf.insert_json5("scouting/gossip/enabled", "false")
-                conf.insert_json5("transport/unicast/max_links", "1")
     return conf
 
 
 class ZenohTransport:
-    """A node's `Transport` over a Zenoh peer session.
+    """A node's `Transport` over a Zenoh peer session (two under the team's access-control rules: a receiving
+    one that listens, a sending one that dials; see `zenoh_config`).
 
     team: team name; agent_id: this node's id (u32); listen_endpoint, connect_endpoints, multicast, lease_ms:
     see `zenoh_config` (the lease announced by this node bounds how long peers take to notice it hang, default
@@ -270,41 +339,54 @@ class ZenohTransport:
         self._key_rate, self._key_burst = float(key_rate), float(key_burst)
         self._buckets: dict[str, list[float]] = {}  # key expression -> [tokens, last refill time]
         self.rate_limited = 0
-        conf = zenoh_config(
-            listen_endpoint,
-            connect_endpoints,
-            multicast,
-            lease_ms,
-            mode=mode,
-            config_file=config_file,
-            credentials=credentials,
-            team=self.team,
-        )
+        base = _base_config(listen_endpoint, connect_endpoints, multicast, lease_ms, mode, config_file, credentials)
+        peer_mode = json.loads(base.get_json("mode")) in (None, "peer")
+        if listen_endpoint is not None and peer_mode and _team_zids(base, credentials, self.team) is not None:
+            # under the team's rules a member that listens opens two sessions: one that only accepts links (it
+            # knows every peer by the user name it authenticated with) and receives, one that only dials and sends
+            roles = ["receive", "send"]
+        else:
+            roles = ["both"]
+        self._sessions: list[zenoh.Session] = []
+        self._entities: list[Any] = []
+        self._token: Any = None
         try:
-            self._session = zenoh.open(conf)
+            for role in roles:
+                conf = zenoh_config(
+                    listen_endpoint,
+                    connect_endpoints,
+                    multicast,
+                    lease_ms,
+                    mode=mode,
+                    config_file=config_file,
+                    credentials=credentials,
+                    team=self.team,
+                    role=role,
+                )
+                self._sessions.append(zenoh.open(conf))
         except zenoh.ZError as exc:
+            self.close()
             raise TransportError(
                 f"cannot open a Zenoh session listening on {listen_endpoint!r}: {exc} "
                 f"(is the port in use? pick free ones with free_loopback_ports)"
             ) from None
-        self._entities: list[Any] = []
-        self._token: Any = None
+        self._rx, self._tx = self._sessions[0], self._sessions[-1]
         congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         try:
-            self._pub_round = self._session.declare_publisher(
+            self._pub_round = self._tx.declare_publisher(
                 round_key(team, agent_id),
                 express=True,  # one small message per round: send at once rather than batch
                 congestion_control=congestion,
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
             )
-            self._pub_pose = self._session.declare_publisher(
+            self._pub_pose = self._tx.declare_publisher(
                 pose_key(team, agent_id), express=True, congestion_control=congestion
             )
             self._entities += [self._pub_round, self._pub_pose]
             for key in (round_key(team, "*"), pose_key(team, "*")):
-                self._entities.append(self._session.declare_subscriber(key, self._on_message))
+                self._entities.append(self._rx.declare_subscriber(key, self._on_message))
             self._entities.append(
-                self._session.liveliness().declare_subscriber(alive_key(team, "*"), self._on_alive, history=True)
+                self._rx.liveliness().declare_subscriber(alive_key(team, "*"), self._on_alive, history=True)
             )
             if announce:
                 self.announce()
@@ -320,7 +402,7 @@ class ZenohTransport:
         """Declare this node's liveliness token (peers see it join); idempotent. A node that must first load its
         kernels announces itself once ready, so that its token is not up long without its traffic."""
         if self._token is None and not self._closed:
-            self._token = self._session.liveliness().declare_token(alive_key(self.team, self._agent_id))
+            self._token = self._tx.liveliness().declare_token(alive_key(self.team, self._agent_id))
             self._entities.append(self._token)
 
     @property
@@ -443,8 +525,9 @@ class ZenohTransport:
         for entity in reversed(getattr(self, "_entities", [])):
             with contextlib.suppress(Exception):
                 entity.undeclare()
-        with contextlib.suppress(Exception):
-            self._session.close()
+        for session in getattr(self, "_sessions", []):
+            with contextlib.suppress(Exception):
+                session.close()
 
     def __enter__(self) -> ZenohTransport:
         return self
