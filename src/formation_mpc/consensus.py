@@ -185,20 +185,21 @@ def average_batch(
 
 @njit(cache=True)
 def _average_kernel(values, nbr, heard, gain, out):
+    # the sums of differences gather in out's row first (a scratch array would cost numba an array constructor)
     n, dim = values.shape
-    acc = np.empty(dim)
     for i in range(n):
-        acc[:] = 0.0
+        for c in range(dim):
+            out[i, c] = 0.0
         cnt = 0
         for k in range(nbr.shape[1]):
             if heard[i, k]:
                 j = nbr[i, k]
                 for c in range(dim):
-                    acc[c] += values[j, c] - values[i, c]
+                    out[i, c] += values[j, c] - values[i, c]
                 cnt += 1
         w = gain / (1.0 + cnt)
         for c in range(dim):
-            out[i, c] = values[i, c] + w * acc[c]
+            out[i, c] = values[i, c] + w * out[i, c]
 
 
 def flood_batch(

@@ -47,9 +47,9 @@ _NO_ENTRY: dict[str, Any] = {"no_cpython_wrapper": True, "no_cfunc_wrapper": Tru
 helper = njit(cache=True, fastmath=KERNEL_FASTMATH, forceinline=True, **_NO_ENTRY)
 _jit = helper
 
-#: The decorator of the per-agent body of a `prange` kernel (`plant._step_one`, `follower._control_one`): the
-#: kernels' fast-math flags, no Python or C entry (only the kernel calls it), not inlined (numba's parfor analysis
-#: cannot see through the inlined tuple code).
+#: The decorator of the per-agent body of a `prange` kernel (`rollout.rollout_agent`, `plant._step_one`,
+#: `follower._control_one`): the kernels' fast-math flags, no Python or C entry (only compiled code calls it), not
+#: inlined (numba's parfor analysis cannot see through the inlined tuple code).
 agent_body = njit(cache=True, fastmath=KERNEL_FASTMATH, **_NO_ENTRY)
 
 

@@ -49,7 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import EPS, V_MAX, as_limits, follower_step
-from formation_mpc.jit import njit, prange
+from formation_mpc.jit import kernel_array, njit, prange
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
 
 #: Names of the components of θ, in order.
@@ -88,7 +88,7 @@ def robust_sq(half_sq, delta):
     return d.scale(d.addc(d.sqrt(d.addc(d.scale(half_sq, 2.0 / d2), 1.0)), -1.0), d2)
 
 
-@njit(cache=True, fastmath=d.KERNEL_FASTMATH)
+@d.agent_body
 def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_active, field, cost, traj):
     """J_i(θ) of one agent as a dual: value and ∂J/∂(Ψ, γ, v_l, ω_l).
 
@@ -169,7 +169,7 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
 @njit(cache=True, parallel=True)
 def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad):
     """Value and gradient for N agents, each at its own θ_i (rows of every (N, ·) input); fills out_j, out_grad."""
-    empty = np.zeros((0, 5))
+    no_traj = out_grad[:0]  # no rows: rollout_agent records nothing (and numba compiles no array constructor)
     for i in prange(x0.shape[0]):
         r = rollout_agent(
             x0[i],
@@ -183,13 +183,19 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
             count[i],
             field,
             cost,
-            empty,
+            no_traj,
         )
         out_j[i] = r[0]
         out_grad[i, 0] = r[1]
         out_grad[i, 1] = r[2]
         out_grad[i, 2] = r[3]
         out_grad[i, 3] = r[4]
+
+
+@njit(cache=True)
+def _trajectory(x0, leader0, theta, tau, limits, goal, obstacles, active, n_active, field, cost, traj):
+    # the Python entry of one agent's rollout recording its trajectory (`rollout_agent` itself has none)
+    rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_active, field, cost, traj)
 
 
 def bound_gradient(grad: NDArray[np.float64], g_max: float) -> NDArray[np.float64]:
@@ -357,10 +363,10 @@ class RolloutProblem:
     def trajectory(self, i: int, theta: ArrayLike) -> NDArray[np.float64]:
         """Agent i's predicted closed loop (H+1, 5): rows [x, y, ψ, v, ω], the input of row k applied over step k."""
         traj = np.zeros((self.cost.steps + 1, 5))
-        rollout_agent(
+        _trajectory(
             self.x0[i],
             self.leader0[i],
-            np.asarray(theta, dtype=float).reshape(4),
+            kernel_array(np.asarray(theta, dtype=float).reshape(4)),
             self.tau[i],
             self.limits[i],
             self.goal[i],
