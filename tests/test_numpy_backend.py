@@ -10,7 +10,7 @@ from formation_mpc.controller import FormationController
 from formation_mpc.follower import limits_array
 from formation_mpc.formation import desired_points, grid
 from formation_mpc.obstacles import FieldParams
-from formation_mpc.plant import Unicycle, plant_step
+from formation_mpc.plant import Unicycle, plant_run, plant_step
 from formation_mpc.rollout import CostParams, RolloutProblem
 from formation_mpc.scenario import load_scenario
 from formation_mpc.setup import TeamSetup
@@ -118,3 +118,18 @@ def test_curvature_of_the_batched_sets_equals_the_kernel() -> None:
     # measured: at most 1.4e-10 apart, relative (gradient rounding over the difference step of 1e-3)
     np.testing.assert_allclose(got, ref, rtol=1e-8)
     assert ref.min() > 0.0
+
+
+def test_prediction_over_several_steps_equals_the_kernel() -> None:
+    """`plant.plant_run` (the x_0 prediction): on NumPy the leader's side of all steps at once."""
+    problem, theta = _problem("near_obstacles", 16, seed=11)
+    s = np.linspace(0.0, 0.3, 16)[None] + 0.033 * np.arange(12)[:, None]
+    dts = np.r_[np.full(11, 0.033), 0.021]
+    args = (problem.x0, problem.leader0, theta, s, dts, problem.tau, problem.limits, problem.obstacles,
+            problem.active, problem.count, problem.field)  # fmt: skip
+    with backend.use("numba"):
+        ref = plant_run(*args)
+    with backend.use("numpy"):
+        got = plant_run(*args)
+    assert np.abs(ref - problem.x0).max() > 0.05  # the robots moved
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-14)  # measured: 9e-16 apart

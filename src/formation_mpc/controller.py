@@ -43,7 +43,7 @@ from formation_mpc.graph import Graph, build_graph, graph_from_edges, load_edge_
 from formation_mpc.mpc import AgentMPC, CycleLog, TeamMPC
 from formation_mpc.obstacles import reachable
 from formation_mpc.optimality import cycle_gap
-from formation_mpc.plant import plant_step
+from formation_mpc.plant import plant_run, plant_step
 from formation_mpc.scenario import Scenario
 from formation_mpc.setup import TeamSetup
 from formation_mpc.unicycle import step_exact
@@ -101,12 +101,11 @@ def predict(
     n_steps = round(span) if abs(span - round(span)) < 1e-6 else math.ceil(span)
     x = np.ascontiguousarray(poses, dtype=float)
     k_rows = rows.shape[0]
-    for k in range(n_steps):
-        h = dt if k < n_steps - 1 or abs(span - round(span)) < 1e-6 else t0 - (t + k * dt)
-        s = np.full(k_rows, (t + k * dt) - team.t_switch)
-        x, _ = plant_step(x, team.leader_exec, team.theta_exec, s, h, setup.tau[rows], setup.limits[rows],
-                          setup.obstacles, active, count, setup.mpc.field)  # fmt: skip
-    return x
+    hs = np.array([dt if k < n_steps - 1 or abs(span - round(span)) < 1e-6 else t0 - (t + k * dt)
+                   for k in range(n_steps)])  # fmt: skip
+    s = np.array([np.full(k_rows, (t + k * dt) - team.t_switch) for k in range(n_steps)]).reshape(n_steps, k_rows)
+    return plant_run(x, team.leader_exec, team.theta_exec, s, hs, setup.tau[rows], setup.limits[rows],
+                     setup.obstacles, active, count, setup.mpc.field)  # fmt: skip
 
 
 def team_graph(setup: TeamSetup, positions: NDArray[np.float64], alive: NDArray[np.bool_]) -> Graph:

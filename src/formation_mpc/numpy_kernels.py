@@ -552,6 +552,38 @@ def closed_loop_step(poses, leader0, theta, s, dt, tau, limits, obstacles, activ
     return out_poses, np.ascontiguousarray(vw[:, 0].T)
 
 
+def closed_loop_run(poses, leader0, theta, s, dts, tau, limits, obstacles, active, count, field) -> Array:
+    """`closed_loop_step` T times in values: the poses (N, 3) after steps of dts (T,) [s], step k starting s[k]
+    (T, N) after the switch. The leader's side of all T steps is one batch of T N rows."""
+    n_steps, n = s.shape
+    p = 0
+
+    def rows(a: Array) -> Array:
+        return np.concatenate([a] * n_steps)
+
+    lead, th = rows(leader0), rows(theta)
+    vw_l = th[:, 2:].T[:, None, :].copy()
+    psi0 = const(lead[:, 2], n_steps * n, p)
+    q_l0 = np.zeros((2, 1 + p, n_steps * n))
+    q_l0[:, 0] = lead[:, :2].T
+    q_l, _, turn_l = arc_h(q_l0, frame(psi0), vw_l, s.reshape(-1))
+    psi_l = psi0 + turn_l
+    a = frame(psi_l + const(th[:, 0], n_steps * n, p))[0]
+    track, _ = desired_track(q_l[None], frame(psi_l)[0][None], a[None], const(th[:, 1], n_steps * n, p),
+                             vw_l[0], vw_l[1], rows(tau), rows(limits)[:, EPS])  # fmt: skip
+    q_de = track.q_de[0].reshape(2, 1 + p, n_steps, n)
+    dq_de = track.dq_de[0].reshape(2, 1 + p, n_steps, n)
+    lim = limits_of(limits)
+    obs = obstacle_columns(obstacles, active, count, field, p)
+    q = np.zeros((2, 1 + p, n))
+    q[:, 0] = poses[:, :2].T
+    psi = const(poses[:, 2], n, p)
+    for k in range(n_steps):
+        q, _, turn, _ = follower_step(q, frame(psi), q_de[:, :, k], dq_de[:, :, k], lim, obs, field, float(dts[k]))
+        psi = psi + turn
+    return np.stack([q[0, 0], q[1, 0], psi[0]], axis=1)
+
+
 def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     """`plant.Unicycle.step` in values: each pose moved on the arc of its held (v, ω) for dt."""
     n = poses.shape[0]
@@ -561,4 +593,4 @@ def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     return np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
 
 
-__all__ = ["arc_step", "closed_loop_step", "rollout_batch"]
+__all__ = ["arc_step", "closed_loop_run", "closed_loop_step", "rollout_batch"]

@@ -77,6 +77,34 @@ def plant_step(
     return out_poses, out_inputs
 
 
+def plant_run(
+    poses: NDArray[np.float64],
+    leader0: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    s: NDArray[np.float64],
+    dts: NDArray[np.float64],
+    tau: NDArray[np.float64],
+    limits: NDArray[np.float64],
+    obstacles: NDArray[np.float64],
+    active: NDArray[np.int64],
+    count: NDArray[np.int64],
+    field: FieldParams,
+) -> NDArray[np.float64]:
+    """`plant_step` T times: the poses (N, 3) after steps of dts (T,) [s], step k starting s[k] (T, N) [s] after
+    the switch. On the NumPy backend the leader's side of all steps is computed at once."""
+    if limits.shape[-1] != N_LIMITS:
+        limits = as_limits(limits, poses.shape[0])
+    if len(dts) == 0:
+        return poses
+    if backend.current() == "numpy":
+        return numpy_kernels.closed_loop_run(poses, leader0, theta, s, dts, tau, limits, obstacles, active, count,
+                                             field)  # fmt: skip
+    x = poses
+    for k in range(len(dts)):
+        x, _ = plant_step(x, leader0, theta, s[k], float(dts[k]), tau, limits, obstacles, active, count, field)
+    return x
+
+
 # ------------------------------------------------------------------------------------------------- plants
 
 
