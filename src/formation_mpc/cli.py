@@ -272,7 +272,7 @@ def _add_warmup(sub: Any) -> None:
     p = sub.add_parser(
         "warmup",
         help="compile the numerical kernels now (else the first run does, once)",
-        description="numba compiles the kernels the first time they run (about 15 s of CPU time) and caches them; this "
+        description="numba compiles the kernels the first time they run (about 10 s of CPU time) and caches them; this "
         "does it up front and says how long it took.",
         epilog=examples("formation-mpc warmup"),
     )
