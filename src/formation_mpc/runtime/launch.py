@@ -679,12 +679,16 @@ def _record(args: Any, setup: TeamSetup, rec: Recorder, run_meta: dict[str, Any]
     try:
         end = time.monotonic() + args.timeout
         next_stream = time.monotonic() + 0.5
+        # sleep until a message arrives (a SWITCH is answered at once) rather than polling: 2 shared cores
+        waiter = getattr(rec.transport, "wait", None)
         while time.monotonic() < end:
             rec.pump()
             if time.monotonic() >= next_stream:
                 rec.stream(log)
                 next_stream = time.monotonic() + 0.5
-            ready, _, _ = select.select([sys.stdin], [], [], 0.001)
+            if waiter is not None:
+                waiter(0.005)
+            ready, _, _ = select.select([sys.stdin], [], [], 0.0 if waiter is not None else 0.001)
             if ready:
                 line = sys.stdin.readline()
                 if line.startswith("STOP"):

@@ -20,7 +20,8 @@ agent the simulator's rejoin adopts from (`rejoin_lockstep`).
 
 Timing: in lock-step mode (`lockstep=True`) time is the simulated t and every wait is for the full set of
 expected messages (the messages are the tick barrier), bounded by `wait_s`; in wall-clock mode cycle c starts
-at `start_time + c δ_execute` (epoch seconds) and round r ends at a deadline spread over 80 % of the cycle.
+at `start_time + c δ_execute` (epoch seconds) and round r ends at a deadline spread over the cycle after the
+wait for the GOAL at its start (`Node.round_deadline`).
 
 `GoalBroadcaster` is the only central act (`controller.GoalRule`): it listens to the SWITCH reports and
 publishes the waypoint index of the next cycle.
@@ -30,8 +31,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -59,8 +61,11 @@ from formation_mpc.setup import TeamSetup
 
 #: Agent id of the goal broadcaster / recorder on the team's transport (above every robot id).
 BROADCASTER_ID = 0xFFFF_FF00
-#: Fraction of a cycle the rounds may use in wall-clock mode (the rest is margin for the switch).
-ROUND_BUDGET = 0.8
+#: Wall-clock mode: the fraction of a cycle at whose start a node waits at most for the previous switch's GOAL
+#: (and a joining node for the SWITCH it adopts); the rounds' deadlines begin after it.
+GOAL_WAIT = 0.1
+#: Wall-clock mode: the fraction of a cycle by which the last round ends (the rest is margin for the switch).
+ROUND_END = 0.9
 _POLL_S = 0.0005
 _REPEAT_AFTER_S = 1.0  # lock-step: a wait this long [s] repeats this node's last messages (see `Node._repeat`)
 _WAIT_S = 0.005  # longest block in one `Transport.wait` call (bounds the reaction to a deadline or a leave)
@@ -207,8 +212,10 @@ class Node:
         self.u = np.zeros(2)
         self._known_peers: set[int] = set()
         self.log_poses = log_poses
-        # transports that can block until a message arrives (ZenohTransport.wait); FaultyTransport has no `wait`
-        self._waiter: Callable[[float], None] | None = getattr(transport, "wait", None)
+        # transports that can block until a message arrives (ZenohTransport.wait; InProcTransport has no `wait`)
+        self._waiter: Callable[..., None] | None = getattr(transport, "wait", None)
+        # ... and can wait for given senders (one wake-up per round instead of one per message)
+        self._wait_senders = self._waiter is not None and "senders" in inspect.signature(self._waiter).parameters
         self.joining = False  # set by `rejoin`: adopt the neighbours' fresh SWITCH at the first cycle's start
         self.killed = False  # lock-step: stopped by a scheduled kill (the scenario's faults)
         # lock-step, in a cycle some node rejoins: this node's last SWITCH and cycle-start POSE are repeated
@@ -262,8 +269,11 @@ class Node:
             elif msg.cycle >= self.goal.cycle:
                 self.goal = msg
 
-    def _wait(self, done: Callable[[], bool], t_sim: float, deadline: float | None, what: str) -> bool:
-        """Pump until done() or the deadline (team clock, wall mode) / wait_s (lock-step); returns done()."""
+    def _wait(self, done: Callable[[], bool], t_sim: float, deadline: float | None, what: str,
+              senders: Callable[[], Collection[int]] | None = None) -> bool:  # fmt: skip
+        """Pump until done() or the deadline (team clock, wall mode) / wait_s (lock-step); returns done().
+
+        senders(): whom done() still waits for (the transport then wakes this node once all of them were heard)."""
         start = time.monotonic()
         limit = start + self.wait_s
         while True:
@@ -282,7 +292,10 @@ class Node:
                 return False
             if self._waiter is not None:  # sleep until something arrives (no busy polling: 2 shared cores)
                 left = _WAIT_S if deadline is None else min(_WAIT_S, deadline - self.now(t_sim))
-                self._waiter(left)
+                if senders is not None and self._wait_senders:
+                    self._waiter(left, senders())
+                else:
+                    self._waiter(left)
             else:
                 time.sleep(_POLL_S)
 
@@ -363,10 +376,11 @@ class Node:
             self.goal = GoalMessage(self.team, BROADCASTER_ID, 0, m.time, m.cycle, m.waypoint, False)
 
     def _adopt_fresh(self, c: int, t: float) -> None:
-        """Joining at cycle c: wait (≤ 0.1 δ_execute, as the others wait for GOAL) for the SWITCH of c − 1, adopt it."""
+        """Joining at cycle c: wait (≤ GOAL_WAIT δ_execute, as the others wait for GOAL) for the SWITCH of c − 1,
+        adopt it."""
         st = self.setup.mpc
         fresh = lambda: self._latest_switch(c - 1) is not None and self.goal.cycle >= c  # noqa: E731
-        self._wait(fresh, t, t + 0.1 * st.delta_execute, "SWITCH")
+        self._wait(fresh, t, t + GOAL_WAIT * st.delta_execute, "SWITCH")
         m = self._latest_switch(c - 1)
         if m is not None:
             self._adopt(m)
@@ -387,7 +401,7 @@ class Node:
             step = self._advance(t, step, min(k + self.pose_every, self.spc))
         step = self._advance(t, step, self.spc)
         self._sleep_until(t0)
-        self._wait(lambda: self._latest_switch(c) is not None, t0, t0 + 0.1 * st.delta_execute, "SWITCH")
+        self._wait(lambda: self._latest_switch(c) is not None, t0, t0 + GOAL_WAIT * st.delta_execute, "SWITCH")
         m = self._latest_switch(c)
         if m is not None:
             self._adopt(m)
@@ -397,7 +411,7 @@ class Node:
                            tuple(a.leader_exec[0]), float("nan"), c, self.goal.waypoint)  # fmt: skip
         self.transport.publish_round(encode(sw, self.key))
         self.cycle = c + 1
-        self._wait(lambda: self.goal.cycle >= c + 1, t0, t0 + 0.1 * st.delta_execute, "GOAL")
+        self._wait(lambda: self.goal.cycle >= c + 1, t0, t0 + GOAL_WAIT * st.delta_execute, "GOAL")
         return not (self.goal.reached and self.goal.cycle >= c + 1) and self.cycle < self.n_cycles
 
     # -- one cycle ---------------------------------------------------------------------------------------------
@@ -464,9 +478,10 @@ class Node:
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
             self._last_round = msg
-            deadline = None if self.lockstep else t + (r + 1) * ROUND_BUDGET * st.delta_execute / st.rounds
+            deadline = None if self.lockstep else self.round_deadline(t, r)
             box = self.rounds.setdefault((c, r), {})
-            self._wait(functools.partial(self._heard_all, box, nbrs), t_r, deadline, f"ROUND {c}/{r}")
+            self._wait(functools.partial(self._heard_all, box, nbrs), t_r, deadline, f"ROUND {c}/{r}",
+                       functools.partial(self._missing, box, nbrs))  # fmt: skip
             heard = [j for j in nbrs if j in box]
             self.stats.rounds += 1
             self.stats.missing += len(nbrs) - len(heard)
@@ -487,11 +502,24 @@ class Node:
         self._last_switch = sw
         self.cycle = c + 1
         # the goal of the next cycle: broadcast once the leader estimates of this switch are in
+        goal_due = lambda: self.goal.cycle >= c + 1  # noqa: E731
+        broadcaster = lambda: (BROADCASTER_ID,)  # noqa: E731
         if self.lockstep:
-            self._wait(lambda: self.goal.cycle >= c + 1, t0, None, f"GOAL of cycle {c + 1}")
+            self._wait(goal_due, t0, None, f"GOAL of cycle {c + 1}", broadcaster)
         else:
-            self._wait(lambda: self.goal.cycle >= c + 1, t0, t0 + 0.1 * st.delta_execute, "GOAL")
+            self._wait(goal_due, t0, t0 + GOAL_WAIT * st.delta_execute, "GOAL", broadcaster)
         return not (self.goal.reached and self.goal.cycle >= c + 1) and self.cycle < self.n_cycles
+
+    @staticmethod
+    def _missing(box: dict[int, RoundMessage], want: list[int]) -> list[int]:
+        return [j for j in want if j not in box]
+
+    def round_deadline(self, t: float, r: int) -> float:
+        """Wall-clock mode: the team-clock time [s] by which round r of the cycle starting at t ends (missing
+        messages then count as dropped): the rounds' deadlines are spread evenly from GOAL_WAIT to ROUND_END of
+        the cycle, so that the wait for the previous switch's GOAL at the cycle start makes no round late."""
+        st = self.setup.mpc
+        return t + (GOAL_WAIT + (r + 1) * (ROUND_END - GOAL_WAIT) / st.rounds) * st.delta_execute
 
     def _heard_all(self, box: dict[int, RoundMessage], want: list[int]) -> bool:
         if self.lockstep:

@@ -17,7 +17,7 @@ import random
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Protocol, runtime_checkable
 
 from formation_mpc.errors import RunError
@@ -296,15 +296,18 @@ class FaultyTransport:
     def alive_peers(self) -> set[int]:
         return self.inner.alive_peers()
 
-    def wait(self, timeout_s: float) -> None:
-        """Blocks in the inner transport's `wait` when nothing is held back, else polls briefly (≤ 0.5 ms)."""
+    def wait(self, timeout_s: float, senders: Collection[int] | None = None) -> None:
+        """Blocks in the inner transport's `wait` (for `senders`, if given) when nothing is held back, else polls
+        briefly (≤ 0.5 ms)."""
         inner_wait = getattr(self.inner, "wait", None)
         with self._lock:
             held = bool(self._pending)
         if inner_wait is None or held:
             time.sleep(max(0.0, min(timeout_s, 0.0005)))
-        else:
+        elif senders is None:
             inner_wait(timeout_s)
+        else:
+            inner_wait(timeout_s, senders)
 
     def close(self) -> None:
         with self._lock:

@@ -38,7 +38,7 @@ import math
 import socket
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast
 
@@ -330,6 +330,8 @@ class ZenohTransport:
         self._peers: set[int] = set()
         self._closed = False
         self._arrived = threading.Event()  # set by the callbacks: `wait` sleeps until something happens
+        self._awaited: set[int] | None = None  # `wait(senders=...)`: the senders not heard from yet
+        self._queued_from: set[int] = set()  # senders with messages in the inbox (since the last `receive`)
         self.oversized = 0
         self.gate = gate
         self.peer_ttl_s = peer_ttl_s
@@ -450,6 +452,12 @@ class ZenohTransport:
             if self.gate is not None and not self.gate.admit(data, channel):
                 return
             self._inbox.put(data, channel)
+            self._queued_from.add(channel)
+            awaited = self._awaited
+            if awaited is not None:  # wake the waiting node only once every sender it waits for was heard
+                awaited.discard(channel)
+                if awaited:
+                    return
         self._arrived.set()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -491,6 +499,7 @@ class ZenohTransport:
 
     def receive(self) -> list[bytes]:
         with self._lock:
+            self._queued_from.clear()
             return self._inbox.drain()
 
     def alive_peers(self) -> set[int]:
@@ -506,13 +515,26 @@ class ZenohTransport:
                     if ref - max(heard.get(p, -math.inf), self._token_since.get(p, -math.inf), since)
                     <= self.peer_ttl_s}  # fmt: skip
 
-    def wait(self, timeout_s: float) -> None:
+    def wait(self, timeout_s: float, senders: Collection[int] | None = None) -> None:
         """Blocks until a message arrived or a peer joined/left since the last `wait`, or timeout_s [s] passed.
 
-        Optional for transports: lets a node sleep instead of polling (`receive()` then drains what came).
+        senders: wake only once a message from each of these agents arrived since the last `receive()` (or a
+        peer joined or left): a node waiting for a round's messages then wakes once per round, not once per
+        message (each wake-up costs a context switch and the GIL on 2 shared cores). Optional for transports:
+        lets a node sleep instead of polling (`receive()` then drains what came).
         """
+        if senders is not None:
+            with self._lock:
+                self._awaited = set(senders) - self._queued_from  # (what came since the last receive counts)
+                if not self._awaited:
+                    self._awaited = None
+                    return
+                self._arrived.clear()
         self._arrived.wait(max(0.0, timeout_s))
         self._arrived.clear()
+        if senders is not None:
+            with self._lock:
+                self._awaited = None
 
     def close(self) -> None:
         with self._lock:
