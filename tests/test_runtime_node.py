@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from formation_mpc.errors import UsageError
 from formation_mpc.runtime.launch import launch_zenoh, run_inproc
 from formation_mpc.scenario import load_scenario
 from formation_mpc.setup import TeamSetup
@@ -62,6 +63,72 @@ def test_inproc_lockstep_nodes_with_flood_agreement_reproduce_simulate(tmp_path:
     assert np.all(got.theta_spread == 0.0)
 
 
+def test_inproc_lockstep_nodes_spread_rounds_over_the_steps_and_reproduce_simulate(tmp_path: Path, monkeypatch) -> None:
+    """rounds_per_step=1 with 50 rounds in a cycle of 40 plant steps: each node hears round r (< 40) after
+    exactly max(1, r) plant steps of its cycle (step 0 publishes the pose the graph needs first) and rounds
+    40..49 after the last one, before the switch; the run is bitwise `simulate` with the same spreading (and
+    without: the values do not depend on it)."""
+    from formation_mpc.controller import RobotController
+    from formation_mpc.runtime.node import Node
+
+    order: list[tuple[int, str, int]] = []  # (agent, "step" | "round", plant steps done | round index)
+    advance, hear = Node._advance, RobotController.hear
+
+    def _advance(self, t, step, to):
+        done = advance(self, t, step, to)
+        order.append((self.i, "step", done))
+        return done
+
+    def _hear(self, r, *args):
+        order.append((self.i, "round", r))
+        return hear(self, r, *args)
+
+    monkeypatch.setattr(Node, "_advance", _advance)
+    monkeypatch.setattr(RobotController, "hear", _hear)
+    ov = ["world.duration=1.2", "optimizer.rounds=50"]
+    got = run_inproc("paper-line", ov, tmp_path, lockstep=True, pose_every=1, timeout_s=120, rounds_per_step=1).result
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", ov))
+    spread, ref = simulate(setup, rounds_per_step=1), simulate(setup)
+    for name in ("poses", "theta", "leader", "inputs"):
+        np.testing.assert_array_equal(getattr(spread, name), getattr(ref, name))
+    np.testing.assert_array_equal(got.poses, ref.poses)
+    np.testing.assert_array_equal(got.inputs[:-1], ref.inputs[:-1])
+    np.testing.assert_array_equal(got.theta, ref.theta)
+    np.testing.assert_array_equal(got.leader, ref.leader)
+    for i in range(setup.n_agents):
+        steps, seen = 0, []
+        for agent, kind, value in order:
+            if agent != i:
+                continue
+            if kind == "step":
+                steps = value  # plant steps done in the current cycle
+            else:
+                seen.append((value, steps))
+        assert len(seen) == 3 * 50
+        assert all(steps == (max(1, r) if r < 40 else 40) for r, steps in seen), seen[:60]
+
+
+def test_wall_clock_round_deadlines_come_after_the_goal_wait_and_follow_the_step_budget() -> None:
+    """Round r's deadline (wall-clock mode): after the cycle start's wait for the GOAL (GOAL_WAIT δ: no round
+    is due while a node may still be waiting for it), strictly increasing, the last at ROUND_END δ; with
+    rounds_per_step k at the end of control step r // k counted from there, never after ROUND_END δ."""
+    from formation_mpc.runtime.node import GOAL_WAIT, ROUND_END, Node
+    from formation_mpc.runtime.transport import InProcBus
+
+    setup = TeamSetup.from_scenario(load_scenario("paper-line"))
+    bus, t, delta, dt = InProcBus(), 4.0, setup.mpc.delta_execute, setup.plant_dt
+    even = Node(setup, 0, bus.connect(0), b"k" * 16, lockstep=False, start_time=0.0)
+    d = np.array([even.round_deadline(t, r) for r in range(setup.mpc.rounds)])
+    assert d[0] > t + GOAL_WAIT * delta
+    assert np.all(np.diff(d) > 0)
+    assert d[-1] == pytest.approx(t + ROUND_END * delta)
+    paced = Node(setup, 1, bus.connect(1), b"k" * 16, lockstep=False, start_time=0.0, rounds_per_step=2)
+    d2 = [paced.round_deadline(t, r) for r in range(setup.mpc.rounds)]
+    assert d2 == [min(t + GOAL_WAIT * delta + (r // 2 + 1) * dt, t + ROUND_END * delta) for r in range(40)]
+    with pytest.raises(UsageError, match="--rounds-per-step"):
+        Node(setup, 2, bus.connect(2), b"k" * 16, rounds_per_step=0)
+
+
 @pytest.mark.network
 def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
     """3 node processes over Zenoh (loopback) in lock-step == `simulate` of the same 3-robot line to 1e-9."""
@@ -94,16 +161,7 @@ def _done(res, i: int) -> dict:
     return next(e for e in res.events[i] if e["event"] == "done")
 
 
-#: Why the two whole-path wall-clock tests are expected to fail at present (they still run and report).
-REALTIME_MISSES = (
-    "wall-clock nodes on 2 cores now miss about a quarter of their neighbours' round messages (measured on an "
-    "otherwise idle machine: 14,172 of ~54,000; 1 of 4 waypoints within 90 s), against ~10 % before; the team "
-    "then stalls after the first waypoint"
-)
-
-
 @pytest.mark.network
-@pytest.mark.xfail(reason=REALTIME_MISSES, strict=False)
 def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_path: Path) -> None:
     """`paper-line` as built in, the whole ~50 s path, 7 processes in wall-clock time: the last waypoint is
     reached; the mean formation error is within ε/2 = 0.05 m of the simulator's, and the θ disagreement at
@@ -126,7 +184,6 @@ def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_p
 
 
 @pytest.mark.network
-@pytest.mark.xfail(reason=REALTIME_MISSES, strict=False)
 def test_zenoh_20_percent_drop_still_reaches_the_waypoint(tmp_path: Path) -> None:
     """Every node drops 20 % of what it receives: the team still arrives and the θ disagreement at the switches
     stays below 0.2 (rad / - / rad/s), the leader-pose one below 0.01 m."""

@@ -791,6 +791,13 @@ def _add_node(sub: Any) -> None:
     p.add_argument("--drop", type=probability, default=0.0, help="drop probability of received messages, in [0, 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
     p.add_argument("--pose-every", type=count_at_least_1, default=None, help="POSE every k plant steps")
+    p.add_argument(
+        "--rounds-per-step",
+        type=count_at_least_1,
+        default=None,
+        metavar="K",
+        help="spread the rounds over the control steps, K per step (the controller's rounds_per_step)",
+    )
     p.add_argument("--wait", type=positive_float, default=60.0, help="bound of every wait [s] (default 60)")
     p.add_argument("--lease-ms", type=lease_ms, default=500, help="Zenoh link lease [ms], 100..60000 (default 500)")
     p.add_argument("--rejoin", action="store_true", help="join a running team (adopt a neighbour's values)")
@@ -891,6 +898,8 @@ def _add_launch(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true", help="lock-step mode (reproduces `run` exactly)")
     p.add_argument("--drop", type=probability, default=0.0, help="drop probability of received messages, in [0, 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected drops")
+    p.add_argument("--rounds-per-step", type=count_at_least_1, default=None, metavar="K",
+                   help="every node spreads the rounds over the control steps, K per step")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--listen-host", default="127.0.0.1", metavar="ADDR",
                    help="IPv4 address of this computer every process listens on (default 127.0.0.1)")  # fmt: skip
@@ -954,12 +963,14 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         if args.transport == "inproc":
             with ticking(f"{scn.n_agents} nodes in-process"):
                 res = run_inproc(args.scenario, args.overrides, args.out, duration=args.duration,
-                                 lockstep=args.lockstep, drop_p=args.drop, seed=args.seed)  # fmt: skip
+                                 lockstep=args.lockstep, drop_p=args.drop, seed=args.seed,
+                                 rounds_per_step=args.rounds_per_step)  # fmt: skip
         else:
             try:
                 res = launch_zenoh(args.scenario, args.overrides, args.out, duration=args.duration,
                                    lockstep=args.lockstep, drop_p=args.drop, seed=args.seed, during=status,
-                                   host=args.listen_host, zenoh_args=zenoh_args, node_args=node_args)  # fmt: skip
+                                   host=args.listen_host, zenoh_args=zenoh_args, node_args=node_args,
+                                   rounds_per_step=args.rounds_per_step)  # fmt: skip
             finally:
                 status.close()
     except KeyboardInterrupt:

@@ -137,8 +137,10 @@ def run_inproc(
     seed: int = 0,
     pose_every: int | None = None,
     timeout_s: float = 600.0,
+    rounds_per_step: int | None = None,
 ) -> LaunchResult:
-    """All nodes as threads on one `InProcBus`; returns the recorded run (written to `out` if given)."""
+    """All nodes as threads on one `InProcBus`; returns the recorded run (written to `out` if given).
+    rounds_per_step: each node's (`Node`)."""
     scn, setup = _setup(scenario, list(overrides), duration, lockstep)
     drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
@@ -163,7 +165,8 @@ def run_inproc(
             tr = FaultyTransport(tr, drop_p, 0.0, random.Random(f"{seed}/{i}"))
         transports.append(tr)
     nodes = [Node(setup, i, transports[i], keys[i], TEAM, lockstep=lockstep, start_time=start,
-                  pose_every=pose_every, log=events[i].append) for i in range(setup.n_agents)]  # fmt: skip
+                  pose_every=pose_every, log=events[i].append, rounds_per_step=rounds_per_step)
+             for i in range(setup.n_agents)]  # fmt: skip
     errors: list[BaseException] = []
     rejoins = {i: [f.cycle for f in setup.faults if f.agent == i and f.action == "rejoin"]
                for i in range(setup.n_agents)}  # fmt: skip
@@ -177,7 +180,7 @@ def run_inproc(
                 node.transport.close()
                 node = Node(setup, node.i, bus.connect(node.i, member_gate(keys[node.i])), keys[node.i], TEAM,
                             lockstep=lockstep, start_time=start, pose_every=pose_every, log=events[node.i].append,
-                            robot=node.robot)  # fmt: skip
+                            robot=node.robot, rounds_per_step=rounds_per_step)  # fmt: skip
                 node.rejoin_lockstep(later[0])
                 node.run()
         except BaseException as exc:  # reported by the launcher
@@ -242,7 +245,8 @@ def free_ports(n: int, host: str = "127.0.0.1") -> list[int]:
 def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports: list[int], *, lockstep: bool,
               drop_p: float, seed: int, pose_every: int | None, start_at: str, log_file: Path,
               lease_ms: int, rejoin: bool = False, initial_pose: Any = None, host: str = "127.0.0.1",
-              zenoh_args: Sequence[str] = (), rejoin_cycle: int | None = None) -> list[str]:  # fmt: skip
+              zenoh_args: Sequence[str] = (), rejoin_cycle: int | None = None,
+              rounds_per_step: int | None = None) -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "formation_mpc.cli", "node", "--scenario", scenario, "--id", str(i),
            "--transport", "zenoh", "--key-file", str(key_file), "--listen", _endpoint(host, ports[i]),
            "--connect", ",".join(_endpoint(host, p) for j, p in enumerate(ports) if j != i),
@@ -254,6 +258,8 @@ def _node_cmd(scenario: str, overrides: list[str], i: int, key_file: Path, ports
         cmd.append("--lockstep")
     if pose_every:
         cmd += ["--pose-every", str(pose_every)]
+    if rounds_per_step:
+        cmd += ["--rounds-per-step", str(rounds_per_step)]
     if rejoin:
         cmd.append("--rejoin")
     if rejoin_cycle is not None:
@@ -284,9 +290,10 @@ class ProcessTeam:
 
     def __init__(self, scenario: str, overrides: list[str], out: Path, *, lockstep: bool, drop_p: float, seed: int,
                  pose_every: int | None, n_agents: int, lease_ms: int = 500, host: str = "127.0.0.1",
-                 zenoh_args: Sequence[str] = (),
-                 node_args: Callable[[int], list[str]] | None = None) -> None:  # fmt: skip
+                 zenoh_args: Sequence[str] = (), node_args: Callable[[int], list[str]] | None = None,
+                 rounds_per_step: int | None = None) -> None:  # fmt: skip
         self.scenario, self.overrides, self.out = scenario, list(overrides), out
+        self.rounds_per_step = rounds_per_step
         self.lockstep, self.drop_p, self.seed, self.pose_every = lockstep, drop_p, seed, pose_every
         self.n = n_agents
         self.lease_ms = lease_ms
@@ -314,7 +321,7 @@ class ProcessTeam:
                         drop_p=self.drop_p, seed=self.seed + 1000 * restart, pose_every=self.pose_every,
                         start_at=start_at, log_file=log, lease_ms=self.lease_ms, rejoin=restart > 0,
                         initial_pose=initial_pose, host=self.host, zenoh_args=self.zenoh_args,
-                        rejoin_cycle=rejoin_cycle)  # fmt: skip
+                        rejoin_cycle=rejoin_cycle, rounds_per_step=self.rounds_per_step)  # fmt: skip
         if self.node_args is not None:
             cmd += self.node_args(i)
         env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1",
@@ -448,9 +455,10 @@ def launch_zenoh(
     host: str = "127.0.0.1",
     zenoh_args: Sequence[str] = (),
     node_args: Callable[[int], list[str]] | None = None,
+    rounds_per_step: int | None = None,
 ) -> LaunchResult:
     """One node process per robot over Zenoh plus a recorder process; returns the recorded run (read back from
-    the files the recorder wrote into `out`).
+    the files the recorder wrote into `out`). rounds_per_step: each node's (`Node`).
 
     during: optional callable(team: ProcessTeam) called once before the START (team.start_time None), then
     repeatedly while the run goes (fault injection in tests); it must return quickly. Every process started
@@ -465,7 +473,8 @@ def launch_zenoh(
     check_output_dir(out)
     clear_run_files(out)  # a launch into an earlier run's folder (--force): none of its run files stay
     team = ProcessTeam(scenario, ov, out, lockstep=lockstep, drop_p=drop_p, seed=seed, pose_every=pose_every,
-                       n_agents=setup.n_agents, host=host, zenoh_args=zenoh_args, node_args=node_args)  # fmt: skip
+                       n_agents=setup.n_agents, host=host, zenoh_args=zenoh_args, node_args=node_args,
+                       rounds_per_step=rounds_per_step)  # fmt: skip
     nodes = list(range(setup.n_agents))
     warm_up(setup)
     try:
@@ -790,6 +799,7 @@ def node_main(args: Any) -> int:
             ros = robot = _ros2_robot(args)
             log_event = _with_status(log, ros, lambda: node)
         node = Node(setup, args.id, tr, key, TEAM, lockstep=args.lockstep, pose_every=args.pose_every,
+                    rounds_per_step=args.rounds_per_step,
                     log=log_event, wait_s=args.wait, robot=robot, log_poses=True)  # fmt: skip
         warm_up(setup, args.id, node.robot)  # load the compiled kernels before the clock starts
         zenoh_tr.announce()  # peers see it join now that it can send (liveliness is trusted only with traffic)

@@ -155,7 +155,11 @@ class Node:
     wall-clock mode; pose_every: publish POSE every k plant steps (default: 4 per cycle); wait_s: bound of
     each lock-step wait [s]; robot: the plant interface (default `SimulatedRobot`); n_cycles: stop after this
     many cycles (default: the scenario's duration); log: called with event dicts (peer joins/leaves, ...);
-    log_poses: also log every published POSE (``{"event": "pose", ...}``: where a restart resumes the robot).
+    log_poses: also log every published POSE (``{"event": "pose", ...}``: where a restart resumes the robot);
+    rounds_per_step: spread the cycle's rounds over its control steps as `FormationController` does (default:
+    none): in lock-step mode the rounds of step j (rounds j k .. (j + 1) k − 1) run before its plant step, those
+    beyond the cycle's steps before the switch (the values are the same however the rounds are spread); in
+    wall-clock mode it sets the rounds' deadlines (`round_deadline`).
     """
 
     def __init__(
@@ -175,8 +179,13 @@ class Node:
         log: Callable[[dict], None] | None = None,
         clock: Callable[[], float] = time.time,
         log_poses: bool = False,
+        rounds_per_step: int | None = None,
     ) -> None:
         runtime_support(setup, lockstep=lockstep)
+        if rounds_per_step is not None and (isinstance(rounds_per_step, bool) or not isinstance(rounds_per_step, int)
+                                            or rounds_per_step < 1):  # fmt: skip
+            raise UsageError(f"--rounds-per-step must be an integer >= 1, got {rounds_per_step!r}")
+        self.rounds_per_step = rounds_per_step
         if not 0 <= agent_id < setup.n_agents:
             raise UsageError(f"--id {agent_id} is outside 0..{setup.n_agents - 1} for this scenario")
         self.setup = setup
@@ -473,6 +482,8 @@ class Node:
             self.joining = False
         self.controller.start_rounds(self.goal.waypoint, len(nbrs))
         for r in range(st.rounds):
+            if self.lockstep and self.rounds_per_step is not None:  # the rounds of step j before its plant step
+                step = self._advance(t, step, min(max(step, r // self.rounds_per_step), self.spc))
             t_r = t + r * st.delta_execute / st.rounds
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
@@ -516,10 +527,15 @@ class Node:
 
     def round_deadline(self, t: float, r: int) -> float:
         """Wall-clock mode: the team-clock time [s] by which round r of the cycle starting at t ends (missing
-        messages then count as dropped): the rounds' deadlines are spread evenly from GOAL_WAIT to ROUND_END of
-        the cycle, so that the wait for the previous switch's GOAL at the cycle start makes no round late."""
+        messages then count as dropped). The deadlines begin after the wait for the previous switch's GOAL at
+        the cycle start (GOAL_WAIT of the cycle), so that this wait makes no round late, and end by ROUND_END
+        of the cycle: spread evenly, or with `rounds_per_step` k at the end of the control step j = r // k
+        counted from that start (rounds left at ROUND_END all end there)."""
         st = self.setup.mpc
-        return t + (GOAL_WAIT + (r + 1) * (ROUND_END - GOAL_WAIT) / st.rounds) * st.delta_execute
+        start, end = t + GOAL_WAIT * st.delta_execute, t + ROUND_END * st.delta_execute
+        if self.rounds_per_step is None:
+            return start + (r + 1) * (end - start) / st.rounds
+        return min(start + (r // self.rounds_per_step + 1) * self.setup.plant_dt, end)
 
     def _heard_all(self, box: dict[int, RoundMessage], want: list[int]) -> bool:
         if self.lockstep:
