@@ -428,7 +428,7 @@ def write_run(
     out.mkdir(parents=True, exist_ok=True)
     (out / MANIFEST).unlink(missing_ok=True)  # no manifest names a mix of this run's files and another's
     partial = bool(result.meta.get("partial", False) or (extra or {}).get("partial", False))
-    write_atomic(out / "run.npz", lambda f: np.savez_compressed(f, **result.arrays()), binary=True)  # type: ignore[arg-type]
+    write_atomic(out / "run.npz", lambda f: np.savez(f, **result.arrays()), binary=True)  # type: ignore[arg-type]
     meta = {
         **run_metadata(command),
         "seed": seed,

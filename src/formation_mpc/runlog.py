@@ -62,6 +62,8 @@ CYCLE_FIELDS: dict[str, tuple[tuple[str | int, ...], str]] = {
     "optimality_gap": ((), "f8"),
 }
 STATIC_FIELDS = ("tau", "obstacles", "waypoints")
+#: Per-step fields of one number, read together from the chunks (a summary needs them all).
+_SMALL_STEPS = ("time", "min_clearance", "min_separation")
 #: A chunk is written once it holds this many bytes of step records, or after `ChunkLog.flush_s` [s].
 CHUNK_BYTES = 8 << 20
 
@@ -232,17 +234,26 @@ class ChunkedRun:
 
     def step_field(self, name: str) -> np.ndarray:
         if name not in self._small:
-            n_shape = _shape(STEP_FIELDS[name][0], self.n) if name in STEP_FIELDS else ()
-            parts = [c[name] for c in self.steps([name])]
-            self._small[name] = np.concatenate(parts) if parts else np.zeros((0, *n_shape))
+            names = [name] if name not in _SMALL_STEPS else list(_SMALL_STEPS)  # the small ones in one pass
+            parts: dict[str, list[np.ndarray]] = {k: [] for k in names}
+            for c in self.steps(names):
+                for k in names:
+                    parts[k].append(c[k])
+            for k in names:
+                n_shape = _shape(STEP_FIELDS[k][0], self.n) if k in STEP_FIELDS else ()
+                self._small[k] = np.concatenate(parts[k]) if parts[k] else np.zeros((0, *n_shape))
         return self._small[name]
 
     def cycle_field(self, name: str) -> np.ndarray:
         key = "c:" + name
-        if key not in self._small:
-            spec, dt = CYCLE_FIELDS[name]
-            parts = [c[name] for c in self.cycles([name])]
-            self._small[key] = np.concatenate(parts) if parts else np.zeros((0, *_shape(spec, self.n)), dtype=dt)
+        if key not in self._small:  # every cycle field in one pass over the cycle chunks (they are small)
+            parts: dict[str, list[np.ndarray]] = {k: [] for k in CYCLE_FIELDS}
+            for c in self.cycles(list(CYCLE_FIELDS)):
+                for k in CYCLE_FIELDS:
+                    parts[k].append(c[k])
+            for k, (spec, dt) in CYCLE_FIELDS.items():
+                empty = np.zeros((0, *_shape(spec, self.n)), dtype=dt)
+                self._small["c:" + k] = np.concatenate(parts[k]) if parts[k] else empty
         return self._small[key]
 
     @property
@@ -335,9 +346,12 @@ def verify_run(run_dir: Path) -> bool:
 
 
 def write_npz_streaming(f: Any, members: Sequence[tuple[str, np.dtype, tuple[int, ...], Iterator[np.ndarray]]]) -> None:
-    """Write an .npz (zip of .npy members, deflated) to the binary file f, each member's data from an iterator of
-    consecutive row blocks: np.load reads it like `np.savez_compressed`'s, and only one block is in memory."""
-    with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+    """Write an .npz (zip of .npy members, stored) to the binary file f, each member's data from an iterator of
+    consecutive row blocks: np.load reads it like `np.savez`'s, and only one block is in memory.
+
+    Stored, not deflated: deflate saved 13 % of scale-demo's 69 MB of float64 records and took 14 s, twenty times
+    the rest of the post-processing."""
+    with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
         for name, dtype, shape, blocks in members:
             with zf.open(name + ".npy", "w", force_zip64=True) as member:
                 header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False,
