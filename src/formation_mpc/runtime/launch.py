@@ -40,7 +40,6 @@ from typing import Any
 
 from formation_mpc.errors import RunError, UsageError
 from formation_mpc.inputs import check_output_dir
-from formation_mpc.io import write_run
 from formation_mpc.result import RunResult
 from formation_mpc.runlog import clear_run_files
 from formation_mpc.runtime.keys import write_member_files
@@ -139,12 +138,18 @@ def run_inproc(
     timeout_s: float = 600.0,
     rounds_per_step: int | None = None,
 ) -> LaunchResult:
-    """All nodes as threads on one `InProcBus`; returns the recorded run (written to `out` if given).
-    rounds_per_step: each node's (`Node`)."""
+    """All nodes as threads on one `InProcBus`; returns the recorded run, written into `out` (default
+    results/<name>-launch) as `formation-mpc run` writes one: the records stream to out/chunks while the run goes,
+    so Ctrl-C (KeyboardInterrupt) or a failed node leaves a partial run (final files, marked partial) and the
+    exception goes on; the node threads are cut off the bus first. rounds_per_step: each node's (`Node`)."""
+    from formation_mpc.io import run_metadata
+    from formation_mpc.runlog import ChunkLog
+
     scn, setup = _setup(scenario, list(overrides), duration, lockstep)
     drop_p = _drop(drop_p, setup)
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
+    clear_run_files(out)  # a launch into an earlier run's folder (--force): none of its run files stay
     secret = os.urandom(32)
     members = [*range(setup.n_agents), BROADCASTER_ID]
     keys = {m: MemberKeys.derive(secret, m, members) for m in members}
@@ -188,31 +193,63 @@ def run_inproc(
         finally:
             node.transport.close()
 
+    meta = {**run_metadata(), "seed": scn.seed, "scenario": scn.to_dict(), "transport": "inproc", "lockstep": lockstep}
+    log = ChunkLog(out, setup.n_agents, tau=setup.tau, obstacles=setup.obstacles, waypoints=setup.waypoints,
+                   meta=meta, extra_steps={"heard": (("N",), "?")})  # fmt: skip
     wall0 = time.perf_counter()
+    wall = 0.0
     threads = [threading.Thread(target=_run, args=(nd,), daemon=True) for nd in nodes]
-    for th in threads:
-        th.start()
-    end = time.monotonic() + timeout_s
-    while any(th.is_alive() for th in threads) and time.monotonic() < end and not errors:
+
+    def _finish(complete: bool, ended: str | None) -> dict[str, Any] | None:
+        """The last records into the log, closed; the final files (None if nothing was logged)."""
+        from formation_mpc.runlog import finalize
+
+        rec.stream(log, final=True)
+        reached = any(g.reached for g in rec.goals.values())
+        log.close(complete=complete, reached=reached, ended=ended)
+        if not log.rows["steps"]:
+            return None
+        gate = getattr(rec.transport, "gate", None)
+        recorder = {**rec.meta(), "gate": gate.report() if gate is not None else None}
+        return finalize(out, extra={"recorder": recorder}, loop_time=wall, exclude=rec.dead_robots())
+
+    stop: list[int] = []  # SIGINT / SIGTERM seen: they stop the loop between two records, never inside one
+
+    def _defer(signum: int, frame: object) -> None:
+        stop.append(signum)
+
+    deferred: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        deferred = {sig: signal.signal(sig, _defer) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for th in threads:
+            th.start()
+        end = time.monotonic() + timeout_s
+        next_stream = time.monotonic() + 0.5
+        while any(th.is_alive() for th in threads) and time.monotonic() < end and not errors:
+            if stop:
+                raise KeyboardInterrupt
+            rec.pump()
+            if time.monotonic() >= next_stream:  # settled records to disk: bounded memory, nothing lost on Ctrl-C
+                rec.stream(log)
+                next_stream = time.monotonic() + 0.5
+            time.sleep(0.0005)
         rec.pump()
-        time.sleep(0.0005)
-    rec.pump()
-    if errors:
-        raise errors[0]
-    if any(th.is_alive() for th in threads):
-        raise RunError(f"in-process launch did not finish within {timeout_s} s")
-    result = rec.result(wall_time=time.perf_counter() - wall0)
-    rec_gate = bus_gate.report() if (bus_gate := getattr(rec.transport, "gate", None)) is not None else None
-    summary = write_run(
-        out,
-        result,
-        scn.to_dict(),
-        scn.seed,
-        {"transport": "inproc", "lockstep": lockstep, "recorder": {**rec.meta(), "gate": rec_gate}},
-    )
-    security = security_report(events, rec_gate)
-    return LaunchResult(result, {**summary, "rejected_messages": security["rejected"]}, out, events,
-                        {str(k): v for k, v in rec.decoder.drops.items()}, rec.heard, security)  # fmt: skip
+        wall = time.perf_counter() - wall0
+        if errors or any(th.is_alive() for th in threads):
+            raise errors[0] if errors else RunError(f"in-process launch did not finish within {timeout_s} s")
+    except BaseException as exc:
+        wall = wall or time.perf_counter() - wall0
+        for i in range(setup.n_agents):  # the node threads (daemons) lose the bus: they publish nothing more
+            bus.kill(i)
+        with contextlib.suppress(OSError, RunError):
+            _finish(complete=False, ended="interrupted" if isinstance(exc, KeyboardInterrupt) else "failed")
+        raise
+    finally:
+        for sig, handler in deferred.items():
+            signal.signal(sig, handler)
+    _finish(complete=True, ended=None)
+    return read_launch(out, events)
 
 
 # --------------------------------------------------------------------------------------------- processes
