@@ -150,6 +150,10 @@ def run_inproc(
     out = out if out is not None else Path("results") / f"{scn.name}-launch"
     check_output_dir(out)
     clear_run_files(out)  # a launch into an earlier run's folder (--force): none of its run files stay
+    # before the team's start time is set: run_metadata runs git, which can take a while on a loaded machine
+    meta = {**run_metadata(), "seed": scn.seed, "scenario": scn.to_dict(), "transport": "inproc", "lockstep": lockstep}
+    log = ChunkLog(out, setup.n_agents, tau=setup.tau, obstacles=setup.obstacles, waypoints=setup.waypoints,
+                   meta=meta, extra_steps={"heard": (("N",), "?")})  # fmt: skip
     secret = os.urandom(32)
     members = [*range(setup.n_agents), BROADCASTER_ID]
     keys = {m: MemberKeys.derive(secret, m, members) for m in members}
@@ -193,9 +197,6 @@ def run_inproc(
         finally:
             node.transport.close()
 
-    meta = {**run_metadata(), "seed": scn.seed, "scenario": scn.to_dict(), "transport": "inproc", "lockstep": lockstep}
-    log = ChunkLog(out, setup.n_agents, tau=setup.tau, obstacles=setup.obstacles, waypoints=setup.waypoints,
-                   meta=meta, extra_steps={"heard": (("N",), "?")})  # fmt: skip
     wall0 = time.perf_counter()
     wall = 0.0
     threads = [threading.Thread(target=_run, args=(nd,), daemon=True) for nd in nodes]
