@@ -60,7 +60,7 @@ def _from_chunks(tmp_path: Path, result: RunResult) -> dict[str, Any]:
 
 
 def test_closed_form_counts_times_and_details_in_memory_and_from_chunks(tmp_path: Path) -> None:
-    result = _result({"world": {"bounds": BOX}, "safety": {"min_distance": 0.2, "robot_radius": 0.01}})
+    result = _result({"world": {"bounds": BOX}, "safety": {"min_distance": 0.2, "radius": 0.01}})
     for s in (summarize(result), _from_chunks(tmp_path, result)):
         assert s["near_collision_distance_m"] == 0.2  # safety.min_distance wins over the radius
         assert s["near_collision_steps"] == 2
@@ -87,7 +87,7 @@ def test_closed_form_counts_times_and_details_in_memory_and_from_chunks(tmp_path
 
 
 def test_minimum_distance_from_the_robot_radius_or_the_default() -> None:
-    s = summarize(_result({"world": {"bounds": None}, "safety": {"robot_radius": 0.06}}))  # 2 r = 0.12
+    s = summarize(_result({"world": {"bounds": None}, "safety": {"radius": 0.06}}))  # 2 r = 0.12
     assert s["near_collision_distance_m"] == pytest.approx(0.12)
     assert s["near_collision_steps"] == 1  # 0.10 m at t = 0.1; 0.15 m at t = 0.3 is not under 0.12
     assert s["boundary_violation_steps"] is None
@@ -96,7 +96,7 @@ def test_minimum_distance_from_the_robot_radius_or_the_default() -> None:
     assert line is not None
     assert "world.bounds" not in line
     assert near_collision_distance({}) == 2 * DEFAULT_ROBOT_RADIUS == near_collision_distance(None)
-    assert near_collision_distance({"safety": {"min_distance": None, "robot_radius": 0.05}}) == pytest.approx(0.1)
+    assert near_collision_distance({"safety": {"min_distance": None, "radius": 0.05}}) == pytest.approx(0.1)
     assert near_collision_distance({"safety": {"enabled": False, "min_distance": 0.3}}) == 0.3
     clean = summarize(_result({"world": {"bounds": [-2.0, 2.0, -2.0, 2.0]}, "safety": {"min_distance": 0.05}}))
     assert clean["near_collision_steps"] == 0

@@ -74,7 +74,7 @@ SUMMARY_KEYS = {
     "partial": "true if the run did not end (interrupted, killed, a full disk, a failed recorder): the numbers "
     "cover the part that was logged",
     "near_collision_distance_m": "the distance between two robots' centres under which they count as a "
-    "near-collision [m]: safety.min_distance, else 2 × the robot radius",
+    "near-collision [m]: safety.min_distance, else 2 × safety.radius",
     "near_collision_steps": "logged steps in which two robots' centres were closer than near_collision_distance_m",
     "near_collision_pairs": "robot pairs that came closer than near_collision_distance_m at some logged step",
     "near_collision_first_time_s": "the first time two robots were that close [s] (null: never)",

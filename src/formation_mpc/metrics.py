@@ -276,18 +276,18 @@ def min_clearance(positions: ArrayLike, obstacles: ArrayLike | None) -> float:
     return float(min(clearance(flat[k : k + step], obs).min() for k in range(0, flat.shape[0], step)))
 
 
-#: Robot radius [m] used for the near-collision distance when a scenario gives no `safety` section: the
-#: Robotarium's robots are 0.11 m across, so two of them touch at 0.11 m between centres.
-DEFAULT_ROBOT_RADIUS = 0.055
+#: Robot radius [m] used for the near-collision distance when a run's scenario has no `safety` section (runs
+#: recorded before it existed): the section's default radius.
+DEFAULT_ROBOT_RADIUS = 0.05
 
 
 def near_collision_distance(scenario: Mapping[str, Any] | None) -> float:
     """The distance [m] between two robots' centres under which a summary counts a near-collision, from a resolved
-    scenario (run.json's "scenario"): safety.min_distance if given, else 2 × safety.robot_radius, else
+    scenario (run.json's "scenario"): safety.min_distance if given, else 2 × safety.radius, else
     2 × DEFAULT_ROBOT_RADIUS."""
     safety = (scenario or {}).get("safety")
     if isinstance(safety, Mapping):
-        for key, factor in (("min_distance", 1.0), ("robot_radius", 2.0)):
+        for key, factor in (("min_distance", 1.0), ("radius", 2.0)):
             value = safety.get(key)
             if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
                 return factor * float(value)
