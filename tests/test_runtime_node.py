@@ -293,15 +293,16 @@ def test_nodes_honour_the_scenarios_drop_probability(tmp_path: Path) -> None:
 
 @pytest.mark.network
 @pytest.mark.slow
-def test_zenoh_lockstep_seven_processes_reproduce_simulate_bitwise_through_gate_a(tmp_path: Path) -> None:
-    """paper-line's 7 robots as 7 node processes over Zenoh in lock-step, 12 s through gate A to the second
-    waypoint (30 cycles, a waypoint switch, links that come and go): bitwise `simulate` (~1 min)."""
-    ov = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=12.0"]
-    res = launch_zenoh("paper-line", ov, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=120, timeout_s=240)
-    got, ref = res.result, _ref(*ov)
+def test_zenoh_lockstep_seven_processes_reproduce_simulate_bitwise_over_the_whole_path(tmp_path: Path) -> None:
+    """paper-line as built in, its 7 robots as 7 node processes over Zenoh in lock-step, the whole path: all
+    four gates and waypoints (146 cycles, ~58 s), links that come and go as the line bends, shrinks and turns:
+    bitwise `simulate` (~80 s on 2 cores at a load average of 5)."""
+    res = launch_zenoh("paper-line", [], tmp_path, lockstep=True, pose_every=1, ready_timeout_s=120, timeout_s=900)
+    got, ref = res.result, _ref()
     assert res.heard.all()
     assert got.poses.shape == ref.poses.shape
-    assert ref.waypoint_index.max() == 1
+    assert ref.reached
+    assert ref.waypoint_index.max() == 3
     np.testing.assert_allclose(got.time, ref.time, rtol=0, atol=1e-12)  # k·dt against the cycle start + j·dt
     np.testing.assert_array_equal(got.poses, ref.poses)
     np.testing.assert_array_equal(got.inputs[:-1], ref.inputs[:-1])
