@@ -161,12 +161,12 @@ def _done(res, i: int) -> dict:
     return next(e for e in res.events[i] if e["event"] == "done")
 
 
-#: Why the whole-path wall-clock test may fail on a loaded machine (it still runs and reports).
+#: Why the whole-path wall-clock test may fail (it still runs and reports).
 REALTIME_LOAD = (
-    "7 wall-clock node processes need about 1.3 of the 2 shared cores: with the nodes ahead of other work "
-    "(others niced) 4-12 % of the neighbours' round messages miss their deadline and the team reaches all 4 "
-    "waypoints; at a load average above ~20 from other work nodes stall for up to a second and the team can "
-    "stall after the first waypoint"
+    "wall-clock nodes on 2 shared cores miss 3-20 % of their neighbours' round messages (one-sided, bursty); "
+    "with the curvature estimate that grows along each agent's own step the team then turned its line about "
+    "(Psi -> -pi) after the first waypoint and stalled (1 of 4 waypoints at 3 % and at 20 % missed), while "
+    "without that growth it reached all 4 at 18 %; a load average above ~20 from other work also stalls nodes"
 )
 
 
@@ -176,9 +176,9 @@ def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_p
     """`paper-line` as built in, the whole ~50 s path, 7 processes in wall-clock time: the last waypoint is
     reached; the mean formation error is within ε/2 = 0.05 m of the simulator's, and the θ disagreement at
     every switch below 0.05. Why not equal: on 2 shared cores some neighbour messages miss their round deadline
-    (~10 % counted as missing), so each cycle's rounds differ a little from the simulator's; the formation
-    measure is about ε-tracking, hence ε/2 (measured: 0.0035 m against the simulator's 0.0019 m, max
-    disagreement 5e-9)."""
+    (4-20 % counted as missing), so each cycle's rounds differ a little from the simulator's; the formation
+    measure is about ε-tracking, hence ε/2 (measured at 18 % missing: 0.0037 m against the simulator's
+    0.0034 m, max disagreement 0.003)."""
     res = launch_zenoh("paper-line", [], tmp_path, ready_timeout_s=90, timeout_s=150)
     from formation_mpc.io import summarize
 
