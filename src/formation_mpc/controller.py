@@ -44,6 +44,7 @@ from formation_mpc.mpc import AgentMPC, CycleLog, TeamMPC
 from formation_mpc.obstacles import reachable
 from formation_mpc.optimality import cycle_gap
 from formation_mpc.plant import plant_run, plant_step
+from formation_mpc.safety import filter_commands, team_filter
 from formation_mpc.scenario import Scenario
 from formation_mpc.setup import TeamSetup
 from formation_mpc.unicycle import step_exact
@@ -263,6 +264,8 @@ class FormationController:
             self._run_rounds(budget)
             u = commands(self.setup, self.team, self.rows, t, x, self._active, self._count)
             u[~self.alive] = 0.0
+            if self.setup.safety is not None:  # every robot hears the poses of those within the filter's reach
+                u = team_filter(x, u, self.setup.limits, self.setup.safety, self.setup.plant_dt)
             return u
         return np.zeros((self.setup.n_agents, 2))
 
@@ -365,7 +368,7 @@ class RobotController:
     The same steps as `FormationController`, for one row: `begin_cycle` (cull, predict x_0), `neighbours` (the
     team's graph test on the poses heard), `start_rounds` (the rollout problem for the goal, steps for its
     degree), `hear` (a round on the local team), `switch`, and `command` (the ε-point control from the measured
-    pose).
+    pose, through the safety filter with the poses of the robots it has heard).
     """
 
     def __init__(self, setup: TeamSetup, agent_id: int) -> None:
@@ -415,8 +418,15 @@ class RobotController:
         """Execute the negotiated values from t0 on."""
         self.agent.switch(t0)
 
-    def command(self, t: float, pose: ArrayLike) -> NDArray[np.float64]:
-        """This robot's command (2,) [v m/s, ω rad/s] at time t [s] from its measured pose (3,)."""
-        u = commands(self.setup, self.agent, self.rows, t, np.asarray(pose, dtype=float).reshape(1, 3),
-                     self._active, self._count)  # fmt: skip
+    def command(self, t: float, pose: ArrayLike, neighbours: ArrayLike | None = None) -> NDArray[np.float64]:
+        """This robot's command (2,) [v m/s, ω rad/s] at time t [s] from its measured pose (3,), through the safety
+        filter (if on) with the poses (K, 3) of the robots it has heard (at t)."""
+        x = np.asarray(pose, dtype=float).reshape(1, 3)
+        u = commands(self.setup, self.agent, self.rows, t, x, self._active, self._count)
+        su = self.setup
+        if su.safety is not None and neighbours is not None and np.size(neighbours):
+            others = np.asarray(neighbours, dtype=float).reshape(-1, 3)
+            k = others.shape[0]
+            u = filter_commands(x, u, su.limits[self.rows], su.safety, su.plant_dt, others,
+                                np.arange(k, dtype=np.int64).reshape(1, k), np.array([k], dtype=np.int64))  # fmt: skip
         return u[0]

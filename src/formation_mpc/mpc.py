@@ -41,6 +41,7 @@ from formation_mpc.errors import ScenarioError
 from formation_mpc.graph import Graph, round_mask
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
+from formation_mpc.safety import Separation
 from formation_mpc.unicycle import step_exact
 
 #: Agreement rounds: "average" (local averaging of θ and the leader pose) or "flood" (adopt the lowest id's).
@@ -79,6 +80,8 @@ class MPCSettings:
     #: lose both directions of a link together in a round (`graph.round_mask`), which keeps Σ_i z_i = 0
     symmetric_drops: bool
     rate_limit: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.full(4, np.inf))
+    #: the separation term of robot-to-robot safety (`safety.Separation`, every agent's formation distances), or None
+    separation: Separation | None = None
 
     def __post_init__(self) -> None:
         # the one place an unknown option value is rejected (the scenario schema reports it with the field)
@@ -94,11 +97,15 @@ class MPCSettings:
         """Rounds per cycle that take a PI step (the rest are agreement rounds)."""
         return self.rounds - self.agreement_rounds
 
-    def problem(self, x0, leader0, tau, limits, goal, obstacles, theta_exec) -> RolloutProblem:
+    def problem(self, x0, leader0, tau, limits, goal, obstacles, theta_exec, ids=None) -> RolloutProblem:
         """The cycle's rollout problem of the agents whose rows are given (x0 (N, 3), leader0 (N, 3), ...),
-        with the change term centred on their executed θ̄ (N, 4)."""
+        with the change term centred on their executed θ̄ (N, 4); ids (N,): the agents' ids (default 0..N−1),
+        which pick their rows of the separation term."""
+        sep = self.separation
+        if sep is not None:
+            sep = sep._replace(pairs=sep.rows(ids, np.shape(x0)[0] if np.ndim(x0) == 2 else 1))
         return RolloutProblem(x0, leader0, tau, limits, goal, obstacles, self.field, self.cost, self.free,
-                              theta_ref=theta_exec, change_weight=self.change_weight)  # fmt: skip
+                              theta_ref=theta_exec, change_weight=self.change_weight, separation=sep)  # fmt: skip
 
     def curvature(self, problem: RolloutProblem, theta, leader0) -> NDArray[np.float64] | None:
         """The agents' curvature at their warm start (N, 4), which sizes their first steps under the "jacobi"
@@ -303,7 +310,7 @@ class TeamMPC:
         self.problem = st.problem(np.asarray(x0, dtype=float).reshape(n, 3), self.leader_est,
                                   np.asarray(tau, dtype=float).reshape(n, 2),
                                   np.asarray(limits, dtype=float).reshape(n, -1), goal_rows, obstacles,
-                                  self.theta_exec)  # fmt: skip
+                                  self.theta_exec, self.ids)  # fmt: skip
         self.last_problem = self.problem
         self.cycle_deg = np.array(np.broadcast_to(np.asarray(degree, dtype=np.int64), (n,)))
         self.state.curvature = st.curvature(self.problem, self.theta, self.leader_est)

@@ -593,4 +593,37 @@ def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     return np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
 
 
-__all__ = ["arc_step", "closed_loop_run", "closed_loop_step", "rollout_batch"]
+def safety_filter(poses, u, lim, others, nbr, count, distance: float, gain: float, dt: float) -> Array:
+    """`safety._filter_batch` for all rows: v limited by each heard neighbour's barrier, ω kept; lim (K, 4) rows
+    [v_max, ω_max, wheel_max, b/2]; nbr (K, J) ids into others (M, 2), the first count[k] of row k."""
+    v = u[:, 0].copy()
+    w = u[:, 1]
+    half = 0.5 * w * dt
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sinc = np.where(np.abs(half) < 1e-4, 1.0 - half * half / 6.0, np.sin(half) / half)
+    hx = np.cos(poses[:, 2] + half) * sinc
+    hy = np.sin(poses[:, 2] + half) * sinc
+    lo = np.full(v.shape, -np.inf)
+    hi = np.full(v.shape, np.inf)
+    for k in range(int(count.max(initial=0))):
+        on = k < count
+        j = np.where(on, nbr[:, k], 0)
+        dx = poses[:, 0] - others[j, 0]
+        dy = poses[:, 1] - others[j, 1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        on &= dist >= _SAFETY_TINY
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = (dx * hx + dy * hy) / dist
+            b = -0.5 * gain * (dist - distance)
+            lo = np.where(on & (a > _SAFETY_TINY), np.maximum(lo, b / a), lo)
+            hi = np.where(on & (a < -_SAFETY_TINY), np.minimum(hi, b / a), hi)
+    out = (v < lo) | (v > hi)
+    if out.any():
+        cap = np.minimum(lim[:, 0], lim[:, 2] - lim[:, 3] * np.abs(w))
+        v = np.where(out, np.clip(np.minimum(np.maximum(v, lo), hi), -cap, cap), v)
+    return np.stack([v, w], axis=1)
+
+
+_SAFETY_TINY = 1e-12  # safety._TINY
+
+__all__ = ["arc_step", "closed_loop_run", "closed_loop_step", "rollout_batch", "safety_filter"]

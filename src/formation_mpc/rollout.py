@@ -11,6 +11,7 @@ exact unicycle step — the very `follower.closed_loop_step` the plant runs. The
         + ρ_4 (1 − h(ψ_l(T)) · ĝ(T))                   leader heading toward the goal, ĝ the unit vector q_l → goal
         + ρ_5 φ_δ(‖q_l(T) − q_goal‖)                   goal distance (paper footnote 3; free v_l, no obstacles)
         + ½ Σ_c w_c (θ_c − θ̄_c)²                       change of θ from the executed θ̄ (an addition to the paper)
+        + ρ_s Σ_j ½ max(0, 1 − (γ d_ij − D)/(D/2))²     separation of the formation's desired points (`safety`)
 
 φ_δ(e) = δ² (√(1 + e²/δ²) − 1) is the pseudo-Huber form of ½e² (`robust_sq`; δ = 0 gives ½e², the paper's
 form): quadratic near the target, linear far from it, so every term's gradient is bounded by its form.
@@ -51,6 +52,7 @@ from formation_mpc import dual as d
 from formation_mpc.follower import EPS, V_MAX, as_limits, follower_step
 from formation_mpc.jit import kernel_array, njit, prange
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
+from formation_mpc.safety import Separation, separation_cost
 
 #: Names of the components of θ, in order.
 THETA_NAMES = ("Psi", "gamma", "v_l", "omega_l")
@@ -243,6 +245,8 @@ class RolloutProblem:
     #: (N, 4) or (4,) the executed θ̄ the change term is centred on, and its weights w (4,) (zeros: no term)
     theta_ref: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(4))
     change_weight: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(4))
+    #: the separation term of robot-to-robot safety, its pairs the agents' rows (`safety.Separation`), or None
+    separation: Separation | None = None
     active: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
     count: NDArray[np.int64] = dataclasses.field(init=False, repr=False)
     #: the last evaluation (backend, θ, leader poses, J, ∇J)
@@ -282,7 +286,8 @@ class RolloutProblem:
 
         leader0: (N, 3) leader poses at t_0 replacing the problem's (each round of consensus moves them).
         The gradient is exact and zero in the components that are not free; it is not bounded here
-        (see `bound_gradient`). Both include the change term ½ Σ_c w_c (θ_c − θ̄_c)².
+        (see `bound_gradient`). Both include the change term ½ Σ_c w_c (θ_c − θ̄_c)² and the separation term
+        (`safety.separation_cost`, a function of γ alone) if set.
         """
         th = _rows(theta, self.n_agents, 4)
         # the last evaluation (of the first set) is kept: a cycle's first round asks again for the point its
@@ -317,6 +322,11 @@ class RolloutProblem:
         diff = thetas - self.theta_ref
         out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=-1)
         out_g += self.change_weight * diff
+        sep = self.separation
+        if sep is not None and sep.weight > 0.0:
+            j_sep, g_sep = separation_cost(thetas[..., 1], sep.pairs, sep.distance, sep.weight)
+            out_j += j_sep
+            out_g[..., 1] += g_sep
         out_g[..., ~self.free] = 0.0
         object.__setattr__(self, "_memo", (backend.current(), thetas[0].copy(), lead.copy(), out_j[0].copy(),
                                            out_g[0].copy()))  # fmt: skip

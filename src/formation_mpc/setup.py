@@ -26,6 +26,7 @@ from formation_mpc.follower import as_limits
 from formation_mpc.graph import GraphSpec
 from formation_mpc.mpc import OPTIMIZER_METHODS, MPCSettings
 from formation_mpc.rollout import CostParams
+from formation_mpc.safety import SafetyParams, Separation, separation_pairs
 from formation_mpc.scenario import Scenario
 from formation_mpc.scenario.schema import fault_cycle
 
@@ -78,6 +79,8 @@ class TeamSetup:
     faults: tuple[Fault, ...] = ()
     #: per cycle, compare the switched θ with the centralized optimum of the cycle's problem (`optimality`)
     check_optimality: bool = False
+    #: robot-to-robot safety: the filter on every command (`safety.SafetyParams`), or None (off)
+    safety: SafetyParams | None = None
     #: the resolved scenario this task came from (`Scenario.to_dict()`), recorded in run.json; {} if built by hand
     source: dict[str, Any] = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
@@ -153,6 +156,11 @@ class TeamSetup:
             rounds=opt.rounds, agreement_rounds=opt.agreement_rounds, agreement=opt.agreement,
             consensus_gain=opt.consensus_gain, delta_execute=scn.mpc.delta_execute,
         )  # fmt: skip
+        sf = scn.safety
+        safety = SafetyParams(sf.distance, sf.gain) if sf.enabled else None
+        if sf.enabled and sf.weight > 0.0:
+            pairs = separation_pairs(scn.offsets(), sf.distance, float(settings.bounds[1, 0]))
+            settings = dataclasses.replace(settings, separation=Separation(sf.distance, sf.weight, pairs))
         if scn.mpc.speed_feasible:
             v_l_max = settings.bounds[2, 1] if settings.free[2] else abs(float(scn.theta0()[2]))
             bounds, rate = speed_feasible_limits(scn.offsets(), scn.limits(), settings.bounds, settings.delta_execute,
@@ -168,7 +176,7 @@ class TeamSetup:
             waypoint_radius=scn.waypoints.radius, duration=scn.world.duration, plant_dt=scn.world.plant_dt,
             mpc=settings, graph=GraphSpec(g.kind, g.range, g.k, g.file, g.drop_probability), seed=scn.seed,
             optimizer=optimizer or opt.method, log_every=log_every or scn.world.log_every, faults=faults,
-            source=scn.to_dict(),
+            safety=safety, source=scn.to_dict(),
         )  # fmt: skip
 
 

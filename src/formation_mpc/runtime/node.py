@@ -57,6 +57,7 @@ from formation_mpc.runtime.messages import (
     team_id,
 )
 from formation_mpc.runtime.transport import Transport
+from formation_mpc.safety import extrapolate
 from formation_mpc.setup import TeamSetup
 
 #: Agent id of the goal broadcaster / recorder on the team's transport (above every robot id).
@@ -552,13 +553,29 @@ class Node:
             if self.paced:
                 self._sleep_until(tk)
             pose = self.robot.pose()
-            self.u = self.controller.command(tk, pose)
+            if su.safety is not None:
+                self.pump(tk)  # the peers' latest POSE messages, for the safety filter
+            self.u = self.controller.command(tk, pose, self._heard_poses(tk))
             self.robot.apply(float(self.u[0]), float(self.u[1]))
             if (k0 + k) % self.pose_every == 0:
                 # stamped with the plant time of the sample (the team clock it belongs to), not the send time:
                 # every robot's k-th sample then lands in the same recorder row
                 self._publish_pose(tk, pose, self.u)
         return max(step, to)
+
+    def _heard_poses(self, t: float) -> NDArray[np.float64] | None:
+        """The poses (K, 3) at t of the peers whose POSE this node has heard, for the safety filter: each latest
+        POSE moved on the arc of the command it carries, for its age up to one cycle (a robot whose messages
+        stopped is taken where that put it; one ahead of t where it was); None with the filter off or nobody
+        heard."""
+        if self.setup.safety is None:
+            return None
+        msgs = [m for j, m in self.poses.items() if j != self.i]
+        if not msgs:
+            return None
+        cycle = self.setup.mpc.delta_execute
+        age = np.array([min(t - m.time, cycle) for m in msgs])
+        return extrapolate([m.pose for m in msgs], [m.inputs for m in msgs], age)
 
     def _sleep_until(self, t_team: float) -> None:
         assert self.start_time is not None

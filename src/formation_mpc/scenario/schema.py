@@ -264,6 +264,31 @@ class FaultEvent:
     action: str  #: kill | rejoin
 
 
+@dataclass(frozen=True)
+class Safety:
+    """Robot-to-robot collision avoidance, distributed: every control step each robot limits its speed v (keeping ω)
+    so that it closes on no robot it has heard faster than a barrier allows (`formation_mpc.safety`), and the MPC
+    cost keeps the planned formation from shrinking below 1.5 × min_distance. Two robots that start at least
+    min_distance apart then stay so in the simulator (exact poses, the exact unicycle); in the runtime the robots
+    use the POSE messages they heard, moved on the sender's last command to the present."""
+
+    enabled: bool = True  #: false: no filter and no separation term (the paper's controller)
+    radius: float = 0.05  #: the robots' body radius [m]
+    #: the least distance between two robots' centres [m], at least 2 × radius; null: 2 × radius
+    min_distance: float | None = None
+    #: the barrier's rate α [1/s]: a robot may close the gap beyond min_distance by at most a fraction α · dt per
+    #: plant step (half of it each); larger lets robots approach faster, α · world.plant_dt must be <= 1
+    gain: float = 20.0
+    #: ρ_s, the weight of the MPC's separation term ½ max(0, 1 − (γ‖τ_i − τ_j‖ − D)/(D/2))² per formation
+    #: neighbour (D = min_distance); 0: no term
+    weight: float = 1.0
+
+    @property
+    def distance(self) -> float:
+        """The minimum centre distance D [m] the filter keeps (min_distance, or 2 × radius)."""
+        return 2.0 * self.radius if self.min_distance is None else self.min_distance
+
+
 @dataclass(frozen=True, kw_only=True)
 class Scenario:
     """A fully resolved, validated scenario. Build with `parse_scenario` / `load_scenario`, change with `replace`."""
@@ -282,6 +307,7 @@ class Scenario:
     mpc: MPC = dataclasses.field(default_factory=MPC)
     optimizer: Optimizer = dataclasses.field(default_factory=Optimizer)
     graph: GraphSettings = dataclasses.field(default_factory=GraphSettings)
+    safety: Safety = dataclasses.field(default_factory=Safety)
     #: scheduled kills and rejoins of agents, e.g. [{time: 2.0, agent: 3, action: kill}] (see `FaultEvent`)
     faults: tuple[FaultEvent, ...] = ()
 
@@ -497,6 +523,7 @@ def _sections() -> dict[str, type]:
         "mpc.bounds": ParamBounds,
         "optimizer": Optimizer,
         "graph": GraphSettings,
+        "safety": Safety,
         "faults[i]": FaultEvent,
     }
 
@@ -696,6 +723,7 @@ def parse_scenario(raw: Any, *, name: str | None = None, base_dir: str | Path | 
     mpc = _mpc(top.raw.get("mpc"), world)
     optimizer = _optimizer(top.raw.get("optimizer"))
     graph = _graph(top.raw.get("graph"), base_dir)
+    safety = _safety(top.raw.get("safety"), world)
     faults = _faults(top.raw.get("faults"), agents.count, world, mpc)
 
     scenario = Scenario(
@@ -713,6 +741,7 @@ def parse_scenario(raw: Any, *, name: str | None = None, base_dir: str | Path | 
         mpc=mpc,
         optimizer=optimizer,
         graph=graph,
+        safety=safety,
         faults=faults,
     )
     _check_together(scenario)
@@ -968,6 +997,23 @@ def _graph(raw: Any, base_dir: str | Path | None) -> GraphSettings:
         drop_probability=number(s.get("drop_probability"), s.path_of("drop_probability"), ge=0.0, lt=1.0),
         drop_model=choice(s.get("drop_model"), s.path_of("drop_model"), DROP_MODELS),
     )
+
+
+def _safety(raw: Any, world: World) -> Safety:
+    s = _Section(raw, "safety", Safety)
+    radius = s.number("radius", gt=0.0)
+    min_distance = None
+    if s.has("min_distance"):
+        min_distance = s.number("min_distance", gt=0.0)
+        if min_distance < 2.0 * radius:
+            raise _fail(s.path_of("min_distance"), s.get("min_distance"),
+                        f"must be >= 2 × safety.radius = {2 * radius:g} m (closer, two bodies overlap)")  # fmt: skip
+    gain = s.number("gain", gt=0.0)
+    if gain * world.plant_dt > 1.0:
+        raise _fail(s.path_of("gain"), s.get("gain"), f"must be <= 1 / world.plant_dt = {1.0 / world.plant_dt:g} "
+                    "1/s (the barrier may close at most the whole gap in one plant step)")  # fmt: skip
+    return Safety(enabled=boolean(s.get("enabled"), s.path_of("enabled")), radius=radius, min_distance=min_distance,
+                  gain=gain, weight=s.number("weight", ge=0.0))  # fmt: skip
 
 
 def fault_cycle(time: float, delta_execute: float) -> int:

@@ -55,3 +55,7 @@ optimizer:
   agreement_rounds: 10
 graph:
   kind: complete
+safety:
+  radius: 0.055           # m: the GRITSbot is 0.11 m across
+  min_distance: 0.16      # m between centres: the simulator's collision test (points 0.025 m ahead of the
+                          # centres, 0.135 m apart) passes for robots side by side or following each other
