@@ -62,6 +62,9 @@ CYCLE_FIELDS: dict[str, tuple[tuple[str | int, ...], str]] = {
     "optimality_gap": ((), "f8"),
 }
 STATIC_FIELDS = ("tau", "obstacles", "waypoints")
+#: A run log whose step chunks hold at most this many bytes (paper-line: 2.4 MB) is read once and kept in memory
+#: while it is summarized; a bigger one is read chunk by chunk for each pass.
+CACHE_BYTES = 4 << 20
 #: Per-step fields of one number, read together from the chunks (a summary needs them all).
 _SMALL_STEPS = ("time", "min_clearance", "min_separation")
 #: A chunk is written once it holds this many bytes of step records, or after `ChunkLog.flush_s` [s].
@@ -215,16 +218,30 @@ class ChunkedRun:
         self.complete = bool(self.index.get("complete"))
         self.reached = bool(self.index.get("reached")) and self.complete
         self._small: dict[str, np.ndarray] = {}
+        # a small log is read once and kept (a summary reads the steps several times); a big one chunk by chunk
+        small_log = sum(f.stat().st_size for f in self.step_files) <= CACHE_BYTES
+        self._cache: dict[Path, dict[str, np.ndarray]] | None = {} if small_log else None
 
     def steps(self, names: Sequence[str], stride: int = 1) -> Iterator[dict[str, np.ndarray]]:
         """The step fields `names`, chunk by chunk; with stride s only the global rows 0, s, 2s, ..."""
         start = 0
         for f in self.step_files:
-            with np.load(f) as z:
+            if self._cache is not None:
+                if f not in self._cache:
+                    with np.load(f) as z:
+                        self._cache[f] = {k: z[k] for k in z.files}
+                z = self._cache[f]
                 rows = int(z["time"].shape[0])
                 first = (-start) % stride
                 if first < rows:
                     yield {k: z[k][first::stride] for k in names}
+                start += rows
+                continue
+            with np.load(f) as zf:
+                rows = int(zf["time"].shape[0])
+                first = (-start) % stride
+                if first < rows:
+                    yield {k: zf[k][first::stride] for k in names}
             start += rows
 
     def cycles(self, names: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
