@@ -70,10 +70,12 @@ def test_sigkill_of_run_at_random_times_leaves_a_partial_run(tmp_path: Path) -> 
     """Three `run`s killed (SIGKILL) at random times after their first chunk: each folder loads as a partial
     run whose steps are a prefix of the uninterrupted simulation's."""
     rng = random.Random(1)
-    ref = simulate(load_scenario("paper-line", ["agents.count=3", "formation.count=3", "world.duration=60"]))
+    # a waypoint the team cannot reach in 400 s, so a run lasts seconds of wall time however fast the machine
+    far = "waypoints.points=[[400.0, 0.0]]"
+    ref = simulate(load_scenario("paper-line", ["agents.count=3", "formation.count=3", "world.duration=400", far]))
     for k in range(3):
         out = tmp_path / f"run{k}"
-        proc = subprocess.Popen(_run_cmd(out, 60.0), env=_env(), stdout=subprocess.DEVNULL,
+        proc = subprocess.Popen(_run_cmd(out, 400.0, "--set", far), env=_env(), stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)  # fmt: skip
         try:
             assert _wait_for(out / "chunks" / "steps-000000.npz", 120.0), "the run wrote no chunk"
