@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
 import pytest
 
 from formation_mpc.consensus import PIGains
@@ -46,7 +47,14 @@ def test_settings_objects_have_no_defaults_of_their_own() -> None:
     for cls in (PIGains, MPCSettings):
         own = [f.name for f in dataclasses.fields(cls)
                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING]  # fmt: skip
-        assert own in ([], ["rate_limit"]), f"{cls.__name__} has defaults {own}: they belong in the scenario schema"
+        # the only defaults allowed mean "off" (no rate limit: inf; no separation term: None); TeamSetup sets both
+        # from the schema (mpc.speed_feasible, safety:)
+        assert own in ([], ["rate_limit", "separation"]), f"{cls.__name__} has defaults {own}: they belong in the " \
+            "scenario schema"  # fmt: skip
+        if cls is MPCSettings:
+            off = {f.name: f for f in dataclasses.fields(cls)}
+            assert off["separation"].default is None
+            assert np.all(np.isinf(off["rate_limit"].default_factory()))  # type: ignore[misc]
 
 
 @pytest.mark.parametrize("section", SECTIONS)
