@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from _gradcheck import assert_gradient_matches_central_differences
 from formation_mpc import backend
 from formation_mpc.follower import follower_control, limits_array
 from formation_mpc.formation import desired_points
@@ -77,23 +78,7 @@ def test_rollout_is_the_wheel_limited_plant_on_saturated_turns() -> None:
 
 
 def test_gradient_with_wheel_limits_matches_central_differences() -> None:
-    problem, theta = _turns(32, seed=5)
-    _, grad = problem.evaluate(theta)
-
-    def fd(h: float) -> np.ndarray:
-        out = np.zeros_like(theta)
-        for k in range(4):
-            tp, tm = theta.copy(), theta.copy()
-            tp[:, k] += h
-            tm[:, k] -= h
-            out[:, k] = (problem.evaluate(tp)[0] - problem.evaluate(tm)[0]) / (2 * h)
-        return out
-
-    a, b = fd(1e-5), fd(5e-6)
-    scale = np.maximum(np.linalg.norm(a, axis=1), 1e-3)
-    smooth = np.linalg.norm(a - b, axis=1) <= 1e-6 * scale  # no saturation switch inside the bracket
-    assert smooth.sum() >= 0.6 * len(theta)
-    assert np.max(np.linalg.norm(grad - a, axis=1)[smooth] / scale[smooth]) <= 1e-5
+    assert_gradient_matches_central_differences(*_turns(32, seed=5))
 
 
 def test_numpy_backend_equals_the_kernels_with_wheel_limits() -> None:
