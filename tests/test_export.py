@@ -200,3 +200,48 @@ def test_a_partial_run_exports_too(run_dir: Path, arrays: dict, tmp_path: Path) 
     assert main(["export", str(part), "--format", "csv", "--out", str(tmp_path / "csv")]) == 0
     assert len((tmp_path / "csv" / "steps.csv").read_text().splitlines()) == 1 + 3 * arrays["poses"].shape[1]
     assert len((tmp_path / "csv" / "cycles.csv").read_text().splitlines()) == 1  # the header only
+
+
+def test_a_killed_run_exports_from_its_chunks(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """A run stopped mid-way without closing its log (as SIGKILL leaves it: chunks only, no run.npz): every
+    format exports the steps and cycles written, equal to the first part of the uninterrupted run, and the
+    command says the run is partial."""
+    from formation_mpc import runlog
+    from formation_mpc.scenario import load_scenario
+    from formation_mpc.sim import TeamSetup, simulate, simulate_to_log
+
+    class KilledError(Exception):
+        pass
+
+    overrides = ["agents.count=3", "formation.count=3", "world.duration=4"]
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", overrides))
+    ref = simulate(setup)
+    out = tmp_path / "killed"
+    log = runlog.ChunkLog(out, setup.n_agents, tau=setup.tau, obstacles=setup.obstacles, waypoints=setup.waypoints,
+                          meta={"scenario": load_scenario("paper-line", overrides).to_dict()}, flush_s=0.0)  # fmt: skip
+
+    def stop_after_three(t: float, _duration: float) -> None:
+        if t > 1.1:  # the switches at 0.4, 0.8 and 1.2 s: killed right after the third
+            raise KilledError
+
+    with pytest.raises(KilledError):
+        simulate_to_log(setup, log, progress=stop_after_three)
+    assert not (out / "run.npz").exists()
+    assert runlog.is_partial(out)
+    assert main(["export", str(out), "--format", "csv"]) == 0
+    assert "partial run" in capsys.readouterr().out
+    tabs = {n: _read_csv(out / "csv" / f"{n}.csv") for n in ("steps", "cycles", "team")}
+    n_t = tabs["steps"]["time_s"].shape[0] // 3
+    n_c = tabs["team"]["time_s"].shape[0]
+    assert 0 < n_t < ref.time.shape[0]
+    assert n_c == 3
+    np.testing.assert_array_equal(tabs["steps"]["time_s"].reshape(n_t, 3)[:, 0], ref.time[:n_t])
+    np.testing.assert_array_equal(tabs["steps"]["x_m"].reshape(n_t, 3), ref.poses[:n_t, :, 0])
+    np.testing.assert_array_equal(tabs["cycles"]["Psi_rad"].reshape(n_c, 3), ref.theta[:n_c, :, 0])
+    msgs = _mcap(out, out / "run.mcap")
+    poses = [d for _, c, _, d in msgs if c.topic == "/robot_1/pose"]
+    assert len(poses) == n_t
+    np.testing.assert_array_equal([d.pose.position.y for d in poses], ref.poses[:n_t, 1, 1])
+    assert len([c for _, c, _, _ in msgs if c.topic == "/robot_1/theta"]) == n_c
+    assert main(["export", str(out), "--format", "parquet"]) == 0
+    assert "partial run" in capsys.readouterr().out

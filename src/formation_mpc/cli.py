@@ -642,9 +642,10 @@ def _add_export(sub: Any) -> None:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from formation_mpc.export import export_run
+    from formation_mpc.runlog import is_partial
 
     files = export_run(args.run_dir, args.format, args.out, force=args.force)
-    print("wrote " + ", ".join(str(f) for f in files))
+    print("wrote " + ", ".join(str(f) for f in files) + (" (of a partial run)" if is_partial(args.run_dir) else ""))
     return 0
 
 

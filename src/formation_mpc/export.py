@@ -265,21 +265,25 @@ def write_mcap(path: Path, arrays: dict[str, NDArray[Any]], meta: dict[str, Any]
         circles = np.concatenate([wps, np.full((wps.shape[0], 1), radius)], axis=1)
         put("/waypoints", "visualization_msgs/msg/MarkerArray",
             _markers(t0, "waypoints", circles, (0.17, 0.63, 0.17, 0.3), 0.02), t0)  # fmt: skip
+
+        def put_cycle(c: int) -> None:
+            tc = float(ct[c])
+            for i in range(n):
+                lx, ly, lpsi = (float(v) for v in leader[c, i])
+                put(f"/robot_{i}/leader_estimate", "geometry_msgs/msg/PoseStamped", _pose(tc, lx, ly, lpsi), tc)
+                put(f"/robot_{i}/theta", "std_msgs/msg/Float64MultiArray", {
+                    "layout": {"dim": [{"label": "Psi,gamma,v_l,omega_l", "size": 4, "stride": 4}],
+                               "data_offset": 0},
+                    "data": [float(v) for v in theta[c, i]]}, tc)  # fmt: skip
+            if goal is not None:
+                gx, gy = (float(v) for v in np.asarray(goal, dtype=float)[c])
+                put("/goal", "geometry_msgs/msg/PointStamped", _point(tc, gx, gy), tc)
+
         c = 0
         for k in range(t.shape[0]):
             tk = float(t[k])
             while c < ct.shape[0] and ct[c] <= tk + 1e-9:  # the cycles switched by now, in time order
-                tc = float(ct[c])
-                for i in range(n):
-                    lx, ly, lpsi = (float(v) for v in leader[c, i])
-                    put(f"/robot_{i}/leader_estimate", "geometry_msgs/msg/PoseStamped", _pose(tc, lx, ly, lpsi), tc)
-                    put(f"/robot_{i}/theta", "std_msgs/msg/Float64MultiArray", {
-                        "layout": {"dim": [{"label": "Psi,gamma,v_l,omega_l", "size": 4, "stride": 4}],
-                                   "data_offset": 0},
-                        "data": [float(v) for v in theta[c, i]]}, tc)  # fmt: skip
-                if goal is not None:
-                    gx, gy = (float(v) for v in np.asarray(goal, dtype=float)[c])
-                    put("/goal", "geometry_msgs/msg/PointStamped", _point(tc, gx, gy), tc)
+                put_cycle(c)
                 c += 1
             for i in range(n):
                 x, y, psi = (float(v) for v in poses[k, i])
@@ -296,6 +300,8 @@ def write_mcap(path: Path, arrays: dict[str, NDArray[Any]], meta: dict[str, Any]
                     )
             if progress is not None:
                 progress(k + 1, t.shape[0])
+        for rest in range(c, ct.shape[0]):  # a partial run can end with a switch after its last logged step
+            put_cycle(rest)
         w.finish()
 
     write_atomic(path, write, binary=True)
