@@ -219,3 +219,29 @@ def test_flooding_reaches_exact_agreement_within_the_diameter() -> None:
             assert owner.max() > 0, "the farthest agent has not heard agent 0 yet"
     np.testing.assert_array_equal(owner, 0)
     np.testing.assert_array_equal(values, np.tile(values[0], (n, 1)))
+
+
+def test_secant_curvature_is_the_curvature_met_along_the_step_and_ignores_short_steps() -> None:
+    """On a quadratic J_i = ½ θᵀ H θ the secant of a step is exact: Δθᵀ Δg = Δθᵀ H Δθ. The estimate C grows by
+    κ = Δθᵀ H Δθ / Δθᵀ C Δθ where κ > 1 (capped at SECANT_GROWTH_MAX), is kept where κ ≤ 1, and a step shorter
+    than SECANT_MIN_STEP of the agent's longest of the cycle leaves it alone (its gradient change is then mostly
+    what the leader consensus moved, not curvature)."""
+    from formation_mpc.consensus import SECANT_GROWTH_MAX, SECANT_MIN_STEP, secant_curvature
+
+    rng = np.random.default_rng(3)
+    h = np.array([[4.0, 40.0, 1.0, 300.0], [0.5, 0.5, 0.5, 0.5], [1e5, 1e5, 1e5, 1e5]])  # diagonal H per agent
+    c = np.ones((3, 4))
+    d_theta = rng.normal(size=(3, 4))
+    d_grad = h * d_theta
+    den = (d_theta * c * d_theta).sum(axis=1)
+    kappa = (d_theta * h * d_theta).sum(axis=1) / den
+    out = secant_curvature(c, d_theta, d_grad, longest=den)
+    np.testing.assert_allclose(out[0], c[0] * kappa[0], rtol=1e-14)  # grown by the curvature met
+    np.testing.assert_array_equal(out[1], c[1])  # flatter than estimated: kept
+    np.testing.assert_allclose(out[2], c[2] * SECANT_GROWTH_MAX, rtol=1e-14)  # capped
+    # the same steps, each shorter than the guard's fraction of a longest step: nothing grows
+    short = secant_curvature(c, d_theta, d_grad, longest=den / (0.99 * SECANT_MIN_STEP) ** 2)
+    np.testing.assert_array_equal(short, c)
+    # at exactly the fraction it still counts
+    edge = secant_curvature(c, d_theta, d_grad, longest=den / SECANT_MIN_STEP**2)
+    np.testing.assert_allclose(edge[0], c[0] * kappa[0], rtol=1e-14)

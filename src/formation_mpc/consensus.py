@@ -89,8 +89,16 @@ def jacobi_steps(curvature: NDArray[np.float64], deg: ArrayLike, gains: PIGains)
 SECANT_GROWTH_MAX = 100.0
 
 
+#: A step counts in `secant_curvature` only if its length (in the estimate's metric) is at least this fraction of
+#: the agent's longest step of the cycle.
+SECANT_MIN_STEP = 0.1
+
+
 def secant_curvature(
-    curvature: NDArray[np.float64], d_theta: NDArray[np.float64], d_grad: NDArray[np.float64]
+    curvature: NDArray[np.float64],
+    d_theta: NDArray[np.float64],
+    d_grad: NDArray[np.float64],
+    longest: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Each agent's curvature estimate (N, 4) after its last step: scaled by the curvature met along the step.
 
@@ -102,10 +110,20 @@ def secant_curvature(
     that switches on during the rounds (measured: 20 → 376 in ω_l for one robot passing an obstacle), and the
     steps it sized then overshoot and circle. Along the step, not per component, so that a component that barely
     moved is not blamed for a gradient change the others caused. Needs nothing but the agent's own values.
+
+    longest: (N,) the largest Δθᵀ C Δθ of the agent's steps this cycle (this one included), or None. A step
+    shorter than `SECANT_MIN_STEP` of that length is not measured: ∇J_i also moves with the leader estimate,
+    which the consensus changes between rounds, and along a short step that change, not the curvature, makes
+    the ratio (measured: with such steps counted a graph range of 1.8 m gave 0.86 m of max formation error on
+    paper-line against 0.046 m, and 20 % one-sided message loss 2.0 m against 0.76 m; frozen cycles settle as
+    before).
     """
     den = (d_theta * curvature * d_theta).sum(axis=1)
     num = (d_theta * d_grad).sum(axis=1)
-    kappa = np.divide(num, den, out=np.zeros_like(num), where=den > 0.0)
+    ok = den > 0.0
+    if longest is not None:
+        ok &= den >= SECANT_MIN_STEP**2 * longest
+    kappa = np.divide(num, den, out=np.zeros_like(num), where=ok)
     return curvature * np.clip(kappa, 1.0, SECANT_GROWTH_MAX)[:, None]
 
 

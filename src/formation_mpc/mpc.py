@@ -144,8 +144,9 @@ Evaluate = Callable[[NDArray[np.float64], NDArray[np.float64]], tuple[NDArray[np
 @dataclass
 class Negotiation:
     """The values a team's rounds change: θ^i and z^i (N, 4), leader estimates (N, 3), flood owners (N,); under
-    the jacobi step rule also each agent's curvature estimate (N, 4) and its θ^i and ∇J_i at its last PI round
-    (None before the cycle's first)."""
+    the jacobi step rule also each agent's curvature estimate (N, 4), its θ^i and ∇J_i at its last PI round
+    (None before the cycle's first) and the longest of its steps this cycle (N,), Δθᵀ C Δθ (None before its
+    first step)."""
 
     theta: NDArray[np.float64]
     z: NDArray[np.float64]
@@ -154,6 +155,7 @@ class Negotiation:
     curvature: NDArray[np.float64] | None = None
     last_theta: NDArray[np.float64] | None = None
     last_grad: NDArray[np.float64] | None = None
+    longest: NDArray[np.float64] | None = None
 
     def rows(self, k: int) -> Negotiation:
         """A copy of the first k rows."""
@@ -162,7 +164,8 @@ class Negotiation:
             return None if a is None else a[:k].copy()
 
         return Negotiation(self.theta[:k].copy(), self.z[:k].copy(), self.leader[:k].copy(), self.owner[:k].copy(),
-                           cut(self.curvature), cut(self.last_theta), cut(self.last_grad))  # fmt: skip
+                           cut(self.curvature), cut(self.last_theta), cut(self.last_grad),
+                           cut(self.longest))  # fmt: skip
 
 
 def negotiation_round(
@@ -204,7 +207,10 @@ def negotiation_round(
             if state.curvature is None or cycle_deg is None:
                 raise ValueError("the jacobi step rule needs the cycle's curvature and degrees (begin_cycle)")
             if state.last_grad is not None and state.last_theta is not None:
-                state.curvature = secant_curvature(state.curvature, state.theta - state.last_theta, g - state.last_grad)
+                d_theta = state.theta - state.last_theta
+                den = (d_theta * state.curvature * d_theta).sum(axis=1)
+                state.longest = den if state.longest is None else np.maximum(state.longest, den)
+                state.curvature = secant_curvature(state.curvature, d_theta, g - state.last_grad, state.longest)
             state.last_theta, state.last_grad = state.theta.copy(), g.copy()
             steps = jacobi_steps(state.curvature, cycle_deg, st.gains)
         g = bound_gradient(g, st.gradient_clip)
@@ -314,7 +320,7 @@ class TeamMPC:
         self.last_problem = self.problem
         self.cycle_deg = np.array(np.broadcast_to(np.asarray(degree, dtype=np.int64), (n,)))
         self.state.curvature = st.curvature(self.problem, self.theta, self.leader_est)
-        self.state.last_theta = self.state.last_grad = None
+        self.state.last_theta = self.state.last_grad = self.state.longest = None
         self.bounds = self.cycle_bounds()
         self.state.owner = self.ids.copy()
         self.cost = float("nan")
@@ -415,7 +421,7 @@ class AgentMPC(TeamMPC):
             np.concatenate([mine.leader, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)]),
             np.concatenate([mine.owner, np.asarray(owners_nbrs, dtype=np.int64).reshape(k)]),
             pad(mine.curvature, 1.0), None if mine.last_theta is None else np.concatenate([mine.last_theta, th]),
-            pad(mine.last_grad, 0.0),
+            pad(mine.last_grad, 0.0), None if mine.longest is None else np.concatenate([mine.longest, np.zeros(k)]),
         )  # fmt: skip
         nbr = np.full((k + 1, max(k, 1)), -1, dtype=np.int64)
         nbr[0, :k] = np.arange(1, k + 1)
