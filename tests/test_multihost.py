@@ -153,3 +153,25 @@ def test_zenoh_config_modes_and_files(tmp_path: Path) -> None:
     f.write_text("{ mode: ")
     with pytest.raises(ValueError, match=r"--zenoh-config .* is not a readable Zenoh config"):
         zenoh_config(None, [], config_file=f)
+
+
+@pytest.mark.network
+def test_launch_on_another_address_binds_only_it_and_reproduces_simulate(tmp_path: Path) -> None:
+    """`launch --listen-host 127.0.0.2` (launch_zenoh host=...): every process listens on that address and not on
+    127.0.0.1, and the lock-step team it records equals `simulate` to 1e-9."""
+    from formation_mpc.runtime.launch import launch_zenoh
+
+    bound: list[tuple[bool, bool]] = []
+
+    def check(team) -> None:  # once before the start, then while the run goes
+        if not bound and team.start_time is not None:
+            bound.extend((_refused("127.0.0.1", p), not _refused("127.0.0.2", p)) for p in team.ports)
+
+    res = launch_zenoh("paper-line", OV, tmp_path, lockstep=True, pose_every=1, host="127.0.0.2", during=check,
+                       ready_timeout_s=120, timeout_s=120)  # fmt: skip
+    assert len(bound) == 3  # two nodes and the recorder
+    assert all(not_on_1 and on_2 for not_on_1, on_2 in bound), bound
+    ref = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV)))
+    assert res.result.poses.shape == ref.poses.shape == (201, 2, 3)
+    np.testing.assert_allclose(res.result.poses, ref.poses, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.result.theta, ref.theta, rtol=0, atol=1e-9)
