@@ -9,6 +9,7 @@ PIP := $(BIN)/python -m pip install -q --disable-pip-version-check
 BASE_STAMP := $(VENV)/.base-stamp
 TEST_STAMP := $(VENV)/.test-stamp
 BENCH_STAMP := $(VENV)/.bench-stamp
+DOCS_STAMP := $(VENV)/.docs-stamp
 export MPLBACKEND := Agg
 
 .PHONY: demo test lint bench setup dist docs clean
@@ -22,6 +23,10 @@ $(BASE_STAMP): pyproject.toml | $(BIN)/python
 
 $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	$(PIP) -e '.[test]'
+	touch $@
+
+$(DOCS_STAMP): pyproject.toml | $(BIN)/python
+	$(PIP) -e '.[docs]'
 	touch $@
 
 $(BENCH_STAMP): $(TEST_STAMP)
@@ -41,8 +46,8 @@ lint: $(TEST_STAMP)
 test: lint
 	$(BIN)/python -m pytest -q
 
-# the documentation site into site/ (the test suite builds it with --strict too)
-docs: $(TEST_STAMP)
+# the documentation site into site/ (the test suite builds it with --strict too); needs the docs extra only
+docs: $(DOCS_STAMP)
 	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict
 
 bench: $(BENCH_STAMP)
