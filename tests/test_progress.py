@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import formation_mpc
 from _pty import run_on_pty
 
@@ -164,3 +166,28 @@ def test_the_compile_check_covers_every_kernel_a_run_compiles() -> None:
     from formation_mpc.warmup import RUN_KERNELS
 
     assert proc.stdout.strip() == str(sorted(RUN_KERNELS))
+
+
+def test_launch_says_when_the_nodes_fell_behind_real_time() -> None:
+    """Wall-clock nodes on a busy computer start their cycles late and drop each other's messages as too old:
+    the launch says how late, how many were dropped and what to do (measured on this 2-core machine at a load
+    average of 22-32: `launch paper-line` fell 241.6 s behind, 36,852 stale messages, the recorder kept 0.3 s)."""
+    from formation_mpc.runtime.launch import realtime_report, realtime_warning
+
+    def node(start: float, walls: list[float], stale: int) -> list[dict]:
+        cycles = [{"event": "cycle", "cycle": c, "wall": w} for c, w in enumerate(walls)]
+        return [{"event": "start", "start_time": start}, *cycles, {"event": "done", "drops": {"stale": stale}}]
+
+    on_time = {0: node(100.0, [100.01, 100.41, 100.8], 0), 1: node(100.0, [100.0, 100.43, 100.82], 1)}
+    assert realtime_report(on_time, 0.4) == pytest.approx({"lag_s": 0.03, "stale": 1})
+    assert realtime_warning(realtime_report(on_time, 0.4), 0.4) is None
+    late = {**on_time, 2: node(100.0, [100.0, 101.5, 103.7], 40)}
+    report = realtime_report(late, 0.4)
+    assert report == pytest.approx({"lag_s": 2.9, "stale": 41})
+    line = realtime_warning(report, 0.4)
+    assert line is not None
+    assert "\n" not in line
+    assert "2.9 s behind real time" in line
+    assert "41 of their neighbours' messages" in line
+    assert "--lockstep" in line
+    assert realtime_report({0: [{"event": "start", "start_time": 5.0}]}, 0.4) == {"lag_s": 0.0, "stale": 0}

@@ -994,6 +994,12 @@ def _cmd_launch(args: argparse.Namespace) -> int:
               f"{'-' if heard is None else f't = {heard:.2f} s'}; its poses are left out of the formation error",
               file=sys.stderr)  # fmt: skip
     _warn_violations(s, "formation-mpc launch")
+    if args.transport == "zenoh" and not args.lockstep:
+        from formation_mpc.runtime.launch import realtime_report, realtime_warning
+
+        late = realtime_warning(realtime_report(res.events, scn.mpc.delta_execute), scn.mpc.delta_execute)
+        if late is not None:
+            print(f"formation-mpc launch: {late}", file=sys.stderr)
     if args.json:
         print(json.dumps(s))
         return 1 if res.dead else 0

@@ -111,6 +111,37 @@ def security_report(events: dict[int, list[dict]], recorder_gate: dict | None) -
     }
 
 
+def realtime_report(events: dict[int, list[dict]], delta_execute: float) -> dict[str, Any]:
+    """How far wall-clock nodes fell behind real time, from their event logs: cycle c of a node should start at
+    its start time + c δ_execute; `lag_s` is the largest delay of a cycle start over the nodes (0 when none was
+    late or no node logged a cycle), `stale` the neighbours' messages the nodes dropped as too old."""
+    lag = 0.0
+    stale = 0
+    for evs in events.values():
+        start = next((e.get("start_time") for e in evs if e.get("event") == "start"), None)
+        for e in evs:
+            if e.get("event") == "cycle" and start is not None and "wall" in e:
+                lag = max(lag, float(e["wall"]) - (float(start) + int(e["cycle"]) * delta_execute))
+            elif e.get("event") == "done":
+                stale += int((e.get("drops") or {}).get("stale", 0))
+    return {"lag_s": lag, "stale": stale}
+
+
+def realtime_warning(report: dict[str, Any], delta_execute: float) -> str | None:
+    """One line when the nodes fell more than a cycle behind real time (None otherwise): what happened, why it
+    matters and what to do."""
+    if report["lag_s"] <= delta_execute:
+        return None
+    import os
+
+    load = f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; " if hasattr(os, "getloadavg") else ""
+    return (
+        f"warning: the nodes fell up to {report['lag_s']:.1f} s behind real time ({load}a cycle is "
+        f"{delta_execute:g} s) and dropped {report['stale']} of their neighbours' messages as too old, so this "
+        "run is not what the team does in real time: stop other work, run fewer robots, or use --lockstep"
+    )
+
+
 def _setup(scenario: str, overrides: list[str], duration: float | None, lockstep: bool) -> tuple[Any, TeamSetup]:
     """The scenario and its task, checked for the runtime before anything starts (one-line ValueError)."""
     scn = load_scenario(scenario, list(overrides) + ([f"world.duration={duration}"] if duration else []))
