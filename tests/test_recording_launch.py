@@ -170,3 +170,49 @@ def test_a_dead_node_is_reported_and_left_out_of_the_formation_error(tmp_path: P
         np.testing.assert_array_equal(result.poses[-1, 1], result.poses[-20, 1])
     finally:
         _cleanup(launcher, out)
+
+
+def test_the_recorder_keeps_poses_of_nodes_behind_real_time() -> None:
+    """Wall-clock nodes on a busy computer fall behind real time; the recorder still files their POSEs (signed,
+    in sequence) as long as they belong to the run, and drops only replays and messages older than the run."""
+    from formation_mpc.runtime.messages import Drop, PoseMessage, encode, team_id
+    from formation_mpc.runtime.recorder import Recorder
+    from formation_mpc.scenario import load_scenario
+    from formation_mpc.setup import TeamSetup
+
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["agents.count=2", "formation.count=2",
+                                                                 "world.duration=10"]))  # fmt: skip
+    key = bytes(range(32))
+
+    class Wire:
+        def __init__(self) -> None:
+            self.inbox: list[bytes] = []
+
+        def receive(self) -> list[bytes]:
+            out, self.inbox = self.inbox, []
+            return out
+
+        def alive_peers(self) -> set[int]:
+            return {0, 1}
+
+        def publish_round(self, data: bytes) -> None:
+            pass
+
+    wire = Wire()
+    clock = [1000.0]
+    rec = Recorder(setup, wire, key, "team", lockstep=False, start_time=1000.0, clock=lambda: clock[0])
+    team = team_id("team")
+
+    def pose(sender: int, seq: int, t: float) -> bytes:
+        return encode(PoseMessage(team, sender, seq, t, (t, float(sender), 0.0), (0.5, 0.0)), key)
+
+    clock[0] = 1000.0 + 9.0  # 9 s into the run: node 0 is 8 s behind (measured: up to 241 s at a load of 32)
+    wire.inbox = [pose(0, 1, 1.0), pose(1, 1, 8.9), pose(0, 1, 1.0)]
+    rec.pump()
+    assert sorted(rec.poses) == [100, 890]
+    assert rec.poses[100][0][0] == (1.0, 0.0, 0.0)
+    assert rec.decoder.drops[Drop.REPLAY] == 1
+    clock[0] = 1000.0 + 40.0  # a message from before the run's 10 s plus four cycles is stale
+    wire.inbox = [pose(1, 2, 9.0)]
+    rec.pump()
+    assert rec.decoder.drops[Drop.STALE] == 1

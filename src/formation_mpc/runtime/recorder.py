@@ -61,7 +61,11 @@ class Recorder:
         self.start_time = start_time
         self.clock = clock
         self.grace_s = 0.1 * setup.mpc.delta_execute if grace_s is None else grace_s
-        self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=4.0)
+        # A recorder keeps what the nodes sent however late it comes (nodes on a busy computer fall behind real
+        # time): messages are authenticated and replay-checked by sequence number, so only one older than the run
+        # itself is stale.
+        cycles = math.ceil(setup.duration / setup.mpc.delta_execute - 1e-9)
+        self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=cycles + 4.0)
         self.broadcaster = GoalBroadcaster(setup, transport, key, team)
         self.expected = set(range(setup.n_agents))
         self.poses: dict[int, dict[int, tuple[tuple[float, ...], tuple[float, ...]]]] = {}  # step → agent → (p, u)
