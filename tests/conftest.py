@@ -3,14 +3,45 @@
 Tests marked `network` start several processes that talk over Zenoh on loopback and wait on each other in wall
 time; on a 2-core machine a busy neighbour process can delay one past a deadline. Those tests are rerun up to
 twice (pytest-rerunfailures) before they count as failed; a real regression fails all three runs.
+
+The fixture `builtin_run` runs each built-in scenario's whole path once per session for the tests that need it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
 import pytest
+
+if TYPE_CHECKING:
+    from formation_mpc.result import RunResult
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         if item.get_closest_marker("network") is not None and item.get_closest_marker("flaky") is None:
             item.add_marker(pytest.mark.flaky(reruns=2, reruns_delay=2))
+
+
+@pytest.fixture(scope="session")
+def builtin_run() -> Callable[[str], RunResult]:
+    """builtin_run(name): `simulate` of the built-in scenario `name` at its shipped settings (the whole path,
+    ~50 s simulated), run once per session and shared by the tests that assert different things about it
+    (simulate is deterministic: tests/test_determinism.py). Its arrays are read-only, so that no test can change
+    what another one sees."""
+    from formation_mpc.scenario import load_scenario
+    from formation_mpc.setup import TeamSetup
+    from formation_mpc.sim import simulate
+
+    runs: dict[str, RunResult] = {}
+
+    def run(name: str) -> RunResult:
+        if name not in runs:
+            result = simulate(TeamSetup.from_scenario(load_scenario(name, [])))
+            for value in result.arrays().values():
+                value.flags.writeable = False
+            runs[name] = result
+        return runs[name]
+
+    return run

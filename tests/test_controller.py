@@ -40,9 +40,10 @@ def _assert_same_run(a: RunResult, b: RunResult) -> None:
         np.testing.assert_array_equal(value, b.arrays()[key], err_msg=key)
 
 
-def _check_equal(overrides: list[str]) -> RunResult:
+def _check_equal(overrides: list[str], ref: RunResult | None = None) -> RunResult:
+    """ref: simulate's run of these overrides, when the caller has it."""
     setup = TeamSetup.from_scenario(load_scenario("paper-line", overrides))
-    ref = simulate(setup)
+    ref = simulate(setup) if ref is None else ref
     spread = simulate(setup, rounds_per_step=3)  # 40 rounds over 14 of the 40 steps of a cycle
     one = simulate(setup, rounds_per_step=1)
     _assert_same_run(ref, spread)
@@ -66,8 +67,8 @@ def test_simulate_equals_a_hand_loop_with_drops_and_flooding() -> None:
 
 
 @pytest.mark.slow
-def test_simulate_equals_a_hand_loop_and_spread_rounds_over_the_whole_paper_line() -> None:
-    ref = _check_equal([])
+def test_simulate_equals_a_hand_loop_and_spread_rounds_over_the_whole_paper_line(builtin_run) -> None:
+    ref = _check_equal([], builtin_run("paper-line"))
     assert ref.reached
 
 

@@ -132,12 +132,12 @@ def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_opti
 
 
 @pytest.mark.slow
-def test_headline_claim_all_ones_beats_leader_only_and_both_reach() -> None:
+def test_headline_claim_all_ones_beats_leader_only_and_both_reach(builtin_run) -> None:
     # measured (built-ins): line mean 0.0579 → 0.0037 m, max 1.54 → 0.069 m; GT 0.0288 → 0.0055, 0.81 → 0.035
     leader_only = ["mpc.weights.obstacle=0", "mpc.weights.scale=0", "mpc.weights.formation=0"]
     for name in ("paper-line", "paper-gt"):
         lo = summarize(simulate(TeamSetup.from_scenario(load_scenario(name, leader_only))))
-        ones = summarize(simulate(TeamSetup.from_scenario(load_scenario(name, []))))
+        ones = summarize(builtin_run(name))
         assert lo["final_waypoint_reached"]
         assert ones["final_waypoint_reached"]
         assert ones["formation_mean_distance_m"] < lo["formation_mean_distance_m"]
@@ -145,12 +145,12 @@ def test_headline_claim_all_ones_beats_leader_only_and_both_reach() -> None:
 
 
 @pytest.mark.slow
-def test_centralized_optimizer_reaches_the_last_waypoint_as_well_as_the_distributed_one() -> None:
+def test_centralized_optimizer_reaches_the_last_waypoint_as_well_as_the_distributed_one(builtin_run) -> None:
     # measured: line mean 0.0013 m (distributed 0.0033), max 0.080 m (0.058); GT mean 0.0049 (0.0056)
     for name in ("paper-line", "paper-gt"):
         scn = load_scenario(name, [])
         central = summarize(simulate(TeamSetup.from_scenario(scn, optimizer="centralized")))
-        distributed = summarize(simulate(TeamSetup.from_scenario(scn)))
+        distributed = summarize(builtin_run(name))
         assert central["final_waypoint_reached"]
         assert central["formation_mean_distance_m"] <= 1.1 * distributed["formation_mean_distance_m"]
 

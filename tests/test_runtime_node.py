@@ -172,7 +172,7 @@ REALTIME_LOAD = (
 
 @pytest.mark.network
 @pytest.mark.xfail(reason=REALTIME_LOAD, strict=False)
-def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_path: Path) -> None:
+def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_path: Path, builtin_run) -> None:
     """`paper-line` as built in, the whole ~50 s path, 7 processes in wall-clock time: the last waypoint is
     reached; the mean formation error is within ε/2 = 0.05 m of the simulator's, and the θ disagreement at
     every switch below 0.05. Why not equal: on 2 shared cores some neighbour messages miss their round deadline
@@ -182,7 +182,7 @@ def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_p
     res = launch_zenoh("paper-line", [], tmp_path, ready_timeout_s=90, timeout_s=150)
     from formation_mpc.io import summarize
 
-    ref = summarize(_ref())
+    ref = summarize(builtin_run("paper-line"))
     s = res.summary
     assert s["final_waypoint_reached"]
     assert ref["final_waypoint_reached"]
@@ -293,12 +293,14 @@ def test_nodes_honour_the_scenarios_drop_probability(tmp_path: Path) -> None:
 
 @pytest.mark.network
 @pytest.mark.slow
-def test_zenoh_lockstep_seven_processes_reproduce_simulate_bitwise_over_the_whole_path(tmp_path: Path) -> None:
+def test_zenoh_lockstep_seven_processes_reproduce_simulate_bitwise_over_the_whole_path(
+    tmp_path: Path, builtin_run
+) -> None:
     """paper-line as built in, its 7 robots as 7 node processes over Zenoh in lock-step, the whole path: all
     four gates and waypoints (146 cycles, ~58 s), links that come and go as the line bends, shrinks and turns:
     bitwise `simulate` (~80 s on 2 cores at a load average of 5)."""
     res = launch_zenoh("paper-line", [], tmp_path, lockstep=True, pose_every=1, ready_timeout_s=120, timeout_s=900)
-    got, ref = res.result, _ref()
+    got, ref = res.result, builtin_run("paper-line")
     assert res.heard.all()
     assert got.poses.shape == ref.poses.shape
     assert ref.reached

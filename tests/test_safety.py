@@ -175,14 +175,14 @@ CASES = {"paper-line": ("paper-line", []), "paper-gt": ("paper-gt", []), "wedge"
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
-def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str) -> None:
+def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str, builtin_run) -> None:
     """Closest pair off → on [m] (D), formation error mean off → on [m], measured: paper-line 0.208 → 0.208 (0.1),
     0.0031 → 0.0031; paper-gt 0.091 → 0.106 (0.1), 0.0050 → 0.0048; wedge 0.153 → 0.218 (0.16), 0.0061 → 0.0056;
     pair 0.283 → 0.332 (0.3); the pair's fitted formation error is 0 by construction, and its distance to the
     commanded points grows 0.011 → 0.098 m (it trails them through the gate to keep 0.3 m): not compared."""
     name, overrides = CASES[case]
     scn = load_scenario(name, overrides)
-    on = simulate(scn)
+    on = builtin_run(name) if not overrides else simulate(scn)
     off = simulate(load_scenario(name, [*overrides, "safety.enabled=false"]))
     d = scn.safety.distance
     assert on.reached

@@ -51,9 +51,9 @@ def test_every_builtin_runs_a_few_cycles_with_finite_values(name: str) -> None:
 
 
 @pytest.mark.slow
-def test_paper_line_holds_agreement_avoids_obstacles_and_reaches_last_waypoint() -> None:
+def test_paper_line_holds_agreement_avoids_obstacles_and_reaches_last_waypoint(builtin_run) -> None:
     setup = _setup("paper-line")
-    r = simulate(setup)
+    r = builtin_run("paper-line")
     assert r.reached, "the last waypoint is reached"
     assert r.time[-1] < setup.duration
     assert np.all(r.theta_spread < 1e-3), f"max θ disagreement at a switch {r.theta_spread.max(axis=0)}"
