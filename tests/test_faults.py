@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from formation_mpc.errors import ScenarioError, UsageError
+from formation_mpc.result import RunResult
 from formation_mpc.runtime.launch import run_inproc
 from formation_mpc.scenario import load_scenario
 from formation_mpc.setup import TeamSetup
@@ -151,12 +152,18 @@ def got_heard(got) -> np.ndarray:
     return np.isfinite(got.inputs[:-1, :, 0])
 
 
-def test_inproc_lockstep_nodes_follow_the_faults_like_the_simulator(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def faults_ref() -> RunResult:
+    """`simulate` of OV: what the in-process and the Zenoh lock-step nodes are compared with (one run for both)."""
+    return simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV)))
+
+
+def test_inproc_lockstep_nodes_follow_the_faults_like_the_simulator(tmp_path: Path, faults_ref: RunResult) -> None:
     """The same faults in lock-step nodes: node 2 stops at 1.2 s and a fresh node 2 (zero state, its robot where
     it stood) rejoins at 2.8 s from node 0's SWITCH report; node 5 stops at 1.6 s. Poses, inputs, θ, leader
     estimates, spreads and waypoints bitwise equal to `simulate`."""
     res = run_inproc("paper-line", OV, tmp_path, lockstep=True, pose_every=1, timeout_s=300)
-    ref = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV)))
+    ref = faults_ref
     got = res.result
     assert ref.theta.shape[0] == 15
     _compare(got, ref, (2.8, 3.2))
@@ -193,7 +200,7 @@ def test_faults_need_simulated_time(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.network
-def test_zenoh_lockstep_processes_follow_the_faults_like_the_simulator(tmp_path: Path) -> None:
+def test_zenoh_lockstep_processes_follow_the_faults_like_the_simulator(tmp_path: Path, faults_ref: RunResult) -> None:
     """The same faults over Zenoh: node processes 2 and 5 exit at their kills, the launcher starts a fresh
     `node --lockstep --rejoin --rejoin-cycle 7` for robot 2 from the pose where it stood; survivors repeat their
     SWITCH report and cycle-start POSE (the recorder its GOAL) while they wait for it, since the new process may
@@ -201,7 +208,7 @@ def test_zenoh_lockstep_processes_follow_the_faults_like_the_simulator(tmp_path:
     from formation_mpc.runtime.launch import launch_zenoh, read_events
 
     res = launch_zenoh("paper-line", OV, tmp_path, lockstep=True, pose_every=1, ready_timeout_s=120, timeout_s=300)
-    ref = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV)))
+    ref = faults_ref
     _compare(res.result, ref, (2.8, 3.2))
     assert sum(res.recorder_drops.values()) == 0
     first = read_events(tmp_path / "nodes" / "node-2.jsonl")
@@ -212,11 +219,11 @@ def test_zenoh_lockstep_processes_follow_the_faults_like_the_simulator(tmp_path:
 
 
 @pytest.mark.slow
-def test_inproc_lockstep_nodes_equal_simulate_bitwise_over_the_whole_paper_line(tmp_path: Path) -> None:
+def test_inproc_lockstep_nodes_equal_simulate_bitwise_over_the_whole_paper_line(tmp_path: Path, builtin_run) -> None:
     """The built-in paper-line to its last waypoint (~50 s, ~125 cycles, 4 waypoints, obstacle gates A and B):
     7 lock-step nodes on the in-process bus == `simulate`, bitwise (~70 s on this machine)."""
     res = run_inproc("paper-line", [], tmp_path, lockstep=True, pose_every=1, timeout_s=600)
-    ref = simulate(TeamSetup.from_scenario(load_scenario("paper-line")))
+    ref = builtin_run("paper-line")
     got = res.result
     assert ref.reached
     assert got.reached

@@ -94,13 +94,13 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
     s = res.summary
     assert s["final_waypoint_reached"]
     r = res.result
-    ref = summarize(simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV8))))
+    sim = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV8)))
+    ref = summarize(sim)
     # from the kill until the first node stopped (nodes stop at the cycle they learn the last waypoint was reached)
     # (its last cycle excluded: there the robots stop, each at its own step)
     t_end = (min(_first(res.events[i], event="done")["cycle"] for i in SURVIVORS) - 1) * 0.4  # type: ignore[index]
     after = (r.time >= KILL_AT_S + 0.5) & (r.time <= t_end)
     assert np.ptp(r.time[after]) > 10.0  # most of the run is compared (2.5 s .. ~18 s)
-    sim = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV8)))
     sim_max = formation_error(sim.poses[:, SURVIVORS, :2], sim.tau[SURVIVORS]).max_distance.max()
     fe = formation_error(r.poses[after][:, SURVIVORS, :2], r.tau[SURVIVORS], times=r.time[after]).summary()
     print(f"\nsurvivors' formation error after the kill: mean {fe['mean_distance']:.4f} m, max "
