@@ -14,7 +14,7 @@ import pytest
 from formation_mpc import load_scenario, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = (("paper-line", ["world.duration=5"]), ("paper-gt", ["world.duration=5"]))
+SCENARIOS = (("paper-line", ["world.duration=2"]), ("paper-gt", ["world.duration=2"]))
 _CHILD = """
 import sys
 import numpy as np
@@ -37,7 +37,8 @@ def _child(out: Path, cache: Path) -> dict[str, np.ndarray]:
 @pytest.mark.slow
 def test_first_run_on_a_machine_equals_every_later_run_and_this_process(tmp_path: Path) -> None:
     """A process with an empty kernel cache compiles everything itself (and fills the cache); a second one loads
-    the cache; this test process has whatever it had. paper-line and paper-gt, 5 s each: bitwise equal poses."""
+    the cache; this test process has whatever it had. paper-line and paper-gt, 2 s (5 cycles) each: bitwise equal
+    poses (every kernel runs in the first cycle; a longer run only repeats them)."""
     cache = tmp_path / "numba-cache"
     cold = _child(tmp_path / "cold.npz", cache)
     assert any(cache.rglob("*.nbc")), "the first process wrote no kernel cache"
