@@ -1,4 +1,5 @@
-"""`formation-mpc analyze heading` and the Sec. II part of `formation-mpc demo`."""
+"""`formation-mpc analyze heading`. The Sec. II part of `formation-mpc demo` (`demo.section_two`: Fig. 2 and the
+tracking example) is tested with the demo itself in tests/test_cli_run.py, which runs it once."""
 
 from __future__ import annotations
 
@@ -99,21 +100,3 @@ def test_help_exits_0_and_missing_command_exits_2(capsys):
     assert "analyze" in capsys.readouterr().out
     assert main([]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
-
-
-def test_demo_section_two_writes_figures_and_summary(tmp_path):
-    from formation_mpc.demo import section_two
-
-    section_two(tmp_path)
-    names = {p.name for p in tmp_path.iterdir()}
-    assert {"heading_omega_fd_5.png", "heading_omega_fd_100.png", "tracking_arc.png", "summary.json"} <= names
-    for png in tmp_path.glob("*.png"):
-        assert png.read_bytes().startswith(PNG_MAGIC)
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert [h["omega_fd"] for h in summary["heading"]] == [5.0, 100.0]
-    assert summary["heading"][0]["unstable_equilibrium"] == pytest.approx(-math.pi / 2)
-    track = summary["tracking"]
-    assert track["initial_position_error_m"] > 1.0
-    assert track["final_position_error_m"] < 1e-6
-    assert track["max_abs_v"] <= track["limits"]["v_max"]
-    assert track["max_abs_omega"] <= track["limits"]["omega_max"]

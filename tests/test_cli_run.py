@@ -4,6 +4,7 @@ never silently reused, run.json says what made the run, and the help a user read
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 from pathlib import Path
 
@@ -158,6 +159,8 @@ def test_what_commands_print_fits_100_columns(tmp_path: Path, capsys: pytest.Cap
 
 
 def test_demo_is_the_papers_experiment_and_section_two(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The four trials with their figures and table, and Sec. II (`demo.section_two`, run once here for the
+    whole suite): Fig. 2 for both ω_fd and the tracking example, figures and summary.json."""
     out = tmp_path / "demo"
     assert main(["demo", "--duration", "0.4", "--out", str(out)]) == 0
     with (out / "results.csv").open() as f:
@@ -165,10 +168,20 @@ def test_demo_is_the_papers_experiment_and_section_two(tmp_path: Path, capsys: p
     for formation in ("paper-line", "paper-gt"):
         assert (out / formation / "figures" / "fig4_row.png").is_file()
         assert (out / formation / "figures" / "snapshots.png").is_file()
-    sec2 = json.loads((out / "section2" / "summary.json").read_text())
-    assert [h["omega_fd"] for h in sec2["heading"]] == [5.0, 100.0]
-    assert (out / "section2" / "heading_omega_fd_5.png").is_file()
     assert "wrote 4 files into" in capsys.readouterr().out
+    sec2_dir = out / "section2"
+    names = {p.name for p in sec2_dir.iterdir()}
+    assert {"heading_omega_fd_5.png", "heading_omega_fd_100.png", "tracking_arc.png", "summary.json"} <= names
+    for png in sec2_dir.glob("*.png"):
+        assert png.read_bytes().startswith(b"\x89PNG\r\n\x1a\n")
+    sec2 = json.loads((sec2_dir / "summary.json").read_text())
+    assert [h["omega_fd"] for h in sec2["heading"]] == [5.0, 100.0]
+    assert sec2["heading"][0]["unstable_equilibrium"] == pytest.approx(-math.pi / 2)
+    track = sec2["tracking"]
+    assert track["initial_position_error_m"] > 1.0
+    assert track["final_position_error_m"] < 1e-6
+    assert track["max_abs_v"] <= track["limits"]["v_max"]
+    assert track["max_abs_omega"] <= track["limits"]["omega_max"]
 
 
 def test_check_optimality_flag_reports_the_gap(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
