@@ -196,17 +196,20 @@ def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str, 
 
 
 def test_nodes_keep_the_distance_with_the_poses_they_hear(tmp_path) -> None:
-    """Two robots whose desired points are each other's start (they must cross): lock-step nodes, POSE every step,
-    filter on the poses they heard; without the filter they touch (measured 0.0002 m)."""
+    """Two robots whose desired points are each other's start (they must cross): lock-step nodes, POSE every step.
+    Before its filter of step k a node waits for the others' POSE of step k − 1 and moves it on by the input it
+    carries with the robot's plant: the others' poses at k, what the simulator's filter takes. So the nodes' run is
+    `simulate`'s, bitwise, and keeps the distance (measured closest pair 0.100001 m, D = 0.1 m; without the filter
+    they touch: 0.0002 m)."""
     from formation_mpc.runtime.launch import run_inproc
 
     swap = ["formation.shape=offsets", "formation.count=2", "formation.offsets=[[0.0, 0.3], [0.0, -0.3]]",
             "agents.count=2", "agents.initial=[[0.0, -0.3, 0.0], [0.0, 0.3, 0.0]]", "world.duration=4",
             "waypoints.points=[[7.0, 0.0]]", "obstacles=[]"]  # fmt: skip
     d = load_scenario("paper-line", swap).safety.distance
-    res = run_inproc("paper-line", swap, tmp_path / "nodes", lockstep=True, pose_every=1, timeout_s=120)
-    # a node filters on the last POSE it heard, moved on by the sender's last command: when the thread that sends
-    # this step's POSE is later than the reader, it is a step old. Measured closest: 0.100001 m and 0.0989 m
-    # (two runs; POSE every 10 steps: 0.0926 m), so the bound is 0.9 d, not d
-    assert res.result.min_separation.min() >= 0.9 * d
+    got = run_inproc("paper-line", swap, tmp_path / "nodes", lockstep=True, pose_every=1, timeout_s=120).result
+    ref = simulate(load_scenario("paper-line", swap))
+    np.testing.assert_array_equal(got.poses, ref.poses)
+    np.testing.assert_array_equal(got.inputs[:-1], ref.inputs[:-1])
+    assert got.min_separation.min() >= d
     assert simulate(load_scenario("paper-line", [*swap, "safety.enabled=false"])).min_separation.min() < 0.01

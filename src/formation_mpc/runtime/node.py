@@ -13,6 +13,9 @@ controller's code for one row): the node moves messages, the controller does the
    id order (`RobotController.hear`: the round on its local team);
 4. at every plant step applies the controller's command for the measured pose (`robot.apply(v, ω)`) until t_0,
    switches, publishes SWITCH, and takes the goal of the next cycle from the goal broadcaster's GOAL message.
+   With the safety filter on, the command is filtered against the others' poses: in wall-clock mode those of
+   the POSE messages heard so far (`_heard_poses`), in lock-step mode those at this step, after waiting for the
+   others' POSE of the previous POSE step (`_lockstep_poses`).
 
 In lock-step mode the team of each cycle is the scenario's fault schedule (`TeamSetup.alive_in`), the same for
 every node: a node stops before a cycle it is killed in, and a restarted one adopts the SWITCH report of the
@@ -215,6 +218,10 @@ class Node:
         self.log = log or (lambda event: None)
         self.poses: dict[int, PoseMessage] = {}
         self.cycle_poses: dict[tuple[int, int], PoseMessage] = {}  # (sender, plant step) at cycle starts
+        # lock-step with the safety filter on: sender → plant step → POSE (`_lockstep_poses`), and the plant each
+        # robot of the scenario moves by (`plant.default_plant` of its limits), to move a POSE on to a later step
+        self.step_poses: dict[int, dict[int, PoseMessage]] = {}
+        self._plants: dict[int, Plant] = {}
         self.rounds: dict[tuple[int, int], dict[int, RoundMessage]] = {}
         self.switches: dict[int, SwitchMessage] = {}
         self.goal = GoalMessage(self.team, BROADCASTER_ID, 0, 0.0, 0, 0, False)
@@ -232,6 +239,8 @@ class Node:
         self._repeating = False
         self._last_switch: SwitchMessage | None = None
         self._start_pose: PoseMessage | None = None
+        self._last_pose: PoseMessage | None = None
+        self._before_start: PoseMessage | None = None  # the last POSE published before the cycle-start one
         self._last_round: RoundMessage | None = None
         self._repeat_at = 0.0
 
@@ -273,6 +282,8 @@ class Node:
                     k = round(msg.time / self.setup.plant_dt)
                     if self.lockstep and k % self.spc == 0 and k >= self.cycle * self.spc:
                         self.cycle_poses[(msg.sender, k)] = msg
+                    if self.lockstep and self.setup.safety is not None:
+                        self._file_step_pose(msg.sender, k, msg)
             elif isinstance(msg, SwitchMessage):
                 if msg.sender < self.setup.n_agents:
                     self.switches[msg.sender] = msg
@@ -313,7 +324,9 @@ class Node:
         msg = PoseMessage(self.team, self.i, self.seq.next(), t, tuple(pose), tuple(u))
         self.transport.publish_pose(encode(msg, self.key))
         if t == self.setup.cycle_start(self.cycle):
+            self._before_start = self._last_pose
             self._start_pose = msg
+        self._last_pose = msg
         if self.log_poses:
             self.log({"event": "pose", "t": t, "pose": [float(v) for v in pose], "wall": self.clock()})
 
@@ -444,7 +457,8 @@ class Node:
 
     def _repeat(self) -> None:
         """Lock-step: publish the last SWITCH report, this cycle's last ROUND and the POSE of the cycle start again
-        (fresh sequence numbers; at most every 0.25 s). A restarted process may have subscribed after they were
+        (fresh sequence numbers; at most every 0.25 s), and with the safety filter on the POSE before it (the one
+        the filter of the cycle's first step waits for). A restarted process may have subscribed after they were
         sent, and the team cannot finish the cycle without it; receivers file repeats like the original."""
         if time.monotonic() < self._repeat_at:
             return
@@ -453,6 +467,8 @@ class Node:
             self.transport.publish_round(encode(dataclasses.replace(self._last_switch, seq=self.seq.next()), self.key))
         if self._last_round is not None and self._last_round.cycle == self.cycle:
             self.transport.publish_round(encode(dataclasses.replace(self._last_round, seq=self.seq.next()), self.key))
+        if self._before_start is not None and self.setup.safety is not None:
+            self.transport.publish_pose(encode(dataclasses.replace(self._before_start, seq=self.seq.next()), self.key))
         if self._start_pose is not None:
             self.transport.publish_pose(encode(dataclasses.replace(self._start_pose, seq=self.seq.next()), self.key))
 
@@ -553,9 +569,13 @@ class Node:
             if self.paced:
                 self._sleep_until(tk)
             pose = self.robot.pose()
-            if su.safety is not None:
+            heard = None
+            if su.safety is not None and self.lockstep:
+                heard = self._lockstep_poses(k0 + k, tk)  # the others' poses at this step, as the simulator's
+            elif su.safety is not None:
                 self.pump(tk)  # the peers' latest POSE messages, for the safety filter
-            self.u = self.controller.command(tk, pose, self._heard_poses(tk))
+                heard = self._heard_poses(tk)
+            self.u = self.controller.command(tk, pose, heard)
             self.robot.apply(float(self.u[0]), float(self.u[1]))
             if (k0 + k) % self.pose_every == 0:
                 # stamped with the plant time of the sample (the team clock it belongs to), not the send time:
@@ -564,10 +584,10 @@ class Node:
         return max(step, to)
 
     def _heard_poses(self, t: float) -> NDArray[np.float64] | None:
-        """The poses (K, 3) at t of the peers whose POSE this node has heard, for the safety filter: each latest
-        POSE moved on the arc of the command it carries, for its age up to one cycle (a robot whose messages
-        stopped is taken where that put it; one ahead of t where it was); None with the filter off or nobody
-        heard."""
+        """Wall-clock mode: the poses (K, 3) at t of the peers whose POSE this node has heard, for the safety
+        filter: each latest POSE moved on the arc of the command it carries, for its age up to one cycle (a robot
+        whose messages stopped is taken where that put it; one ahead of t where it was); None with the filter off
+        or nobody heard."""
         if self.setup.safety is None:
             return None
         msgs = [m for j, m in self.poses.items() if j != self.i]
@@ -576,6 +596,64 @@ class Node:
         cycle = self.setup.mpc.delta_execute
         age = np.array([min(t - m.time, cycle) for m in msgs])
         return extrapolate([m.pose for m in msgs], [m.inputs for m in msgs], age)
+
+    def _file_step_pose(self, j: int, k: int, msg: PoseMessage) -> None:
+        """Lock-step, safety filter on: keep robot j's POSE of plant step k (the last two cycles of each sender)."""
+        by_step = self.step_poses.setdefault(j, {})
+        by_step[k] = msg
+        if len(by_step) > 4 * self.spc:
+            newest = max(by_step)
+            for old in [s for s in by_step if s < newest - 2 * self.spc]:
+                del by_step[old]
+
+    def _lockstep_poses(self, g: int, t: float) -> NDArray[np.float64] | None:
+        """Lock-step: the poses (N − 1, 3) of the other robots at plant step g (time t), for the safety filter.
+
+        A POSE carries the input applied from its step on, so a robot sends its POSE of step g only after its
+        filter of step g: the filter of step g waits (bounded by wait_s, as every lock-step wait) for the POSE of
+        s, the last POSE step before g (g − 1 with pose_every 1), from every robot that runs at s (the fault
+        schedule), and moves each on by its input with the robot's plant (`plant.default_plant`, what moves a
+        simulated robot) for the g − s steps: with pose_every 1 exactly the poses at g the simulator's filter
+        takes. A robot that does not run at s stands where its last run ended (its last POSE moved on to that
+        step); one never heard is left out (a restarted process hears no POSE of a robot killed before it
+        started). At the team's first step: the scenario's initial poses."""
+        su, n = self.setup, self.setup.n_agents
+        others = [j for j in range(n) if j != self.i]
+        if not others:
+            return None
+        if g == 0:
+            return np.array(su.poses0[others], dtype=float)
+        s = (g - 1) // self.pose_every * self.pose_every
+        running = su.alive_in(s // self.spc)
+        due = [j for j in others if running[j]]
+        missing = lambda: [j for j in due if s not in self.step_poses.get(j, {})]  # noqa: E731
+        self._wait(lambda: not missing(), t, None, f"POSE of step {s}", missing)
+        out = []
+        for j in others:
+            by_step = self.step_poses.get(j, {})
+            if running[j]:
+                k, end = s, g
+            else:  # stopped since the start of its run of dead cycles
+                c = s // self.spc
+                while c > 0 and not su.alive_in(c - 1)[j]:
+                    c -= 1
+                end = c * self.spc
+                k = max((h for h in by_step if h <= end), default=-1)
+                if k < 0:
+                    if end == 0:
+                        out.append(np.array(su.poses0[j], dtype=float))
+                    continue
+            m = by_step[k]
+            pose = np.array(m.pose, dtype=float)
+            if end > k:
+                pose = self._plant(j).step(pose[None], np.array([m.inputs], dtype=float), (end - k) * su.plant_dt)[0]
+            out.append(pose)
+        return np.array(out, dtype=float).reshape(-1, 3) if out else None
+
+    def _plant(self, j: int) -> Plant:
+        if j not in self._plants:
+            self._plants[j] = default_plant(self.setup.limits[j : j + 1])
+        return self._plants[j]
 
     def _sleep_until(self, t_team: float) -> None:
         assert self.start_time is not None
