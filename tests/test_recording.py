@@ -72,7 +72,7 @@ def test_sigkill_of_run_at_random_times_leaves_a_partial_run(tmp_path: Path) -> 
     rng = random.Random(1)
     # a waypoint the team cannot reach in 400 s, so a run lasts seconds of wall time however fast the machine
     far = "waypoints.points=[[400.0, 0.0]]"
-    ref = simulate(load_scenario("paper-line", ["agents.count=3", "formation.count=3", "world.duration=400", far]))
+    killed = []
     for k in range(3):
         out = tmp_path / f"run{k}"
         proc = subprocess.Popen(_run_cmd(out, 400.0, "--set", far), env=_env(), stdout=subprocess.DEVNULL,
@@ -88,7 +88,15 @@ def test_sigkill_of_run_at_random_times_leaves_a_partial_run(tmp_path: Path) -> 
                 proc.wait(timeout=10)
         summary = _check_loads(out)
         assert summary["partial"] is True
-        result = RunResult.load(out)
+        killed.append(RunResult.load(out))
+    # the uninterrupted simulation up to two cycles past the longest prefix: a run's steps do not depend on its
+    # duration (measured: the 4.4 s and 40 s runs are bitwise prefixes of the 400 s one, whose 1000 cycles took
+    # 65 CPU-s; the runs were killed 0-11 s into their simulated time at a load average of 4)
+    until = 0.4 * (int(max(r.time[-1] for r in killed) / 0.4) + 2)
+    ref = simulate(
+        load_scenario("paper-line", ["agents.count=3", "formation.count=3", f"world.duration={until:g}", far])
+    )
+    for result in killed:
         t = result.time.shape[0]
         assert t < ref.time.shape[0]
         np.testing.assert_array_equal(result.poses, ref.poses[:t])
