@@ -164,9 +164,10 @@ def _done(res, i: int) -> dict:
 #: Why the whole-path wall-clock test may fail (it still runs and reports).
 REALTIME_LOAD = (
     "wall-clock nodes on 2 shared cores miss 3-20 % of their neighbours' round messages (one-sided, bursty); "
-    "with the curvature estimate that grows along each agent's own step the team then turned its line about "
-    "(Psi -> -pi) after the first waypoint and stalled (1 of 4 waypoints at 3 % and at 20 % missed), while "
-    "without that growth it reached all 4 at 18 %; a load average above ~20 from other work also stalls nodes"
+    "under such misses the team can turn its line about (Psi -> -pi) after the first waypoint and stall (1 of 4 "
+    "waypoints at 3 % and at 20 % missed, all 4 on an idle machine; simulated, 20 % one-sided loss gives 0.76 m "
+    "of max formation error against 0.061 m without loss); a load average above ~20 from other work also stalls "
+    "nodes"
 )
 
 
