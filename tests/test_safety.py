@@ -9,6 +9,7 @@ import pytest
 
 from formation_mpc import backend, simulate
 from formation_mpc.follower import limits_array
+from formation_mpc.obstacles import FieldParams
 from formation_mpc.plant import Unicycle
 from formation_mpc.safety import (
     SafetyParams,
@@ -64,16 +65,57 @@ def test_a_command_that_needs_no_change_is_kept_bitwise_and_the_limits_hold() ->
     poses, rng = _crowd(40, seed=1)
     u = np.c_[rng.uniform(-0.2, 0.2, 40), rng.uniform(-2.0, 2.0, 40)]
     limits = limits_array(0.1, 1.5, 0.3, 4.0, 40, 0.3, 0.05)
-    out = team_filter(poses, u, limits, SafetyParams(0.1, 1.0), DT)  # a slow barrier: some robots must slow down
     _, count = neighbour_lists(poses[:, :2], 0.5)
-    far = SafetyParams(0.01, 10.0)  # a distance every pair is far beyond, and slow robots: nothing binds
-    np.testing.assert_array_equal(team_filter(poses, u * 0.01, limits, far, DT), u * 0.01)
-    changed = np.any(out != u, axis=1)
-    assert 0 < changed.sum() < 40
-    np.testing.assert_array_equal(out[:, 1], u[:, 1])  # ω kept
-    assert np.all(np.abs(out[changed, 0]) < np.abs(u[changed, 0]))  # v only reduced
-    assert np.all(np.abs(out[:, 0]) + 0.05 * np.abs(out[:, 1]) <= 0.3 + 1e-12)
     assert count.max() > 0
+    for steer in (False, True):
+        slow = SafetyParams(0.1, 1.0, steer)  # a slow barrier: some robots must slow down (or turn)
+        out = team_filter(poses, u, limits, slow, DT)
+        far = SafetyParams(0.01, 10.0, steer)  # a distance every pair is far beyond, and slow robots: nothing binds
+        np.testing.assert_array_equal(team_filter(poses, u * 0.01, limits, far, DT), u * 0.01)
+        changed = np.any(out != u, axis=1)
+        assert 0 < changed.sum() < 40
+        assert np.all(np.abs(out[:, 0]) + 0.05 * np.abs(out[:, 1]) <= 0.3 + 1e-12)  # the wheels
+        assert np.all(np.abs(out) <= [0.3, 4.0])
+        if not steer:
+            np.testing.assert_array_equal(out[:, 1], u[:, 1])  # ω kept
+            assert np.all(np.abs(out[changed, 0]) < np.abs(u[changed, 0]))  # v only reduced
+        else:
+            assert np.any(out[:, 1] != u[:, 1])  # some turn
+
+
+def _drive_eps(poses: np.ndarray, targets: np.ndarray, params: SafetyParams | None, steps: int) -> tuple[float, float]:
+    """Robots whose ε-points (0.1 m ahead) are driven straight at their targets, 1 m/s at most, like the formation
+    controller's ε-point law; (the closest pair, the farthest ε-point from its target at the end)."""
+    plant, closest, eps = Unicycle(), np.inf, 0.1
+    limits = limits_array(eps, 1.5, 1.0, 4.0, len(poses))
+    for _ in range(steps):
+        h = np.c_[np.cos(poses[:, 2]), np.sin(poses[:, 2])]
+        to = targets - (poses[:, :2] + eps * h)
+        to *= np.minimum(1.5, 1.0 / np.maximum(np.linalg.norm(to, axis=1, keepdims=True), 1e-9))
+        v, w = (h * to).sum(1), (h[:, 0] * to[:, 1] - h[:, 1] * to[:, 0]) / eps
+        s = np.minimum(1.0, np.minimum(1.0 / np.maximum(abs(v), 1e-12), 4.0 / np.maximum(abs(w), 1e-12)))
+        u = np.c_[v * s, w * s]
+        if params is not None:
+            u = team_filter(poses, u, limits, params, DT)
+        poses = plant.step(poses, u, DT)
+        d = np.linalg.norm(poses[:, None, :2] - poses[None, :, :2], axis=-1) + np.eye(len(poses)) * 1e9
+        closest = min(closest, float(d.min()))
+    h = np.c_[np.cos(poses[:, 2]), np.sin(poses[:, 2])]
+    return closest, float(np.linalg.norm(targets - (poses[:, :2] + 0.1 * h), axis=1).max())
+
+
+def test_steering_turns_two_robots_meeting_head_on_around_each_other() -> None:
+    """Each drives at the other's start: held by the speed limit alone they stop nose to nose for good (measured
+    0.55 m short of the targets after 6 s); steered, each turns to its right and both arrive (0.0003 m)."""
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, np.pi]])
+    targets = poses[::-1, :2] + [[0.1, 0.0], [-0.1, 0.0]]
+    closest, left = _drive_eps(poses.copy(), targets, SafetyParams(0.1, 10.0), 600)
+    assert closest >= 0.1
+    assert left > 0.5
+    closest, left = _drive_eps(poses.copy(), targets, SafetyParams(0.1, 10.0, steer=True), 600)
+    assert closest >= 0.1
+    assert left < 0.01
+    assert _drive_eps(poses.copy(), targets, None, 600)[0] < 0.1  # unfiltered they drive through each other
 
 
 def test_numpy_filter_equals_the_kernel() -> None:
@@ -81,24 +123,36 @@ def test_numpy_filter_equals_the_kernel() -> None:
     u = np.c_[rng.uniform(-1.0, 1.0, 50), rng.uniform(-4.0, 4.0, 50)]
     limits = limits_array(0.1, 1.5, 1.0, 4.0, 50)
     nbr, count = neighbour_lists(poses[:, :2], 0.4)
-    args = (poses, u, limits, PARAMS, DT, poses[:, :2], nbr, count)
+    args = (poses, u, limits, SafetyParams(0.1, 10.0, steer=True), DT, poses[:, :2], nbr, count)
     with backend.use("numba"):
         ref = filter_commands(*args)
     with backend.use("numpy"):
         got = filter_commands(*args)
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
-    assert np.sum(ref != u) > 5
+    assert np.sum(ref[:, 0] != u[:, 0]) > 5
+    assert np.sum(ref[:, 1] != u[:, 1]) > 5  # steered
+    # with obstacles and walls in the steering: robots near both (the crowd spans 0..2.2 m)
+    field = FieldParams(xmin=-0.1, xmax=2.0, ymin=0.0, ymax=np.inf)
+    fenced = (*args, np.array([[0.75, 0.75, 0.1], [1.5, 1.2, 0.2]]), field)
+    with backend.use("numba"):
+        ref_f = filter_commands(*fenced)
+    with backend.use("numpy"):
+        got_f = filter_commands(*fenced)
+    np.testing.assert_allclose(got_f, ref_f, rtol=0, atol=1e-12)
+    assert np.sum(np.any(ref_f != ref, axis=1)) >= 2  # measured 3 robots held off an obstacle or wall
 
 
 def test_one_robot_with_the_poses_it_heard_is_its_row_of_the_team() -> None:
     poses, rng = _crowd(12, seed=3)
     u = np.c_[rng.uniform(0.5, 1.0, 12), rng.uniform(-1.0, 1.0, 12)]
     limits = limits_array(0.1, 1.5, 1.0, 4.0, 12)
-    team = team_filter(poses, u, limits, PARAMS, DT)
+    steered = SafetyParams(0.1, 10.0, steer=True)
+    team = team_filter(poses, u, limits, steered, DT)
+    assert np.any(team[:, 1] != u[:, 1])
     for i in range(12):
         others = np.delete(poses, i, axis=0)  # everyone it heard, near or not
         k = len(others)
-        one = filter_commands(poses[i : i + 1], u[i : i + 1], limits[i : i + 1], PARAMS, DT, others,
+        one = filter_commands(poses[i : i + 1], u[i : i + 1], limits[i : i + 1], steered, DT, others,
                               np.arange(k)[None], np.array([k]))  # fmt: skip
         np.testing.assert_array_equal(one[0], team[i])
 
@@ -176,23 +230,36 @@ CASES = {"paper-line": ("paper-line", []), "paper-gt": ("paper-gt", []), "wedge"
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str, builtin_run) -> None:
-    """Closest pair off → on [m] (D), formation error mean off → on [m], measured: paper-line 0.208 → 0.208 (0.1),
-    0.0031 → 0.0031; paper-gt 0.091 → 0.106 (0.1), 0.0050 → 0.0048; wedge 0.153 → 0.218 (0.16), 0.0061 → 0.0056;
-    pair 0.283 → 0.332 (0.3); the pair's fitted formation error is 0 by construction, and its distance to the
-    commanded points grows 0.011 → 0.098 m (it trails them through the gate to keep 0.3 m): not compared."""
+    """Closest pair off → on [m] (D), formation error mean off → on [m], measured: paper-line 0.207 → 0.207 (0.1),
+    0.0032 → 0.0032; paper-gt 0.091 → 0.106 (0.1), 0.0050 → 0.0048; wedge 0.153 → 0.218 (0.16), 0.0061 → 0.0056;
+    pair 0.331 → 0.423 (0.3); the pair's fitted formation error is 0 by construction, so its distance to the
+    commanded points is compared: 0.0146 → 0.0102 m. With safety.steer: paper-gt 0.121, 0.0052; wedge 0.218,
+    0.0058; pair 0.423, 0.0102 m."""
     name, overrides = CASES[case]
     scn = load_scenario(name, overrides)
-    on = builtin_run(name) if not overrides else simulate(scn)
+    on = simulate(scn)
     off = simulate(load_scenario(name, [*overrides, "safety.enabled=false"]))
     d = scn.safety.distance
     assert on.reached
     assert off.reached
     assert on.min_separation.min() >= d
-    if case != "paper-line":  # paper-line's robots stay 0.2 m apart: nothing to keep
+    if case in ("paper-gt", "wedge"):  # paper-line's robots stay 0.2 m apart, the pair's 0.33 m: nothing to keep
         assert off.min_separation.min() < d
-    if case != "pair":
-        e_on, e_off = on.summary()["formation_mean_distance_m"], off.summary()["formation_mean_distance_m"]
-        assert e_on <= 1.5 * e_off, (e_on, e_off)
+    key = "naive_mean_distance_m" if case == "pair" else "formation_mean_distance_m"
+    e_on, e_off = on.summary()[key], off.summary()[key]
+    assert e_on <= 1.5 * e_off, (e_on, e_off)
+
+
+@pytest.mark.slow
+def test_steering_keeps_the_distance_and_the_formation_in_the_wedge() -> None:
+    """With safety.steer the wedge keeps 0.218 m (D 0.16) at a mean formation error of 0.0058 m (0.0061 off)."""
+    name, overrides = CASES["wedge"]
+    scn = load_scenario(name, [*overrides, "safety.steer=true"])
+    assert TeamSetup.from_scenario(scn).safety == SafetyParams(scn.safety.distance, scn.safety.gain, True)
+    on = simulate(scn)
+    assert on.reached
+    assert on.min_separation.min() >= scn.safety.distance
+    assert on.summary()["formation_mean_distance_m"] <= 1.5 * 0.0061
 
 
 def test_nodes_keep_the_distance_with_the_poses_they_hear(tmp_path) -> None:

@@ -265,7 +265,8 @@ class FormationController:
             u = commands(self.setup, self.team, self.rows, t, x, self._active, self._count)
             u[~self.alive] = 0.0
             if self.setup.safety is not None:  # every robot hears the poses of those within the filter's reach
-                u = team_filter(x, u, self.setup.limits, self.setup.safety, self.setup.plant_dt)
+                u = team_filter(x, u, self.setup.limits, self.setup.safety, self.setup.plant_dt, self.setup.obstacles,
+                                self.setup.mpc.field)  # fmt: skip
             return u
         return np.zeros((self.setup.n_agents, 2))
 
@@ -428,5 +429,6 @@ class RobotController:
             others = np.asarray(neighbours, dtype=float).reshape(-1, 3)
             k = others.shape[0]
             u = filter_commands(x, u, su.limits[self.rows], su.safety, su.plant_dt, others,
-                                np.arange(k, dtype=np.int64).reshape(1, k), np.array([k], dtype=np.int64))  # fmt: skip
+                                np.arange(k, dtype=np.int64).reshape(1, k), np.array([k], dtype=np.int64), su.obstacles,
+                                su.mpc.field)  # fmt: skip
         return u[0]

@@ -593,11 +593,82 @@ def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     return np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
 
 
-def safety_filter(poses, u, lim, others, nbr, count, distance: float, gain: float, dt: float) -> Array:
-    """`safety._filter_batch` for all rows: v limited by each heard neighbour's barrier, ω kept; lim (K, 4) rows
-    [v_max, ω_max, wheel_max, b/2]; nbr (K, J) ids into others (M, 2), the first count[k] of row k."""
-    v = u[:, 0].copy()
+def _safety_steer(poses, u, lim, others, nbr, count, distance: float, gain: float, fence):
+    """`safety._steer_one` for all rows: (v, ω, moved)."""
+    from formation_mpc.safety import STEER_DISTANCE, STEER_PASSES, STEER_SIDE
+
+    v = u[:, 0]
     w = u[:, 1]
+    eps = lim[:, 0]
+    c = np.cos(poses[:, 2])
+    s = np.sin(poses[:, 2])
+    ux = v * c - eps * w * s
+    uy = v * s + eps * w * c
+    keep = STEER_DISTANCE * distance
+    cut = keep + 2.0 * np.sqrt(ux * ux + uy * uy) / gain
+    moved = np.zeros(v.shape, dtype=bool)
+    for _ in range(STEER_PASSES):
+        for k in range(int(count.max(initial=0))):
+            on = k < count
+            j = np.where(on, nbr[:, k], 0)
+            ex = poses[:, 0] - others[j, 0]
+            ey = poses[:, 1] - others[j, 1]
+            dist = np.sqrt(ex * ex + ey * ey)
+            on &= (dist >= _SAFETY_TINY) & (dist < cut)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ex = ex / dist
+                ey = ey / dist
+                short = -0.5 * gain * (dist - keep) - (ex * ux + ey * uy)
+            push = on & (short > 0.0)
+            ux = np.where(push, ux + short * (ex - STEER_SIDE * ey), ux)
+            uy = np.where(push, uy + short * (ey + STEER_SIDE * ex), uy)
+            moved |= push
+    px = poses[:, 0] + eps * c
+    py = poses[:, 1] + eps * s
+    u0x = v * c - eps * w * s
+    u0y = v * s + eps * w * c
+    for o in range(fence.shape[0]):
+        if fence[o, 3] > 0.0:
+            nx = px - fence[o, 0]
+            ny = py - fence[o, 1]
+            dist = np.sqrt(nx * nx + ny * ny)
+            on = moved & (dist >= _SAFETY_TINY) & (dist - fence[o, 2] < fence[o, 3])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                nx = nx / dist
+                ny = ny / dist
+        else:
+            nx = np.full(v.shape, fence[o, 0])
+            ny = np.full(v.shape, fence[o, 1])
+            on = moved & (nx * px + ny * py - fence[o, 2] < -fence[o, 3])
+        with np.errstate(invalid="ignore"):
+            short = np.minimum(nx * u0x + ny * u0y, 0.0) - (nx * ux + ny * uy)
+        push = on & (short > 0.0)
+        ux = np.where(push, ux + short * nx, ux)
+        uy = np.where(push, uy + short * ny, uy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v1 = c * ux + s * uy
+        w1 = (c * uy - s * ux) / eps
+        av = np.abs(v1)
+        aw = np.abs(w1)
+        scale = np.ones(v.shape)
+        scale = np.where(av > lim[:, 2], np.minimum(scale, lim[:, 2] / av), scale)
+        scale = np.where(aw > lim[:, 3], np.minimum(scale, lim[:, 3] / aw), scale)
+        wheel = av + lim[:, 5] * aw
+        scale = np.where(wheel > lim[:, 4], np.minimum(scale, lim[:, 4] / wheel), scale)
+    return np.where(moved, v1 * scale, v), np.where(moved, w1 * scale, w), moved
+
+
+def safety_filter(poses, u, lim, others, nbr, count, distance: float, gain: float, dt: float, steer: bool,
+                  fence) -> Array:  # fmt: skip
+    """`safety._filter_batch` for all rows: the command steered (if `steer`), then v limited by each heard
+    neighbour's barrier; lim (K, 6) rows of `follower.limits_array`; nbr (K, J) ids into others (M, 2), the first
+    count[k] of row k; fence (F, 4) `safety.fence`."""
+    if steer:
+        v, w, _ = _safety_steer(poses, u, lim, others, nbr, count, distance, gain, fence)
+        v = v.copy()
+    else:
+        v = u[:, 0].copy()
+        w = u[:, 1]
     half = 0.5 * w * dt
     with np.errstate(invalid="ignore", divide="ignore"):
         sinc = np.where(np.abs(half) < 1e-4, 1.0 - half * half / 6.0, np.sin(half) / half)
@@ -619,7 +690,7 @@ def safety_filter(poses, u, lim, others, nbr, count, distance: float, gain: floa
             hi = np.where(on & (a < -_SAFETY_TINY), np.minimum(hi, b / a), hi)
     out = (v < lo) | (v > hi)
     if out.any():
-        cap = np.minimum(lim[:, 0], lim[:, 2] - lim[:, 3] * np.abs(w))
+        cap = np.minimum(lim[:, 2], lim[:, 4] - lim[:, 5] * np.abs(w))
         v = np.where(out, np.clip(np.minimum(np.maximum(v, lo), hi), -cap, cap), v)
     return np.stack([v, w], axis=1)
 

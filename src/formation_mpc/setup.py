@@ -157,7 +157,7 @@ class TeamSetup:
             consensus_gain=opt.consensus_gain, delta_execute=scn.mpc.delta_execute,
         )  # fmt: skip
         sf = scn.safety
-        safety = SafetyParams(sf.distance, sf.gain) if sf.enabled else None
+        safety = SafetyParams(sf.distance, sf.gain, sf.steer) if sf.enabled else None
         if sf.enabled and sf.weight > 0.0:
             pairs = separation_pairs(scn.offsets(), sf.distance, float(settings.bounds[1, 0]))
             settings = dataclasses.replace(settings, separation=Separation(sf.distance, sf.weight, pairs))

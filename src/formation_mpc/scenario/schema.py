@@ -266,13 +266,17 @@ class FaultEvent:
 
 @dataclass(frozen=True)
 class Safety:
-    """Robot-to-robot collision avoidance, distributed: every control step each robot limits its speed v (keeping ω)
-    so that it closes on no robot it has heard faster than a barrier allows (`formation_mpc.safety`), and the MPC
-    cost keeps the planned formation from shrinking below 1.5 × min_distance. Two robots that start at least
-    min_distance apart then stay so in the simulator (exact poses, the exact unicycle); in the runtime the robots
-    use the POSE messages they heard, moved on the sender's last command to the present."""
+    """Robot-to-robot collision avoidance, distributed: every control step each robot limits its speed v (keeping ω,
+    or after turning its command around them with `steer`) so that it closes on no robot it has heard faster than a
+    barrier allows (`formation_mpc.safety`), and the MPC cost keeps the planned formation from shrinking below
+    1.5 × min_distance. Two robots that start at least min_distance apart then stay so in the simulator (exact
+    poses, the exact unicycle); in the runtime the robots use the POSE messages they heard, moved on the sender's
+    last command to the present."""
 
     enabled: bool = True  #: false: no filter and no separation term (the paper's controller)
+    #: true: the filter also turns robots around the robots they close on (two that meet head on pass instead of
+    #: stopping nose to nose); false: it only limits their speed, keeping ω
+    steer: bool = False
     radius: float = 0.05  #: the robots' body radius [m]
     #: the least distance between two robots' centres [m], at least 2 × radius; null: 2 × radius
     min_distance: float | None = None
@@ -1013,7 +1017,8 @@ def _safety(raw: Any, world: World) -> Safety:
         raise _fail(s.path_of("gain"), s.get("gain"), f"must be <= 1 / world.plant_dt = {1.0 / world.plant_dt:g} "
                     "1/s (the barrier may close at most the whole gap in one plant step)")  # fmt: skip
     return Safety(enabled=boolean(s.get("enabled"), s.path_of("enabled")), radius=radius, min_distance=min_distance,
-                  gain=gain, weight=s.number("weight", ge=0.0))  # fmt: skip
+                  gain=gain, weight=s.number("weight", ge=0.0),
+                  steer=boolean(s.get("steer"), s.path_of("steer")))  # fmt: skip
 
 
 def fault_cycle(time: float, delta_execute: float) -> int:
