@@ -41,10 +41,11 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc.controller import GoalRule, RobotController
 from formation_mpc.errors import RunError, UsageError
+from formation_mpc.follower import EPS, OMEGA_MAX, V_MAX
 from formation_mpc.plant import Plant, default_plant
 from formation_mpc.runtime.messages import (
     Decoder,
@@ -60,7 +61,7 @@ from formation_mpc.runtime.messages import (
     team_id,
 )
 from formation_mpc.runtime.transport import Transport
-from formation_mpc.safety import extrapolate
+from formation_mpc.safety import extrapolate, reach
 from formation_mpc.setup import TeamSetup
 
 #: Agent id of the goal broadcaster / recorder on the team's transport (above every robot id).
@@ -571,7 +572,7 @@ class Node:
             pose = self.robot.pose()
             heard = None
             if su.safety is not None and self.lockstep:
-                heard = self._lockstep_poses(k0 + k, tk)  # the others' poses at this step, as the simulator's
+                heard = self._lockstep_poses(k0 + k, tk, pose)  # the others' poses at this step, as the simulator's
             elif su.safety is not None:
                 self.pump(tk)  # the peers' latest POSE messages, for the safety filter
                 heard = self._heard_poses(tk)
@@ -606,7 +607,7 @@ class Node:
             for old in [s for s in by_step if s < newest - 2 * self.spc]:
                 del by_step[old]
 
-    def _lockstep_poses(self, g: int, t: float) -> NDArray[np.float64] | None:
+    def _lockstep_poses(self, g: int, t: float, own: ArrayLike) -> NDArray[np.float64] | None:
         """Lock-step: the poses (N − 1, 3) of the other robots at plant step g (time t), for the safety filter.
 
         A POSE carries the input applied from its step on, so a robot sends its POSE of step g only after its
@@ -616,7 +617,12 @@ class Node:
         simulated robot) for the g − s steps: with pose_every 1 exactly the poses at g the simulator's filter
         takes. A robot that does not run at s stands where its last run ended (its last POSE moved on to that
         step); one never heard is left out (a restarted process hears no POSE of a robot killed before it
-        started). At the team's first step: the scenario's initial poses."""
+        started). At the team's first step: the scenario's initial poses.
+
+        A running robot whose last heard POSE, moved at its speed limit for the steps since, cannot be within the
+        filter's reach of this robot's pose `own` (3,) at g is neither waited for nor returned: beyond the reach
+        a robot changes no command (the simulator's filter leaves it out too), and waiting every step for every
+        robot made a lock-step team pay a message round trip per plant step."""
         su, n = self.setup, self.setup.n_agents
         others = [j for j in range(n) if j != self.i]
         if not others:
@@ -625,6 +631,22 @@ class Node:
             return np.array(su.poses0[others], dtype=float)
         s = (g - 1) // self.pose_every * self.pose_every
         running = su.alive_in(s // self.spc)
+        assert su.safety is not None  # only called with the filter on
+        lim = np.asarray(su.limits, dtype=float)
+        v = lim[:, V_MAX]
+        far = reach(su.safety, float(v.max()), float(np.hypot(v, lim[:, EPS] * lim[:, OMEGA_MAX]).max()))
+        p_own = np.asarray(own, dtype=float).reshape(3)[:2]
+
+        def near(j: int) -> bool:  # robot j may be within the filter's reach at step g
+            by_step = self.step_poses.get(j)
+            if not by_step or not np.isfinite(v[j]):
+                return True
+            k = max(by_step)
+            gap = float(np.hypot(*(np.asarray(by_step[k].pose[:2]) - p_own)))
+            return gap - v[j] * abs(g - k) * su.plant_dt <= far * (1.0 + 1e-9) + 1e-9
+
+        skip = {j for j in others if running[j] and not near(j)}
+        others = [j for j in others if j not in skip]
         due = [j for j in others if running[j]]
         missing = lambda: [j for j in due if s not in self.step_poses.get(j, {})]  # noqa: E731
         self._wait(lambda: not missing(), t, None, f"POSE of step {s}", missing)
