@@ -593,6 +593,17 @@ def arc_step(poses: Array, inputs: Array, dt: float) -> Array:
     return np.stack([q1[0, 0], q1[1, 0], (psi + turn)[0]], axis=1)
 
 
+def _neighbour_offsets(poses, others, nbr, count, k: int):
+    """Each row's k-th heard neighbour: (on (K,) bool: it exists and is not on top of the row's robot, dx, dy (K,)
+    from the neighbour to the robot [m], dist (K,) [m])."""
+    on = k < count
+    j = np.where(on, nbr[:, k], 0)
+    dx = poses[:, 0] - others[j, 0]
+    dy = poses[:, 1] - others[j, 1]
+    dist = np.sqrt(dx * dx + dy * dy)
+    return on & (dist >= _SAFETY_TINY), dx, dy, dist
+
+
 def _safety_steer(poses, u, lim, others, nbr, count, distance: float, gain: float, fence):
     """`safety._steer_one` for all rows: (v, ω, moved)."""
     from formation_mpc.safety import STEER_DISTANCE, STEER_PASSES, STEER_SIDE
@@ -602,19 +613,15 @@ def _safety_steer(poses, u, lim, others, nbr, count, distance: float, gain: floa
     eps = lim[:, 0]
     c = np.cos(poses[:, 2])
     s = np.sin(poses[:, 2])
-    ux = v * c - eps * w * s
-    uy = v * s + eps * w * c
+    u0x = ux = v * c - eps * w * s  # the command's ε-point velocity, kept for the obstacle rule below
+    u0y = uy = v * s + eps * w * c
     keep = STEER_DISTANCE * distance
     cut = keep + 2.0 * np.sqrt(ux * ux + uy * uy) / gain
     moved = np.zeros(v.shape, dtype=bool)
     for _ in range(STEER_PASSES):
         for k in range(int(count.max(initial=0))):
-            on = k < count
-            j = np.where(on, nbr[:, k], 0)
-            ex = poses[:, 0] - others[j, 0]
-            ey = poses[:, 1] - others[j, 1]
-            dist = np.sqrt(ex * ex + ey * ey)
-            on &= (dist >= _SAFETY_TINY) & (dist < cut)
+            on, ex, ey, dist = _neighbour_offsets(poses, others, nbr, count, k)
+            on &= dist < cut
             with np.errstate(invalid="ignore", divide="ignore"):
                 ex = ex / dist
                 ey = ey / dist
@@ -625,8 +632,6 @@ def _safety_steer(poses, u, lim, others, nbr, count, distance: float, gain: floa
             moved |= push
     px = poses[:, 0] + eps * c
     py = poses[:, 1] + eps * s
-    u0x = v * c - eps * w * s
-    u0y = v * s + eps * w * c
     for o in range(fence.shape[0]):
         if fence[o, 3] > 0.0:
             nx = px - fence[o, 0]
@@ -677,12 +682,7 @@ def safety_filter(poses, u, lim, others, nbr, count, distance: float, gain: floa
     lo = np.full(v.shape, -np.inf)
     hi = np.full(v.shape, np.inf)
     for k in range(int(count.max(initial=0))):
-        on = k < count
-        j = np.where(on, nbr[:, k], 0)
-        dx = poses[:, 0] - others[j, 0]
-        dy = poses[:, 1] - others[j, 1]
-        dist = np.sqrt(dx * dx + dy * dy)
-        on &= dist >= _SAFETY_TINY
+        on, dx, dy, dist = _neighbour_offsets(poses, others, nbr, count, k)
         with np.errstate(invalid="ignore", divide="ignore"):
             a = (dx * hx + dy * hy) / dist
             b = -0.5 * gain * (dist - distance)
