@@ -631,10 +631,7 @@ class Node:
             return np.array(su.poses0[others], dtype=float)
         s = (g - 1) // self.pose_every * self.pose_every
         running = su.alive_in(s // self.spc)
-        assert su.safety is not None  # only called with the filter on
-        lim = np.asarray(su.limits, dtype=float)
-        v = lim[:, V_MAX]
-        far = reach(su.safety, float(v.max()), float(np.hypot(v, lim[:, EPS] * lim[:, OMEGA_MAX]).max()))
+        v, far = self._reach
         p_own = np.asarray(own, dtype=float).reshape(3)[:2]
 
         def near(j: int) -> bool:  # robot j may be within the filter's reach at step g
@@ -671,6 +668,15 @@ class Node:
                 pose = self._plant(j).step(pose[None], np.array([m.inputs], dtype=float), (end - k) * su.plant_dt)[0]
             out.append(pose)
         return np.array(out, dtype=float).reshape(-1, 3) if out else None
+
+    @functools.cached_property
+    def _reach(self) -> tuple[NDArray[np.float64], float]:
+        """(each robot's speed limit (N,) [m/s], the safety filter's reach [m] for the fastest ε-point)."""
+        su = self.setup
+        assert su.safety is not None  # only asked for with the filter on
+        lim = np.asarray(su.limits, dtype=float)
+        v = lim[:, V_MAX]
+        return v, reach(su.safety, float(v.max()), float(np.hypot(v, lim[:, EPS] * lim[:, OMEGA_MAX]).max()))
 
     def _plant(self, j: int) -> Plant:
         if j not in self._plants:
