@@ -174,20 +174,28 @@ def test_launch_says_when_the_nodes_fell_behind_real_time() -> None:
     average of 22-32: `launch paper-line` fell 241.6 s behind, 36,852 stale messages, the recorder kept 0.3 s)."""
     from formation_mpc.runtime.launch import realtime_report, realtime_warning
 
-    def node(start: float, walls: list[float], stale: int) -> list[dict]:
+    def node(start: float, walls: list[float], stale: int, skipped: int = 0) -> list[dict]:
         cycles = [{"event": "cycle", "cycle": c, "wall": w} for c, w in enumerate(walls)]
-        return [{"event": "start", "start_time": start}, *cycles, {"event": "done", "drops": {"stale": stale}}]
+        done = {"event": "done", "drops": {"stale": stale}, "rounds": 120 - skipped, "skipped": skipped}
+        return [{"event": "start", "start_time": start}, *cycles, done]
 
-    on_time = {0: node(100.0, [100.01, 100.41, 100.8], 0), 1: node(100.0, [100.0, 100.43, 100.82], 1)}
-    assert realtime_report(on_time, 0.4) == pytest.approx({"lag_s": 0.03, "stale": 1})
-    assert realtime_warning(realtime_report(on_time, 0.4), 0.4) is None
+    on_time = {0: node(100.0, [100.01, 100.41, 100.8], 0), 1: node(100.0, [100.0, 100.43, 100.82], 1, 24)}
+    assert realtime_report(on_time, 0.4) == pytest.approx({"lag_s": 0.03, "stale": 1, "skipped": 24, "rounds": 216})
+    assert realtime_warning(realtime_report(on_time, 0.4), 0.4) is None  # 24 of 240 rounds skipped: 10 %
     late = {**on_time, 2: node(100.0, [100.0, 101.5, 103.7], 40)}
     report = realtime_report(late, 0.4)
-    assert report == pytest.approx({"lag_s": 2.9, "stale": 41})
+    assert report == pytest.approx({"lag_s": 2.9, "stale": 41, "skipped": 24, "rounds": 336})
     line = realtime_warning(report, 0.4)
     assert line is not None
     assert "\n" not in line
     assert "2.9 s behind real time" in line
     assert "41 of their neighbours' messages" in line
+    assert "skipped 24 of 360 rounds" in line
     assert "--lockstep" in line
-    assert realtime_report({0: [{"event": "start", "start_time": 5.0}]}, 0.4) == {"lag_s": 0.0, "stale": 0}
+    # on time, but short of CPU: a quarter of the rounds skipped
+    short = {0: node(100.0, [100.01, 100.41, 100.8], 0, 30), 1: node(100.0, [100.0, 100.43, 100.82], 1, 30)}
+    line = realtime_warning(realtime_report(short, 0.4), 0.4)
+    assert line is not None
+    assert "skipped 60 of 240 rounds" in line
+    empty = realtime_report({0: [{"event": "start", "start_time": 5.0}]}, 0.4)
+    assert empty == {"lag_s": 0.0, "stale": 0, "skipped": 0, "rounds": 0}

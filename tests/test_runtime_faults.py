@@ -1,4 +1,4 @@
-"""Runtime faults over Zenoh with real processes: 2 of 8 nodes killed mid-run, one restarted and rejoining.
+"""Runtime faults over Zenoh with real processes: 2 of 5 nodes killed mid-run, one restarted and rejoining.
 
 Loopback only, multicast scouting off; every wait is bounded (launch timeouts); `launch_zenoh` stops every
 process it started in its `finally`.
@@ -24,17 +24,18 @@ from formation_mpc.scenario import load_scenario
 from formation_mpc.setup import TeamSetup
 from formation_mpc.sim import simulate
 
-# 8 robots abreast, 0.5 m apart, range 2.0 m: killing the non-adjacent robots 2 and 5 leaves the range graph
-# connected (1-3 and 4-6 are 1.0 m apart). No obstacles: what is tested is how the team copes with the faults,
-# and with the obstacles of gate B beside the last waypoint the largest formation error is a matter of timing
-# on 2 shared cores (0.13-1.67 m measured over runs, the simulator 0.15 m). The sim reaches the last of these
-# waypoints after 18.8 s with the robots on their desired points (formation error max 1e-9 m); where ω_l
-# exceeds v_l / 1.75 m in a turn, the inner end robot must turn about and the error reaches ~0.09 m.
-OV8 = ["formation.count=8", "agents.count=8", "waypoints.points=[[3.5,0.0],[6.0,0.5],[8.0,0.5],[10.0,1.0]]",
+# 5 robots abreast, 0.5 m apart, range 2.0 m: killing the non-adjacent robots 1 and 3 leaves the range graph
+# connected (0-2 and 2-4 are 1.0 m apart). Five wall-clock nodes and the recorder fit 2 cores (a node needs about
+# 0.15 CPU-s per 0.4 s cycle; eight starved each other and skipped most gradient rounds). No obstacles: what is
+# tested is how the team copes with the faults, and with the obstacles of gate B beside the last waypoint the
+# largest formation error is a matter of timing on 2 shared cores. The sim reaches the last of these waypoints
+# with the robots on their desired points; where ω_l exceeds v_l / 1.0 m in a turn, the inner end robot must
+# turn about and the error grows.
+OV5 = ["formation.count=5", "agents.count=5", "waypoints.points=[[3.5,0.0],[6.0,0.5],[8.0,0.5],[10.0,1.0]]",
        "world.duration=30.0", "obstacles=[]"]  # fmt: skip
-KILLED = (2, 5)
-RESTARTED = 2
-SURVIVORS = [0, 1, 3, 4, 6, 7]
+KILLED = (1, 3)
+RESTARTED = 1
+SURVIVORS = [0, 2, 4]
 KILL_AT_S = 2.0  # team-clock time of the kills
 RESTART_AT_S = 2.5
 
@@ -44,15 +45,15 @@ def _first(events: list[dict], **match: object) -> dict | None:
 
 
 @pytest.mark.network
-def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
-    """Kill robots 2 and 5 of 8 at t = 2 s and restart robot 2 at once:
+def test_zenoh_kill_two_of_five_nodes_then_restart_one(tmp_path: Path) -> None:
+    """Kill robots 1 and 3 of 5 at t = 2 s and restart robot 1 at once:
 
     - every survivor logs each peer's leave < 1 s after its SIGKILL (liveliness: the killed process's sockets
       close) and no survivor has a dead robot in its neighbour set of a later cycle;
     - the team still reaches the last waypoint;
     - the survivors keep formation: their formation error after the kill (the similarity fit of the 6
       survivors to their own τ), from the kill until the last cycle, has a mean within ε/2 = 0.05 m of the
-      simulator's 8-robot run, and no survivor is ever more than 0.5 m (5 ε) from its place in the fitted
+      simulator's 5-robot run, and no survivor is ever more than 0.5 m (5 ε) from its place in the fitted
       formation (rounds that miss their deadline on 2 shared cores widen the disagreement at the switches and
       can make the inner end robot turn about in a turn: ~0.09 m seen);
     - the restarted robot rejoins: it adopts a survivor's SWITCH (θ and leader estimate) before its first
@@ -74,7 +75,7 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
             team.restart(RESTARTED)
             st["restart"] = time.time()
 
-    res = launch_zenoh("paper-line", OV8, tmp_path, ready_timeout_s=90, timeout_s=90, during=during)
+    res = launch_zenoh("paper-line", OV5, tmp_path, ready_timeout_s=90, timeout_s=90, during=during)
     assert "restart" in st
     kill_wall: dict[int, float] = st["kill"]  # type: ignore[assignment]
     first_log = read_events(tmp_path / "nodes" / f"node-{RESTARTED}.jsonl")
@@ -86,15 +87,15 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
             leave = _first(res.events[i], event="peer_leave", peer=dead)
             assert leave is not None, f"agent {i} never saw {dead} leave"
             assert 0.0 <= leave["wall"] - kill_wall[dead] < 1.0
-        later = [e for e in res.events[i] if e["event"] == "cycle" and e["wall"] > kill_wall[5] + 1.0]
+        later = [e for e in res.events[i] if e["event"] == "cycle" and e["wall"] > kill_wall[3] + 1.0]
         assert later
-        assert all(5 not in e["nbrs"] for e in later)
+        assert all(3 not in e["nbrs"] for e in later)
 
     # reached, in formation
     s = res.summary
     assert s["final_waypoint_reached"]
     r = res.result
-    sim = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV8)))
+    sim = simulate(TeamSetup.from_scenario(load_scenario("paper-line", OV5)))
     ref = summarize(sim)
     # from the kill until the first node stopped (nodes stop at the cycle they learn the last waypoint was reached)
     # (its last cycle excluded: there the robots stop, each at its own step)
@@ -110,9 +111,9 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
     assert fe["max_distance"] < 5 * 0.1  # 5 ε: no survivor leaves the formation (see the docstring)
     assert sim_max < 0.1
 
-    # the dead robot 5 stays where it stopped (carried forward), the restarted one resumes where it stopped
-    last5 = [e for e in read_events(tmp_path / "nodes" / "node-5.jsonl") if e["event"] == "pose"][-1]
-    np.testing.assert_allclose(r.poses[-1, 5], last5["pose"], atol=1e-12)
+    # the dead robot 3 stays where it stopped (carried forward), the restarted one resumes where it stopped
+    last3 = [e for e in read_events(tmp_path / "nodes" / "node-3.jsonl") if e["event"] == "pose"][-1]
+    np.testing.assert_allclose(r.poses[-1, 3], last3["pose"], atol=1e-12)
     first_pose = next(e for e in restart_log if e["event"] == "pose")
     assert st["restart_pose"] == [e for e in first_log if e["event"] == "pose"][-1]["pose"]
     assert np.linalg.norm(np.subtract(first_pose["pose"][:2], st["restart_pose"][:2])) < 0.05  # type: ignore[index]
@@ -127,7 +128,7 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
     assert first_cycle is not None
     assert first_cycle["cycle"] == adopted["cycle"]
     assert restart_log.index(adopted) < restart_log.index(first_cycle)
-    for i in (1, 3):  # its neighbours in the line
+    for i in (0, 2):  # its neighbours in the line
         join = [e for e in res.events[i] if e["event"] == "peer_join" and e["peer"] == RESTARTED]
         assert join
         assert join[-1]["wall"] > st["restart"]
@@ -142,9 +143,9 @@ def test_zenoh_kill_two_of_eight_nodes_then_restart_one(tmp_path: Path) -> None:
         rows = np.flatnonzero(r.cycle_time > c0 * 0.4 + 1e-9)
         assert rows.size >= 5
         th = r.theta[rows][:, :, free]
-        gap = np.abs(th[:, [RESTARTED]] - th[:, SURVIVORS]).max(axis=(1, 2))  # (rows,) worst pair with robot 2
+        gap = np.abs(th[:, [RESTARTED]] - th[:, SURVIVORS]).max(axis=(1, 2))  # (rows,) worst pair with robot 1
         team = (th[:, SURVIVORS].max(axis=1) - th[:, SURVIVORS].min(axis=1)).max(axis=1)  # survivors' own spread
-        print(f"{label} from cycle {c0}: max |θ_2 − θ_j| at {rows.size} later switches {gap.max():.2e} "
+        print(f"{label} from cycle {c0}: max |θ_1 − θ_j| at {rows.size} later switches {gap.max():.2e} "
               f"(survivors among themselves up to {team.max():.2e})")  # fmt: skip
         assert np.all(np.isfinite(gap))
         assert np.all(gap <= team + 0.01)  # inside the team's own disagreement (+0.01)

@@ -129,6 +129,74 @@ def test_wall_clock_round_deadlines_come_after_the_goal_wait_and_follow_the_step
         Node(setup, 2, bus.connect(2), b"k" * 16, rounds_per_step=0)
 
 
+def _late_node_rounds(round_cost_s: float) -> tuple[list[tuple[int, int, float]], int, int]:
+    """One wall-clock node, alone, whose every gradient round takes `round_cost_s` of its clock: (cycle, round,
+    lateness [s] when it is heard) of each round it ran, the gradient rounds it skipped and the gradient rounds
+    per cycle."""
+    from formation_mpc.runtime.node import Node
+    from formation_mpc.runtime.transport import InProcBus
+
+    setup = TeamSetup.from_scenario(load_scenario("paper-line"))
+    spent = [0.0]
+    node = Node(setup, 0, InProcBus().connect(0), b"k" * 16, lockstep=False, start_time=time.time() + 0.05,
+                n_cycles=2, clock=lambda: time.time() + spent[0])  # fmt: skip
+    ran: list[tuple[int, int, float]] = []
+    hear = node.controller.hear
+
+    def slow_hear(r, *args):
+        t = setup.cycle_start(node.cycle)
+        ran.append((node.cycle, r, node.now(t) - node.round_deadline(t, r)))
+        spent[0] += round_cost_s if r < setup.mpc.pi_rounds else 0.0
+        return hear(r, *args)
+
+    node.controller.hear = slow_hear  # type: ignore[method-assign]
+    node.run()
+    return ran, node.stats.skipped, setup.mpc.pi_rounds
+
+
+def test_wall_clock_node_short_of_time_skips_late_gradient_rounds_and_runs_the_agreement_rounds() -> None:
+    """A wall-clock node whose gradient rounds take 6 round budgets each (short of CPU) skips each gradient round
+    whose deadline passed before it began, so the next one it runs is on time; it runs every agreement round
+    (no gradient: cheap, and what brings the team to one θ before the switch). A node on time skips none."""
+    ran, skipped, pi = _late_node_rounds(0.05)  # the deadlines of paper-line's rounds are 8 ms apart
+    assert len(ran) + skipped == 2 * 40
+    for c in (0, 1):
+        rounds = [r for cyc, r, _ in ran if cyc == c]
+        assert set(range(pi, 40)) <= set(rounds)  # all agreement rounds
+        gradient = [r for r in rounds if r < pi]
+        assert 2 <= len(gradient) <= 10  # about 1 in 6 (measured 5 and 5)
+    # each gradient round it ran was heard before its deadline (measured: 0.5-7.7 ms before), give or take a
+    # scheduling delay of the shared machine
+    assert max(late for _, r, late in ran if r < pi) < 0.01
+    ran, skipped, _ = _late_node_rounds(0.0)
+    assert skipped <= 2  # a late wake-up of the shared machine (measured: 0 and 1)
+    assert len(ran) + skipped == 2 * 40
+
+
+def test_wall_clock_node_without_the_goal_decides_it_with_the_broadcasters_rule() -> None:
+    """No GOAL by its deadline (lost, or the recorder late): the node decides the goal of the next cycle with the
+    broadcaster's rule from its own executed leader position (the team agreed on it), instead of negotiating for
+    the old waypoint while its neighbours take the new one; a GOAL of that cycle arriving later replaces it."""
+    from formation_mpc.controller import GoalRule
+    from formation_mpc.runtime.messages import GoalMessage, encode
+    from formation_mpc.runtime.node import BROADCASTER_ID, Node
+    from formation_mpc.runtime.transport import InProcBus
+
+    # the first waypoint 0.5 m ahead of the leader's start: within its 1 m radius at the first switch
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["waypoints.points=[[0.5,0.0],[6.0,0.5]]"]))
+    bus = InProcBus()
+    node = Node(setup, 0, bus.connect(0), b"k" * 16, lockstep=False, start_time=time.time() + 0.05, n_cycles=1)
+    node.run()
+    assert node.stats.goals_missed == 1
+    rule = GoalRule(setup.waypoints, setup.waypoint_radius)
+    assert rule.update(node.agent.leader_exec[:, :2])  # the broadcaster's rule advances too
+    assert (node.goal.cycle, node.goal.waypoint, node.goal.reached) == (1, rule.waypoint, False) == (1, 1, False)
+    late = GoalMessage(node.team, BROADCASTER_ID, 7, node.goal.time, 1, 0, False)  # the broadcaster disagrees
+    bus.connect(BROADCASTER_ID).publish_round(encode(late, b"k" * 16))
+    node.pump(0.0)
+    assert node.goal.waypoint == 0
+
+
 @pytest.mark.network
 def test_zenoh_lockstep_processes_reproduce_simulate(tmp_path: Path) -> None:
     """3 node processes over Zenoh (loopback) in lock-step == `simulate` of the same 3-robot line to 1e-9."""
@@ -194,16 +262,24 @@ def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_p
     assert all(_done(res, i)["rounds"] > 0 for i in range(7))
 
 
+#: The wall-clock tests' team: 4 robots of paper-line's line. A node needs about 0.15 CPU-s per 0.4 s cycle
+#: (Zenoh, authentication, the rounds, 40 plant steps), so 4 nodes and the recorder fit 2 cores and 7 do not: on
+#: an idle 2-core machine 7 nodes skipped 75-80 % of their gradient rounds as late (4 nodes: 10-20 %).
+RT4 = [*RT, "agents.count=4", "formation.count=4"]
+
+
 @pytest.mark.network
 def test_zenoh_20_percent_drop_still_reaches_the_waypoint(tmp_path: Path) -> None:
-    """Every node drops 20 % of what it receives: the team still arrives and the θ disagreement at the switches
-    stays below 0.2 (rad / - / rad/s), the leader-pose one below 0.01 m."""
-    res = launch_zenoh("paper-line", RT, tmp_path, drop_p=0.2, ready_timeout_s=90, timeout_s=90)
+    """Every node drops 20 % of what it receives (GOAL messages too: each is sent three times, and a node
+    without one decides it itself): the team still arrives and the θ disagreement at the switches stays below
+    0.2 (rad / - / rad/s), the leader-pose one below 0.01 m (measured over four runs: at most 7e-4 and 5e-12,
+    38-52 % of the neighbours' round messages missing, dropped or skipped)."""
+    res = launch_zenoh("paper-line", RT4, tmp_path, drop_p=0.2, ready_timeout_s=90, timeout_s=90)
     s = res.summary
     assert s["final_waypoint_reached"]
-    assert max(s["max_disagreement_theta"]) < 0.2  # bounded (measured 7.3e-4; late rounds under load add to it)
+    assert max(s["max_disagreement_theta"]) < 0.2
     assert s["max_disagreement_leader"][0] < 0.01
-    assert sum(_done(res, i)["missing"] for i in range(7)) > 0
+    assert sum(_done(res, i)["missing"] for i in range(4)) > 0
 
 
 @pytest.mark.network

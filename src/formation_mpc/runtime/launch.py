@@ -114,9 +114,10 @@ def security_report(events: dict[int, list[dict]], recorder_gate: dict | None) -
 def realtime_report(events: dict[int, list[dict]], delta_execute: float) -> dict[str, Any]:
     """How far wall-clock nodes fell behind real time, from their event logs: cycle c of a node should start at
     its start time + c δ_execute; `lag_s` is the largest delay of a cycle start over the nodes (0 when none was
-    late or no node logged a cycle), `stale` the neighbours' messages the nodes dropped as too old."""
+    late or no node logged a cycle), `stale` the neighbours' messages the nodes dropped as too old, `skipped`
+    the gradient rounds they skipped because the rounds' deadlines had passed, `rounds` the rounds they ran."""
     lag = 0.0
-    stale = 0
+    stale = skipped = rounds = 0
     for evs in events.values():
         start = next((e.get("start_time") for e in evs if e.get("event") == "start"), None)
         for e in evs:
@@ -124,21 +125,29 @@ def realtime_report(events: dict[int, list[dict]], delta_execute: float) -> dict
                 lag = max(lag, float(e["wall"]) - (float(start) + int(e["cycle"]) * delta_execute))
             elif e.get("event") == "done":
                 stale += int((e.get("drops") or {}).get("stale", 0))
-    return {"lag_s": lag, "stale": stale}
+                skipped += int(e.get("skipped", 0))
+                rounds += int(e.get("rounds", 0))
+    return {"lag_s": lag, "stale": stale, "skipped": skipped, "rounds": rounds}
+
+
+#: The share of the rounds skipped (of those run and skipped) above which a launch warns.
+SKIPPED_WARN = 0.1
 
 
 def realtime_warning(report: dict[str, Any], delta_execute: float) -> str | None:
-    """One line when the nodes fell more than a cycle behind real time (None otherwise): what happened, why it
-    matters and what to do."""
-    if report["lag_s"] <= delta_execute:
+    """One line when the nodes fell more than a cycle behind real time or skipped more than `SKIPPED_WARN` of
+    their rounds (None otherwise): what happened, why it matters and what to do."""
+    skipped, total = report.get("skipped", 0), report.get("skipped", 0) + report.get("rounds", 0)
+    if report["lag_s"] <= delta_execute and skipped <= SKIPPED_WARN * total:
         return None
     import os
 
     load = f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; " if hasattr(os, "getloadavg") else ""
     return (
         f"warning: the nodes fell up to {report['lag_s']:.1f} s behind real time ({load}a cycle is "
-        f"{delta_execute:g} s) and dropped {report['stale']} of their neighbours' messages as too old, so this "
-        "run is not what the team does in real time: stop other work, run fewer robots, or use --lockstep"
+        f"{delta_execute:g} s), skipped {skipped} of {total} rounds whose deadline had passed and dropped "
+        f"{report['stale']} of their neighbours' messages as too old, so this run is not what the team does in "
+        "real time: stop other work, run fewer robots, or use --lockstep"
     )
 
 

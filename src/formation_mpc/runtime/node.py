@@ -69,6 +69,8 @@ BROADCASTER_ID = 0xFFFF_FF00
 #: Wall-clock mode: the fraction of a cycle at whose start a node waits at most for the previous switch's GOAL
 #: (and a joining node for the SWITCH it adopts); the rounds' deadlines begin after it.
 GOAL_WAIT = 0.1
+#: Wall-clock mode: each GOAL is sent this many times (one lost copy in five loses all three in 1 of 125).
+GOAL_COPIES = 3
 #: Wall-clock mode: the fraction of a cycle by which the last round ends (the rest is margin for the switch).
 ROUND_END = 0.9
 _POLL_S = 0.0005
@@ -150,6 +152,8 @@ class NodeStats:
 
     missing: int = 0
     rounds: int = 0
+    skipped: int = 0  #: wall clock: gradient rounds skipped because their deadline passed before they began
+    goals_missed: int = 0  #: wall clock: switches whose GOAL did not come in time (the node decided it, `_own_goal`)
     events: list[dict] = field(default_factory=list)
 
 
@@ -503,6 +507,14 @@ class Node:
             if self.lockstep and self.rounds_per_step is not None:  # the rounds of step j before its plant step
                 step = self._advance(t, step, min(max(step, r // self.rounds_per_step), self.spc))
             t_r = t + r * st.delta_execute / st.rounds
+            if not self.lockstep and r < st.pi_rounds and self.now(t_r) >= self.round_deadline(t, r):
+                # wall clock, this gradient round's deadline passed before it began (the node was short of CPU):
+                # skip it, so the node catches up with the rounds its neighbours run now instead of running this
+                # one after them, alone, and falling further behind; the agreement rounds cost no gradient and run
+                self.stats.skipped += 1
+                due = int((self.now(t_r) - t) / su.plant_dt)
+                step = self._advance(t, step, min(max(due, step), self.spc))
+                continue
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
@@ -536,8 +548,21 @@ class Node:
         if self.lockstep:
             self._wait(goal_due, t0, None, f"GOAL of cycle {c + 1}", broadcaster)
         else:
-            self._wait(goal_due, t0, t0 + GOAL_WAIT * st.delta_execute, "GOAL", broadcaster)
+            if not self._wait(goal_due, t0, t0 + GOAL_WAIT * st.delta_execute, "GOAL", broadcaster):
+                self._own_goal(c + 1)
         return not (self.goal.reached and self.goal.cycle >= c + 1) and self.cycle < self.n_cycles
+
+    def _own_goal(self, c: int) -> None:
+        """Wall clock, the GOAL of cycle c did not come in time: decide it with the broadcaster's rule from this
+        node's executed leader position. The team agreed on the leader, so this is the broadcaster's decision
+        but for a mean within the consensus error of the arrival radius, whereas keeping the old goal would have
+        this node negotiate for the old waypoint while its neighbours take the new one; a GOAL of c that comes
+        later replaces it (`pump`)."""
+        self.stats.goals_missed += 1
+        su, g = self.setup, self.goal
+        rule = GoalRule(su.waypoints, su.waypoint_radius, g.waypoint, g.reached)
+        rule.update(self.agent.leader_exec[:, :2])
+        self.goal = GoalMessage(self.team, BROADCASTER_ID, g.seq, g.time, c, rule.waypoint, rule.reached)
 
     @staticmethod
     def _missing(box: dict[int, RoundMessage], want: list[int]) -> list[int]:
@@ -708,7 +733,8 @@ class Node:
         if gate is not None:  # what the transport rejected before queueing (forgeries, floods)
             self.log({"event": "gate", **gate.report(), "wall": self.clock()})
         self.log({"event": "done", "cycle": self.cycle, "drops": {str(k): v for k, v in self.decoder.drops.items()},
-                  "missing": self.stats.missing, "rounds": self.stats.rounds, "wall": self.clock()})  # fmt: skip
+                  "missing": self.stats.missing, "rounds": self.stats.rounds, "skipped": self.stats.skipped,
+                  "goals_missed": self.stats.goals_missed, "wall": self.clock()})  # fmt: skip
 
 
 class GoalBroadcaster:
@@ -716,14 +742,17 @@ class GoalBroadcaster:
 
     The goal rule is the controller's (`controller.GoalRule`): it advances when the mean of the executed leader
     positions (over the reporting agents, in id order) is within the waypoint radius; at the last waypoint it
-    reports `reached`.
+    reports `reached`. copies: how many times each GOAL is sent (wall clock: `GOAL_COPIES`): a node that misses
+    the GOAL of a waypoint switch negotiates its cycle for the old waypoint while its neighbours take the new one.
     """
 
-    def __init__(self, setup: TeamSetup, transport: Transport, key: bytes | MemberKeys, team: str = "team") -> None:
+    def __init__(self, setup: TeamSetup, transport: Transport, key: bytes | MemberKeys, team: str = "team",
+                 copies: int = 1) -> None:  # fmt: skip
         self.setup = setup
         self.transport = transport
         self.key = key
         self.team = team_id(team)
+        self.copies = copies
         self.seq = SequenceCounter()
         self.rule = GoalRule(setup.waypoints, setup.waypoint_radius)
         self.decided = -1  # last cycle decided
@@ -741,5 +770,7 @@ class GoalBroadcaster:
         self.rule.update(np.array([reports[j].leader_pose[:2] for j in sorted(reports)]).reshape(-1, 2))
         msg = GoalMessage(self.team, BROADCASTER_ID, self.seq.next(), t, cycle + 1, self.wp, self.reached)
         self.transport.publish_round(encode(msg, self.key))
+        for _ in range(self.copies - 1):  # each copy its own sequence number (the decoders drop replays)
+            self.transport.publish_round(encode(dataclasses.replace(msg, seq=self.seq.next()), self.key))
         self.decided = cycle
         return msg

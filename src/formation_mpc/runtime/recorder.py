@@ -29,7 +29,7 @@ from formation_mpc.obstacles import clearance
 from formation_mpc.result import RunResult
 from formation_mpc.runlog import CYCLE_FIELDS, STEP_FIELDS, ChunkLog
 from formation_mpc.runtime.messages import Drop, GoalMessage, MemberKeys, PoseMessage, SwitchMessage, encode
-from formation_mpc.runtime.node import BROADCASTER_ID, GoalBroadcaster, team_decoder
+from formation_mpc.runtime.node import BROADCASTER_ID, GOAL_COPIES, GoalBroadcaster, team_decoder
 from formation_mpc.runtime.transport import Transport
 from formation_mpc.setup import TeamSetup
 from formation_mpc.unicycle import step_exact
@@ -66,7 +66,7 @@ class Recorder:
         # itself is stale.
         cycles = math.ceil(setup.duration / setup.mpc.delta_execute - 1e-9)
         self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=cycles + 4.0)
-        self.broadcaster = GoalBroadcaster(setup, transport, key, team)
+        self.broadcaster = GoalBroadcaster(setup, transport, key, team, copies=1 if lockstep else GOAL_COPIES)
         self.expected = set(range(setup.n_agents))
         self.poses: dict[int, dict[int, tuple[tuple[float, ...], tuple[float, ...]]]] = {}  # step → agent → (p, u)
         self.switches: dict[int, dict[int, SwitchMessage]] = {}  # cycle → agent → report
