@@ -229,29 +229,24 @@ def _done(res, i: int) -> dict:
     return next(e for e in res.events[i] if e["event"] == "done")
 
 
-#: Why the whole-path wall-clock test may fail (it still runs and reports).
-REALTIME_LOAD = (
-    "wall-clock nodes on 2 shared cores miss 3-20 % of their neighbours' round messages (one-sided, bursty); "
-    "under such misses the team can turn its line about (Psi -> -pi) after the first waypoint and stall (1 of 4 "
-    "waypoints at 3 % and at 20 % missed, all 4 on an idle machine; simulated, 20 % one-sided loss gives 0.76 m "
-    "of max formation error against 0.061 m without loss); a load average above ~20 from other work also stalls "
-    "nodes"
-)
+#: The wall-clock tests' teams: robots of paper-line's line. A node needs about 0.15 CPU-s per 0.4 s cycle
+#: (Zenoh, authentication, the rounds, 40 plant steps), so on 2 cores 3-5 nodes and the recorder keep up and 7 do
+#: not: on an idle 2-core machine 7 nodes skipped 75-80 % of their gradient rounds as late (4 nodes: 10-20 %,
+#: 3 nodes: under 1 %).
+RT4 = [*RT, "agents.count=4", "formation.count=4"]
+WHOLE3 = ["agents.count=3", "formation.count=3"]
 
 
 @pytest.mark.network
-@pytest.mark.xfail(reason=REALTIME_LOAD, strict=False)
-def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_path: Path, builtin_run) -> None:
-    """`paper-line` as built in, the whole ~50 s path, 7 processes in wall-clock time: the last waypoint is
-    reached; the mean formation error is within ε/2 = 0.05 m of the simulator's, and the θ disagreement at
-    every switch below 0.05. Why not equal: on 2 shared cores some neighbour messages miss their round deadline
-    (4-20 % counted as missing), so each cycle's rounds differ a little from the simulator's; the formation
-    measure is about ε-tracking, hence ε/2 (measured at 18 % missing: 0.0037 m against the simulator's
-    0.0034 m, max disagreement 0.003)."""
-    res = launch_zenoh("paper-line", [], tmp_path, ready_timeout_s=90, timeout_s=150)
+def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_path: Path) -> None:
+    """paper-line's whole path (~55 s: the four waypoints and both obstacle gates) with a line of 3 robots, 3
+    processes in wall-clock time: every waypoint is reached, the mean formation error is within ε/2 = 0.05 m of
+    the simulator's and the θ disagreement at every switch below 0.05 (measured over three runs: 0.0002 m
+    against the simulator's 0.0002 m, disagreement below 5e-5, 16-97 of 3,300 gradient rounds skipped)."""
+    res = launch_zenoh("paper-line", WHOLE3, tmp_path, ready_timeout_s=90, timeout_s=150)
     from formation_mpc.io import summarize
 
-    ref = summarize(builtin_run("paper-line"))
+    ref = summarize(_ref(*WHOLE3))
     s = res.summary
     assert s["final_waypoint_reached"]
     assert ref["final_waypoint_reached"]
@@ -259,13 +254,7 @@ def test_zenoh_realtime_paper_line_reaches_the_waypoint_like_the_simulator(tmp_p
     assert abs(s["formation_mean_distance_m"] - ref["formation_mean_distance_m"]) < 0.05
     assert max(s["max_disagreement_theta"]) < 0.05
     assert s["min_obstacle_clearance_m"] > 0.0
-    assert all(_done(res, i)["rounds"] > 0 for i in range(7))
-
-
-#: The wall-clock tests' team: 4 robots of paper-line's line. A node needs about 0.15 CPU-s per 0.4 s cycle
-#: (Zenoh, authentication, the rounds, 40 plant steps), so 4 nodes and the recorder fit 2 cores and 7 do not: on
-#: an idle 2-core machine 7 nodes skipped 75-80 % of their gradient rounds as late (4 nodes: 10-20 %).
-RT4 = [*RT, "agents.count=4", "formation.count=4"]
+    assert all(_done(res, i)["rounds"] > 0 for i in range(3))
 
 
 @pytest.mark.network
