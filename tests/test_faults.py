@@ -216,3 +216,17 @@ def test_zenoh_lockstep_processes_follow_the_faults_like_the_simulator(tmp_path:
     assert [(e["cycle"], e["from"]) for e in res.events[2] if e["event"] == "rejoined"] == [(7, 0)]
     assert [e["cycle"] for e in res.events[5] if e["event"] == "killed"] == [4]
     assert not (tmp_path / "nodes" / "node-5-r1.jsonl").exists()
+
+
+@pytest.mark.slow
+def test_inproc_lockstep_nodes_equal_simulate_bitwise_over_the_whole_paper_line(tmp_path: Path, builtin_run) -> None:
+    """The built-in paper-line to its last waypoint (~50 s, ~125 cycles, 4 waypoints, obstacle gates A and B):
+    7 lock-step nodes on the in-process bus == `simulate`, bitwise (~70 s on this machine)."""
+    res = run_inproc("paper-line", [], tmp_path, lockstep=True, pose_every=1, timeout_s=600)
+    ref = builtin_run("paper-line")
+    got = res.result
+    assert ref.reached
+    assert got.reached
+    assert ref.waypoint_index.max() == 3
+    assert ref.theta.shape[0] > 100
+    _compare(got, ref, (0.0, 0.0))
