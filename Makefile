@@ -43,8 +43,14 @@ lint: $(TEST_STAMP)
 	$(BIN)/ruff format --check src tests benchmarks examples
 	$(BIN)/mypy
 
+# The suite in two parts, both always run: the tests that need no network in two processes (pytest-xdist: the
+# two cores; 9 min against 18), then the `network` tests one at a time, since they time real processes in wall
+# time and would share the cores with the first part.
 test: lint
-	$(BIN)/python -m pytest -q
+	@status=0; \
+	$(BIN)/python -m pytest -q -n 2 -m "not network" || status=1; \
+	$(BIN)/python -m pytest -q -m network || status=1; \
+	exit $$status
 
 # the documentation site into site/ (the test suite builds it with --strict too); needs the docs extra only
 docs: $(DOCS_STAMP)

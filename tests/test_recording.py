@@ -105,8 +105,10 @@ def test_sigkill_of_run_at_random_times_leaves_a_partial_run(tmp_path: Path) -> 
 
 def test_sigint_of_run_writes_a_partial_run_with_its_manifest(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = subprocess.Popen(_run_cmd(out, 60.0), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)  # fmt: skip
+    # a waypoint it cannot reach in the duration: the run is still going when the signal comes (a 60 s run of 3
+    # robots to paper-line's last waypoint ended by itself within the second after its first chunk)
+    cmd = _run_cmd(out, 600.0, "--set", "waypoints.points=[[400.0,0.0]]")
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         assert _wait_for(out / "chunks" / "steps-000000.npz", 120.0)
         time.sleep(1.0)
