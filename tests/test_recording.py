@@ -45,6 +45,10 @@ def _env() -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _wait_for(path: Path, timeout_s: float) -> bool:
     end = time.monotonic() + timeout_s
     while not path.exists():
@@ -108,7 +112,10 @@ def test_sigint_of_run_writes_a_partial_run_with_its_manifest(tmp_path: Path) ->
     # a waypoint it cannot reach in the duration: the run is still going when the signal comes (a 60 s run of 3
     # robots to paper-line's last waypoint ended by itself within the second after its first chunk)
     cmd = _run_cmd(out, 600.0, "--set", "waypoints.points=[[400.0,0.0]]")
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # Ctrl-C's default action in the child even when this suite runs as a background job (which ignores SIGINT,
+    # and a child inherits that): a shell's Ctrl-C reaches a foreground run, and that is what is tested
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_default)  # fmt: skip
     try:
         assert _wait_for(out / "chunks" / "steps-000000.npz", 120.0)
         time.sleep(1.0)
