@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _signals import sigint_default
 from formation_mpc import cli, io, runlog
 from formation_mpc.result import RunResult
 from formation_mpc.scenario import load_scenario
@@ -43,10 +44,6 @@ def _run_cmd(out: Path, duration: float, *extra: str) -> list[str]:
 def _env() -> dict[str, str]:
     src = str(Path(__file__).resolve().parents[1] / "src")
     return dict(os.environ, PYTHONPATH=src + os.pathsep + os.environ.get("PYTHONPATH", ""))
-
-
-def _sigint_default() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for(path: Path, timeout_s: float) -> bool:
@@ -112,10 +109,8 @@ def test_sigint_of_run_writes_a_partial_run_with_its_manifest(tmp_path: Path) ->
     # a waypoint it cannot reach in the duration: the run is still going when the signal comes (a 60 s run of 3
     # robots to paper-line's last waypoint ended by itself within the second after its first chunk)
     cmd = _run_cmd(out, 600.0, "--set", "waypoints.points=[[400.0,0.0]]")
-    # Ctrl-C's default action in the child even when this suite runs as a background job (which ignores SIGINT,
-    # and a child inherits that): a shell's Ctrl-C reaches a foreground run, and that is what is tested
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_sigint_default)  # fmt: skip
+                            preexec_fn=sigint_default)  # fmt: skip
     try:
         assert _wait_for(out / "chunks" / "steps-000000.npz", 120.0)
         time.sleep(1.0)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _signals import sigint_default
 from formation_mpc import io
 from formation_mpc.result import RunResult
 from formation_mpc.runtime.launch import read_events
@@ -39,7 +40,7 @@ def _launch(out: Path, duration: float = 30.0) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "formation_mpc.cli", "launch", "paper-line", "--set", "agents.count=3",
            "--set", "formation.count=3", "--duration", str(duration), "--out", str(out)]  # fmt: skip
     return subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, env=env)  # fmt: skip
+                            text=True, env=env, preexec_fn=sigint_default)  # fmt: skip
 
 
 def _procs(*texts: str) -> list[int]:

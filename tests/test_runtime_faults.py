@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _signals import sigint_default
 from formation_mpc.io import summarize
 from formation_mpc.metrics import formation_error
 from formation_mpc.runtime.launch import launch_zenoh, read_events
@@ -200,7 +201,9 @@ def test_launch_ctrl_c_stops_every_process_it_started(tmp_path: Path) -> None:
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "formation_mpc.cli", "launch", "paper-line", "--set", "agents.count=3",
            "--set", "formation.count=3", "--duration", "30", "--out", str(out)]  # fmt: skip
-    launcher = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    launcher = subprocess.Popen(
+        cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=sigint_default
+    )
     try:
         assert _poll(lambda: _started(out, 3), 90.0), "the nodes did not start"
         children = _procs_mentioning(str(out / "keys"))
