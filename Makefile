@@ -43,9 +43,9 @@ lint: $(TEST_STAMP)
 	$(BIN)/ruff format --check src tests benchmarks examples
 	$(BIN)/mypy
 
-# The suite in two parts, both always run: the tests that need no network in two processes (pytest-xdist: the
-# two cores; 9 min against 18), then the `network` tests one at a time, since they time real processes in wall
-# time and would share the cores with the first part.
+# The suite in two parts, both always run: the tests that need no network in two processes (pytest-xdist, one
+# per core of a 2-core machine: 9-11 min there), then the `network` tests one at a time, since they time real
+# processes in wall time and would share the cores with the first part.
 test: lint
 	@status=0; \
 	$(BIN)/python -m pytest -q -n 2 -m "not network" || status=1; \
