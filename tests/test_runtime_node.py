@@ -157,7 +157,8 @@ def _late_node_rounds(round_cost_s: float) -> tuple[list[tuple[int, int, float]]
 def test_wall_clock_node_short_of_time_skips_late_gradient_rounds_and_runs_the_agreement_rounds() -> None:
     """A wall-clock node whose gradient rounds take 6 round budgets each (short of CPU) skips each gradient round
     whose deadline passed before it began, so the next one it runs is on time; it runs every agreement round
-    (no gradient: cheap, and what brings the team to one θ before the switch). A node on time skips none."""
+    (no gradient: cheap, and what brings the team to one θ before the switch). A node on time skips at most a
+    round or two, when the shared machine wakes it late."""
     ran, skipped, pi = _late_node_rounds(0.05)  # the deadlines of paper-line's rounds are 8 ms apart
     assert len(ran) + skipped == 2 * 40
     for c in (0, 1):
