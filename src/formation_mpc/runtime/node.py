@@ -507,19 +507,18 @@ class Node:
             if self.lockstep and self.rounds_per_step is not None:  # the rounds of step j before its plant step
                 step = self._advance(t, step, min(max(step, r // self.rounds_per_step), self.spc))
             t_r = t + r * st.delta_execute / st.rounds
-            if not self.lockstep and r < st.pi_rounds and self.now(t_r) >= self.round_deadline(t, r):
+            deadline = None if self.lockstep else self.round_deadline(t, r)
+            if deadline is not None and r < st.pi_rounds and self.now(t_r) >= deadline:
                 # wall clock, this gradient round's deadline passed before it began (the node was short of CPU):
                 # skip it, so the node catches up with the rounds its neighbours run now instead of running this
                 # one after them, alone, and falling further behind; the agreement rounds cost no gradient and run
                 self.stats.skipped += 1
-                due = int((self.now(t_r) - t) / su.plant_dt)
-                step = self._advance(t, step, min(max(due, step), self.spc))
+                step = self._advance_to_now(t, step)
                 continue
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
             self._last_round = msg
-            deadline = None if self.lockstep else self.round_deadline(t, r)
             box = self.rounds.setdefault((c, r), {})
             self._wait(functools.partial(self._heard_all, box, nbrs), t_r, deadline, f"ROUND {c}/{r}",
                        functools.partial(self._missing, box, nbrs))  # fmt: skip
@@ -531,8 +530,7 @@ class Node:
             self.controller.hear(r, th, ld, [box[j].owner for j in heard])
             del self.rounds[(c, r)]
             if not self.lockstep:
-                due = int((self.now(t_r) - t) / su.plant_dt)
-                step = self._advance(t, step, min(max(due, step), self.spc))
+                step = self._advance_to_now(t, step)
         step = self._advance(t, step, self.spc)
         if not self.lockstep:
             self._sleep_until(t0)
@@ -608,6 +606,11 @@ class Node:
                 # every robot's k-th sample then lands in the same recorder row
                 self._publish_pose(tk, pose, self.u)
         return max(step, to)
+
+    def _advance_to_now(self, t: float, step: int) -> int:
+        """Wall clock: the plant steps of the cycle starting at t that are due by now (up to its last one)."""
+        due = int((self.now(t) - t) / self.setup.plant_dt)
+        return self._advance(t, step, min(max(due, step), self.spc))
 
     def _heard_poses(self, t: float) -> NDArray[np.float64] | None:
         """Wall-clock mode: the poses (K, 3) at t of the peers whose POSE this node has heard, for the safety
