@@ -11,7 +11,8 @@ matplotlib.use("Agg")
 
 import numpy as np
 import pytest
-from matplotlib.patches import Circle, Polygon
+from matplotlib.collections import LineCollection
+from matplotlib.patches import Circle, Polygon, Rectangle
 from PIL import Image
 
 from formation_mpc.runner import run_scenario
@@ -158,6 +159,62 @@ def test_animate_writes_gif_with_expected_frames(run_dir: Path, tmp_path: Path) 
     with Image.open(out) as im:
         assert im.n_frames == 12
         assert im.info["duration"] == 100  # ms per frame at 10 fps
+
+
+def test_animation_team_view_follows_the_team_and_shows_every_link(run: tuple[dict, dict]) -> None:
+    """The second panel keeps the whole team in view at one scale for the whole run, centred on the team, with
+    the range graph's links above the agents; the world view marks the square it shows."""
+    from formation_mpc.viz.animate import animation_figure
+
+    arrays, meta = run
+    fig, draw_frame = animation_figure(arrays, meta)
+    world, team = fig.axes
+    assert team.get_title() == "team view"
+    sides = set()
+    for k in (0, arrays["time"].shape[0] // 2, arrays["time"].shape[0] - 1):
+        draw_frame(k)
+        pos = arrays["poses"][k, :, :2]
+        (x0, x1), (y0, y1) = team.get_xlim(), team.get_ylim()
+        sides.add(round(x1 - x0, 12))
+        np.testing.assert_allclose([(x0 + x1) / 2, (y0 + y1) / 2], pos.mean(axis=0), atol=1e-12)
+        assert np.all((pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, 1] > y0) & (pos[:, 1] < y1))
+        (links,) = [c for c in team.collections if c.get_label() == "communication link"]
+        assert len(links.get_segments()) == len(link_segments(pos, vp.comm_range(meta))) > 0
+        agents = _gid(team, "agent", Polygon)
+        assert links.get_zorder() > agents[0].get_zorder()
+        (square,) = _gid(world, "team view", Rectangle)
+        np.testing.assert_allclose(square.get_xy(), (x0, y0))
+    assert len(sides) == 1
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert len(labels) == len(set(labels))
+    assert "communication link" in labels
+
+
+def test_animation_of_a_large_team_shows_the_links_of_its_centre_agent() -> None:
+    """A 20 x 20 grid 0.3 m apart with range 1.0 m: no links in the world view; the team view shows the links of
+    the agent nearest the team's centre, to every agent within range, and at least ±1.1 × the range wide."""
+    from formation_mpc.viz.animate import animation_figure
+
+    g = np.stack(np.meshgrid(np.arange(20) * 0.3, np.arange(20) * 0.3), axis=-1).reshape(-1, 2)
+    t = np.array([0.0, 0.1, 0.2])
+    poses = np.concatenate([np.repeat(g[None], 3, 0), np.zeros((3, 400, 1))], axis=-1)
+    arrays = {"time": t, "poses": poses, "desired": poses[:, :, :2], "cycle_time": t[1:],
+              "leader": np.zeros((2, 400, 3)), "tau": g, "obstacles": np.array([[3.0, 3.0, 0.5]]),
+              "waypoints": np.array([[10.0, 3.0]]), "waypoint_index": np.zeros(2, dtype=np.int64)}  # fmt: skip
+    meta = {"scenario": {"graph": {"kind": "range", "range": 1.0}, "waypoints": {"radius": 0.5}}}
+    fig, draw_frame = animation_figure(arrays, meta)
+    world, team = fig.axes
+    draw_frame(2)
+    assert not [c for c in world.collections if isinstance(c, LineCollection) and "link" in str(c.get_label())]
+    (links,) = [c for c in team.collections if c.get_label() == "links of the centre agent"]
+    segs = np.asarray(links.get_segments())
+    centre = g[np.argmin(np.sum((g - g.mean(axis=0)) ** 2, axis=1))]
+    np.testing.assert_allclose(segs[:, 0], np.repeat(centre[None], len(segs), 0))
+    expected = np.sum(np.sum((g - centre) ** 2, axis=1) < 1.0) - 1
+    assert len(segs) == expected > 8
+    (x0, x1), (y0, y1) = team.get_xlim(), team.get_ylim()
+    assert x1 - x0 == pytest.approx(2.4)  # ±max(4 spacings, 1.1 × the range) around the centre
+    assert y1 - y0 == pytest.approx(2.4)
 
 
 def test_animate_rejects_bad_format(run_dir: Path, tmp_path: Path) -> None:
