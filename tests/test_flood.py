@@ -27,6 +27,9 @@ from formation_mpc.runtime.messages import FLOOD_RATE
 
 #: The short real-time path of the runtime tests: two waypoints past obstacle gate A (about 10 s simulated).
 RT = ["waypoints.points=[[3.5,0.0],[6.0,0.5]]", "world.duration=20.0"]
+#: The same with 4 robots: a wall-clock node needs about 0.15 CPU-s per 0.4 s cycle, so 2 cores carry 4 nodes and
+#: the recorder (7 nodes skip most of their gradient rounds as late, flood or not).
+RT4 = [*RT, "agents.count=4", "formation.count=4"]
 
 ROGUE = r"""
 import itertools, json, os, signal, sys, time
@@ -96,7 +99,7 @@ def _finish(rogue: list[subprocess.Popen]) -> dict:
     return lines[-1]
 
 
-def _launch(tmp: Path, creds_of: int | None = None, seconds: float = 0.0):
+def _launch(tmp: Path, creds_of: int | None = None, seconds: float = 0.0, overrides: list[str] = RT):
     rogue: list[subprocess.Popen] = []
 
     def during(team: ProcessTeam) -> None:
@@ -104,7 +107,7 @@ def _launch(tmp: Path, creds_of: int | None = None, seconds: float = 0.0):
             _flood(team, rogue, creds_of, seconds)
 
     try:
-        res = launch_zenoh("paper-line", RT, tmp, ready_timeout_s=90, timeout_s=150, during=during)
+        res = launch_zenoh("paper-line", overrides, tmp, ready_timeout_s=90, timeout_s=150, during=during)
     finally:
         for p in rogue:
             if p.poll() is None:
@@ -114,15 +117,21 @@ def _launch(tmp: Path, creds_of: int | None = None, seconds: float = 0.0):
 
 @pytest.mark.network
 def test_a_keyless_flood_at_full_rate_reaches_nobody(tmp_path: Path) -> None:
-    """Real time, the short paper-line path, a keyless process flooding at its full rate the whole run: it gets
-    no session, not one of its messages reaches a member, and the team completes the run. How well the team
-    keeps its formation in real time on this shared 2-core machine depends on the machine's load, not on the
-    flood (measured, flooded vs undisturbed launches: 0.0057 vs 0.0063 m and 0.0196 vs 0.0122 m mean formation
-    error; at load average 13-18 flooded runs also gave 0.14-0.35 m, with the same ~30 % of neighbour messages
-    late at their round deadline as undisturbed runs): the exact claim is the lock-step test below."""
-    flooded, rogue = _launch(tmp_path / "flood", seconds=25.0)
+    """Real time, the short paper-line path with 4 robots (a team 2 cores carry, as in the other wall-clock
+    tests), a keyless process flooding at its full rate the whole run: it gets no session, not one of its messages
+    reaches a member, and the team reaches both waypoints with a mean formation error within the real-time
+    tests' bound of the simulator's (0.05 m). The flood's only effect is the CPU its loop takes from the robots
+    (the lock-step test below shows what the team computes is unchanged). Measured on a 2-core machine at load
+    average 1-12, 4 robots: mean formation error 0.0003-0.021 m flooded (four launches, the rogue at
+    92,000-610,000 messages/s) against 0.0000 and 0.0007 m undisturbed and 0.0030 m simulated."""
+    from formation_mpc.io import summarize
+    from formation_mpc.scenario import load_scenario
+    from formation_mpc.sim import TeamSetup, simulate
+
+    flooded, rogue = _launch(tmp_path / "flood", seconds=25.0, overrides=RT4)
     s = flooded.summary
-    print("flooded", s["formation_mean_distance_m"], "rogue", rogue)
+    ref = summarize(simulate(TeamSetup.from_scenario(load_scenario("paper-line", RT4))))
+    print("flooded", s["formation_mean_distance_m"], "sim", ref["formation_mean_distance_m"], "rogue", rogue)
     # it did flood: had its messages arrived, every second of them would be a flood at a member (the rate depends
     # on the CPU it gets at nice 19: 200,000-800,000 messages/s measured on an idle machine, 19,000-54,000 at
     # load average 40)
@@ -130,7 +139,8 @@ def test_a_keyless_flood_at_full_rate_reaches_nobody(tmp_path: Path) -> None:
     assert rogue["peers"] == 0  # no member gave it a session
     assert flooded.security["rejected"] == 0  # so nothing of it arrived anywhere
     assert all(m["admitted"] > 100 for m in flooded.security["members"].values())  # the team's own traffic did
-    assert s["cycles"] >= 20
+    assert s["final_waypoint_reached"]
+    assert abs(s["formation_mean_distance_m"] - ref["formation_mean_distance_m"]) < 0.05
 
 
 @pytest.mark.network
