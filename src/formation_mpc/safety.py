@@ -92,6 +92,16 @@ class SafetyParams(NamedTuple):
 
 
 @njit(cache=True)
+def _neighbour_offset(pose, others, nbr, k):
+    """The robot's k-th heard neighbour: (dx, dy) from it to the robot [m] and their distance [m]
+    (`numpy_kernels._neighbour_offsets` for one row)."""
+    j = nbr[k]
+    dx = pose[0] - others[j, 0]
+    dy = pose[1] - others[j, 1]
+    return dx, dy, math.sqrt(dx * dx + dy * dy)
+
+
+@njit(cache=True)
 def _steer_one(pose, u, lim, others, nbr, count, distance, gain, fence):
     """(v, ω, moved): the command with its ε-point velocity pushed off the heard robots (see the module)."""
     v = u[0]
@@ -106,10 +116,7 @@ def _steer_one(pose, u, lim, others, nbr, count, distance, gain, fence):
     moved = False
     for _ in range(STEER_PASSES):
         for k in range(count):
-            j = nbr[k]
-            ex = pose[0] - others[j, 0]
-            ey = pose[1] - others[j, 1]
-            dist = math.sqrt(ex * ex + ey * ey)
+            ex, ey, dist = _neighbour_offset(pose, others, nbr, k)
             if dist < _TINY or dist >= cut:
                 continue
             ex /= dist
@@ -171,10 +178,7 @@ def _filter_one(pose, u, lim, others, nbr, count, distance, gain, dt, steer, fen
     lo = -math.inf
     hi = math.inf
     for k in range(count):
-        j = nbr[k]
-        dx = pose[0] - others[j, 0]
-        dy = pose[1] - others[j, 1]
-        dist = math.sqrt(dx * dx + dy * dy)
+        dx, dy, dist = _neighbour_offset(pose, others, nbr, k)
         if dist < _TINY:
             continue  # the same place: no direction to keep apart in
         a = (dx * hx + dy * hy) / dist
