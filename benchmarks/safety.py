@@ -7,7 +7,10 @@
    timed). The difference is the filter (neighbour search and barrier) plus the MPC's separation term.
 2. The filter alone (`safety.team_filter`: the k-d tree of the robots within its reach, then the barrier kernel)
    for N = 1,000 robots, median of 50 calls: on the scale-demo's grid (0.5 m apart: few neighbours within the
-   reach of 0.3 m) and on a crowd 0.2 m apart (about 4 neighbours each), per robot [µs].
+   reach of 0.3 m) and on a crowd 0.2 m apart (about 2 neighbours each within the speed limit's reach, 3 within
+   the steered filter's), per robot [µs]; with the speed limit alone (the default) and steered (`safety.steer`,
+   with the scale-demo's 20 obstacles and field as the fence a steered command is checked against; they lie
+   beyond the grid, so the fence costs its check and changes no command).
 
     python benchmarks/safety.py
 """
@@ -48,27 +51,31 @@ def _step_times(n: int, safety: bool, duration: float) -> np.ndarray:
     return np.array(out)
 
 
-def _filter_per_robot(spacing: float, repeats: int = 50) -> dict[str, float]:
+def _filter_per_robot(spacing: float, steer: bool, repeats: int = 50) -> dict[str, Any]:
     from formation_mpc.follower import limits_array
     from formation_mpc.formation import grid
     from formation_mpc.safety import SafetyParams, neighbour_lists, reach, team_filter
+    from formation_mpc.scenario import load_scenario
 
     rng = np.random.default_rng(0)
     xy = grid(N_SCALE, spacing) + rng.uniform(-0.2 * spacing, 0.2 * spacing, (N_SCALE, 2))
     poses = np.c_[xy, rng.uniform(-np.pi, np.pi, N_SCALE)]
     u = np.c_[rng.uniform(0.0, 1.0, N_SCALE), rng.uniform(-4.0, 4.0, N_SCALE)]
     limits = limits_array(0.1, 1.5, 1.0, 4.0, N_SCALE)
-    params = SafetyParams(0.1, 20.0)
-    team_filter(poses, u, limits, params, 0.01)  # compile / load the kernel
+    params = SafetyParams(0.1, 20.0, steer)
+    scn = load_scenario("scale-demo")
+    fence = (scn.obstacles_array(), scn.field_params())
+    speed = float(np.max(np.hypot(u[:, 0], 0.1 * u[:, 1])))  # the ε-points' speeds, as team_filter takes them
+    team_filter(poses, u, limits, params, 0.01, *fence)  # compile / load the kernel
     times, search = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = team_filter(poses, u, limits, params, 0.01)
+        out = team_filter(poses, u, limits, params, 0.01, *fence)
         times.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        _, count = neighbour_lists(poses[:, :2], reach(params, 1.0))
+        _, count = neighbour_lists(poses[:, :2], reach(params, 1.0, speed))
         search.append(time.perf_counter() - t0)
-    return {"spacing_m": spacing, "neighbours_mean": float(count.mean()),
+    return {"spacing_m": spacing, "steer": steer, "neighbours_mean": float(count.mean()),
             "changed_share": float(np.mean(np.any(out != u, axis=1))),
             "total_us_per_robot": float(np.median(times)) / N_SCALE * 1e6,
             "search_us_per_robot": float(np.median(search)) / N_SCALE * 1e6}  # fmt: skip
@@ -86,7 +93,7 @@ def run() -> dict[str, Any]:
         on, off = _step_times(n, True, DURATION_S), _step_times(n, False, DURATION_S)
         rows.append({"robots": n, "safety_on": _pct(on), "safety_off": _pct(off),
                      "p99_below_period": bool(np.percentile(on, 99) < PERIOD_S)})  # fmt: skip
-    scale = [_filter_per_robot(0.5), _filter_per_robot(0.2)]
+    scale = [_filter_per_robot(spacing, steer) for steer in (False, True) for spacing in (0.5, 0.2)]
     return {"name": "safety", "config": {"period_s": PERIOD_S, "teams": list(TEAMS), "duration_s": DURATION_S,
                                          "scale_robots": N_SCALE, "load": list(os.getloadavg())},
             "rows": rows, "filter_at_scale": scale}  # fmt: skip
@@ -103,10 +110,11 @@ def print_table(result: dict[str, Any]) -> None:
             f"{off['p50_ms']:>8.2f} {off['p99_ms']:>8.2f} {'met' if r['p99_below_period'] else 'NOT met':>8}"
         )
     print(f"the filter at N = {result['config']['scale_robots']} (team_filter, median of 50 calls)")
-    print(f"{'spacing':>8} {'nbrs':>6} {'changed':>8} {'µs/robot':>9} {'search':>8}")
+    print(f"{'filter':>11} {'spacing':>8} {'nbrs':>6} {'changed':>8} {'µs/robot':>9} {'search':>8}")
     for s in result["filter_at_scale"]:
         print(
-            f"{s['spacing_m']:>8.2f} {s['neighbours_mean']:>6.1f} {s['changed_share']:>8.2f} "
+            f"{'steered' if s['steer'] else 'speed limit':>11} {s['spacing_m']:>8.2f} {s['neighbours_mean']:>6.1f} "
+            f"{s['changed_share']:>8.2f} "
             f"{s['total_us_per_robot']:>9.2f} {s['search_us_per_robot']:>8.2f}"
         )
 
