@@ -262,6 +262,21 @@ def test_steering_keeps_the_distance_and_the_formation_in_the_wedge() -> None:
     assert on.summary()["formation_mean_distance_m"] <= 1.5 * 0.0061
 
 
+@pytest.mark.slow
+def test_the_thousand_robots_of_the_scale_demo_keep_the_distance_past_the_first_obstacles() -> None:
+    """The scale-demo's first 20 s (without safety a pair first comes under D = 0.1 m at 13.4 s, as the grid meets
+    the first obstacles): the closest pair 0.005 m without safety, 0.101 m with it, at a mean / max formation error
+    of 0.0058 / 1.45 m against 0.0053 / 1.40 m (measured; the whole 100 s run is in the README)."""
+    overrides = ["world.duration=20"]
+    scn = load_scenario("scale-demo", overrides)
+    on = simulate(scn)
+    off = simulate(load_scenario("scale-demo", [*overrides, "safety.enabled=false"]))
+    assert on.min_separation.min() >= scn.safety.distance
+    assert off.min_separation.min() < scn.safety.distance
+    for key in ("formation_mean_distance_m", "formation_max_distance_m"):
+        assert on.summary()[key] <= 1.5 * off.summary()[key], key
+
+
 def test_nodes_keep_the_distance_with_the_poses_they_hear(tmp_path) -> None:
     """Two robots whose desired points are each other's start (they must cross): lock-step nodes, POSE every step.
     Before its filter of step k a node waits for the others' POSE of step k − 1 and moves it on by the input it
