@@ -12,6 +12,7 @@ from formation_mpc.follower import limits_array
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.plant import Unicycle
 from formation_mpc.safety import (
+    NeighbourCache,
     SafetyParams,
     extrapolate,
     filter_commands,
@@ -116,6 +117,31 @@ def test_steering_turns_two_robots_meeting_head_on_around_each_other() -> None:
     assert closest >= 0.1
     assert left < 0.01
     assert _drive_eps(poses.copy(), targets, None, 600)[0] < 0.1  # unfiltered they drive through each other
+
+
+def test_the_neighbour_cache_gives_the_k_d_trees_lists_at_every_step_and_builds_few_trees() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        n = int(rng.integers(2, 300))
+        p = rng.uniform(0.0, rng.uniform(0.5, 8.0), (n, 2))
+        cache = NeighbourCache(skin=float(rng.uniform(0.05, 0.4)))
+        for _ in range(40):
+            r = float(rng.uniform(0.05, 0.8))
+            if rng.random() < 0.3:  # the radius exactly a pair's distance: the boundary test is the tree's
+                i, j = rng.choice(n, 2, replace=False)
+                r = float(np.sqrt(((p[i] - p[j]) ** 2).sum()))
+            if rng.random() < 0.1:
+                p = np.round(p, 1)  # lattice points: many pairs at the same distance
+            ref, got = neighbour_lists(p, r), cache(p, r)
+            np.testing.assert_array_equal(got[0], ref[0])
+            np.testing.assert_array_equal(got[1], ref[1])
+            p = p + rng.normal(0.0, 0.005, p.shape)
+    # robots moving 1 cm per step at a fixed radius: a tree every skin / 2 cm of motion, not at every step
+    cache = NeighbourCache(skin=0.2)
+    p = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0)), -1).reshape(-1, 2) * 0.25
+    for k in range(100):
+        np.testing.assert_array_equal(cache(p + np.array([0.01 * k, 0.0]), 0.3)[1], neighbour_lists(p, 0.3)[1])
+    assert cache.builds == 10
 
 
 def test_numpy_filter_equals_the_kernel() -> None:

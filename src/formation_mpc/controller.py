@@ -44,7 +44,7 @@ from formation_mpc.mpc import AgentMPC, CycleLog, TeamMPC
 from formation_mpc.obstacles import reachable
 from formation_mpc.optimality import cycle_gap
 from formation_mpc.plant import plant_run, plant_step
-from formation_mpc.safety import filter_commands, team_filter
+from formation_mpc.safety import NeighbourCache, filter_commands, team_filter
 from formation_mpc.scenario import Scenario
 from formation_mpc.setup import TeamSetup
 from formation_mpc.unicycle import step_exact
@@ -242,6 +242,7 @@ class FormationController:
         self._graph: Graph | None = None
         self._rounds_done = 0
         self._active, self._count = cull(setup, self.rows, setup.poses0)
+        self._neighbours = NeighbourCache()  # the safety filter's neighbour search, from step to step
 
     @property
     def waypoint(self) -> int:
@@ -266,7 +267,7 @@ class FormationController:
             u[~self.alive] = 0.0
             if self.setup.safety is not None:  # every robot hears the poses of those within the filter's reach
                 u = team_filter(x, u, self.setup.limits, self.setup.safety, self.setup.plant_dt, self.setup.obstacles,
-                                self.setup.mpc.field)  # fmt: skip
+                                self.setup.mpc.field, self._neighbours)  # fmt: skip
             return u
         return np.zeros((self.setup.n_agents, 2))
 
