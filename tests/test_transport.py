@@ -222,6 +222,121 @@ def test_inproc_is_thread_safe() -> None:
         assert seqs == list(range(n_each))
 
 
+def _waiter(tr: Transport, timeout_s: float, senders: set[int] | None = None) -> tuple[threading.Thread, list[float]]:
+    """Runs tr.wait(timeout_s, senders) on a started thread; the list gets how long it blocked [s]."""
+    took: list[float] = []
+
+    def run() -> None:
+        t0 = time.monotonic()
+        tr.wait(timeout_s, senders)
+        took.append(time.monotonic() - t0)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th, took
+
+
+def _blocked(th: threading.Thread) -> bool:
+    """True if th is still blocked 0.1 s from now (its wait of 30 s has neither returned nor timed out)."""
+    time.sleep(0.1)
+    return th.is_alive()
+
+
+def test_inproc_wait_wakes_on_a_message_and_loses_none_sent_before_it() -> None:
+    bus = InProcBus()
+    a, b = bus.connect(0), bus.connect(1)
+    a.publish_round(b"early")  # between b's last receive and its wait: the wait does not block
+    t0 = time.monotonic()
+    b.wait(30.0)
+    assert time.monotonic() - t0 < 5.0
+    assert b.receive() == [b"early"]
+    t0 = time.monotonic()
+    b.wait(0.05)
+    assert time.monotonic() - t0 >= 0.05  # nothing came: the timeout
+    th, took = _waiter(b, 30.0)
+    assert _blocked(th)
+    a.publish_pose(b"now")
+    th.join(timeout=10)
+    assert not th.is_alive()
+    assert took[0] < 10.0
+    assert b.receive() == [b"now"]
+
+
+def test_inproc_wait_for_senders_wakes_once_all_of_them_were_heard() -> None:
+    bus = InProcBus()
+    n0, n1, n2, n3 = (bus.connect(i) for i in range(4))
+    t0 = time.monotonic()
+    n1.wait(30.0, {0, 2})
+    assert time.monotonic() - t0 < 5.0  # 2 and 3 joined since 1 did: that wakes its first wait
+    th, took = _waiter(n1, 30.0, {0, 2})
+    n0.publish_round(b"0")
+    n3.publish_round(b"3")  # not waited for
+    assert _blocked(th)
+    n2.publish_round(b"2")
+    th.join(timeout=10)
+    assert not th.is_alive()
+    assert took[0] < 10.0
+    assert n1.receive() == [b"0", b"3", b"2"]
+    # what came since the last receive counts: only 2 is still awaited
+    n0.publish_round(b"0 again")
+    th, took = _waiter(n1, 30.0, {0, 2})
+    assert _blocked(th)
+    n2.publish_pose(b"2 again")
+    th.join(timeout=10)
+    assert not th.is_alive()
+    n1.receive()
+    t0 = time.monotonic()
+    n1.wait(0.05, {0})
+    assert time.monotonic() - t0 >= 0.05  # received already: sender 0 is awaited anew
+
+
+def test_inproc_wait_wakes_when_a_peer_joins_or_leaves_or_the_node_closes() -> None:
+    bus = InProcBus()
+    n0, n1, _ = (bus.connect(i) for i in range(3))
+    n1.wait(30.0, {0})  # (returns at once: 2 joined since 1 did)
+    th, _ = _waiter(n1, 30.0, {0})
+    assert _blocked(th)
+    bus.kill(2)
+    th.join(timeout=10)
+    assert not th.is_alive()
+    th, _ = _waiter(n1, 30.0, {0})
+    assert _blocked(th)
+    n2_again = bus.connect(2)
+    th.join(timeout=10)
+    assert not th.is_alive()
+    n2_again.close()  # a leave while nobody waits: the next wait does not block, the one after it does
+    t0 = time.monotonic()
+    n1.wait(30.0, {0})
+    assert time.monotonic() - t0 < 5.0
+    t0 = time.monotonic()
+    n1.wait(0.05, {0})
+    assert time.monotonic() - t0 >= 0.05
+    # the node itself leaves while it waits (closed, or killed by the bus): it wakes; after that its waits sleep
+    # out their timeout (no busy loop), though a message had come for it before it left
+    n1.wait(0.0, {2})  # (the leaves above woke it already)
+    th, _ = _waiter(n1, 30.0, {2})
+    n0.publish_round(b"before 1 left")
+    assert _blocked(th)
+    n1.close()
+    th.join(timeout=10)
+    assert not th.is_alive()
+    n1 = bus.connect(1)
+    n0.wait(0.0, {2})
+    th, _ = _waiter(n0, 30.0, {2})
+    n1.publish_round(b"before 0 left")
+    assert _blocked(th)
+    bus.kill(0)
+    th.join(timeout=10)
+    assert not th.is_alive()
+    for gone in (n0, n1):
+        if gone is n1:
+            n1.close()
+        for senders in (None, {2}):
+            t0 = time.monotonic()
+            gone.wait(0.05, senders)
+            assert time.monotonic() - t0 >= 0.05
+
+
 # ---- Zenoh ------------------------------------------------------------------------------------------------
 
 

@@ -234,7 +234,7 @@ class Node:
         self.u = np.zeros(2)
         self._known_peers: set[int] = set()
         self.log_poses = log_poses
-        # transports that can block until a message arrives (ZenohTransport.wait; InProcTransport has no `wait`)
+        # transports that can block until a message arrives (ZenohTransport.wait, InProcTransport.wait)
         self._waiter: Callable[..., None] | None = getattr(transport, "wait", None)
         # ... and can wait for given senders (one wake-up per round instead of one per message)
         self._wait_senders = self._waiter is not None and "senders" in inspect.signature(self._waiter).parameters

@@ -139,6 +139,7 @@ class InProcBus:
             if agent_id in self._members:
                 raise ValueError(f"agent {agent_id} is already connected to this bus: kill or close it first")
             node = InProcTransport(self, agent_id, gate)
+            self._wake_all()
             self._members[agent_id] = node
             self._inboxes[agent_id] = _Inbox(self.max_queue)
             generation = next(self._connections)
@@ -150,8 +151,18 @@ class InProcBus:
     def kill(self, agent_id: int) -> None:
         """Removes node `agent_id` as if its process died: peers stop seeing it, its queued messages are lost."""
         with self._lock:
-            self._members.pop(agent_id, None)
+            node = self._members.pop(agent_id, None)
             self._inboxes.pop(agent_id, None)
+            self._wake_all()
+            if node is not None:
+                node._left()
+
+    def _wake_all(self) -> None:
+        """(under the lock) A peer joined or left: every node wakes from its `wait`, or does not block in its next
+        one (it may wait for that peer)."""
+        for member in self._members.values():
+            member._peers_changed = True
+            member._arrived.set()
 
     def alive(self) -> set[int]:
         """Returns the ids of all connected nodes."""
@@ -174,15 +185,45 @@ class InProcBus:
             sender = node.agent_id
             for agent_id, inbox in self._inboxes.items():
                 if agent_id != sender:
-                    gate = self._members[agent_id].gate
-                    if gate is None or gate.admit(data, sender):
+                    member = self._members[agent_id]
+                    if member.gate is None or member.gate.admit(data, sender):
                         inbox.put(data, sender)
+                        member._queued_from.add(sender)
+                        awaited = member._awaited
+                        if awaited is not None:  # wake a waiting node once every sender it waits for was heard
+                            awaited.discard(sender)
+                            if not awaited:
+                                member._awaited = None
+                                member._arrived.set()
 
     def _drain(self, node: InProcTransport) -> list[bytes]:
         with self._lock:
             if self._members.get(node.agent_id) is not node:
                 return []
+            node._queued_from.clear()
             return self._inboxes[node.agent_id].drain()
+
+    def _wait(self, node: InProcTransport, timeout_s: float, senders: Collection[int] | None) -> None:
+        # The test and the clearing of the event under the bus's lock, where messages, joins and leaves set it: each
+        # either came before (counted in _queued_from, _peers_changed) or sets the event after it was cleared, so
+        # none is lost between the caller's `receive` and this sleep. The sleep itself is outside the lock (a
+        # woken node does not queue for it behind the publishers).
+        with self._lock:
+            if node._peers_changed:  # a peer joined or left since the last wait: that is the wake-up
+                node._peers_changed = False
+                return
+            if senders is None:
+                if node._queued_from:
+                    return
+                awaited: set[int] = set()  # (empty: the next message wakes it)
+            else:
+                awaited = set(senders) - node._queued_from  # (what came since the last receive counts)
+                if not awaited:
+                    return
+            node._awaited = awaited
+            node._arrived.clear()
+        node._arrived.wait(max(0.0, timeout_s))
+        node._peers_changed = False  # (a join or leave before this is seen by the caller's next look at the peers)
 
     def _peers(self, node: InProcTransport) -> set[int]:
         with self._lock:
@@ -198,6 +239,13 @@ class InProcTransport:
         self._bus = bus
         self._agent_id = agent_id
         self.gate = gate
+        # `wait`, all guarded by the bus's lock: set when the node should wake; the senders heard since the last
+        # `receive`; while it waits, the senders it still waits for (empty: any message wakes it; None: none);
+        # a peer joined or left since the last `wait`.
+        self._arrived = threading.Event()
+        self._queued_from: set[int] = set()
+        self._awaited: set[int] | None = None
+        self._peers_changed = False
 
     @property
     def agent_id(self) -> int:
@@ -215,11 +263,29 @@ class InProcTransport:
     def alive_peers(self) -> set[int]:
         return self._bus._peers(self)
 
+    def wait(self, timeout_s: float, senders: Collection[int] | None = None) -> None:
+        """Blocks until a message arrived since the last `receive()` or a peer joined or left since the last
+        `wait`, or timeout_s [s] passed; with `senders`, until a message from each of them arrived since the
+        last `receive()` (as `ZenohTransport.wait`: a node waiting for a round wakes once, not once per message
+        or per poll). A closed or killed node's wait sleeps out its timeout (it returns at once only if it was
+        waiting when the node left)."""
+        self._bus._wait(self, timeout_s, senders)
+
     def close(self) -> None:
         with self._bus._lock:
             if self._bus._members.get(self._agent_id) is self:
                 del self._bus._members[self._agent_id]
                 del self._bus._inboxes[self._agent_id]
+                self._bus._wake_all()
+            self._left()
+
+    def _left(self) -> None:
+        """(under the bus's lock) This node left: a wait of it returns; those after sleep out their timeout (its
+        inbox and its team are gone: nothing heard before may end them, and no busy loop follows)."""
+        self._queued_from.clear()
+        self._peers_changed = False
+        self._awaited = None
+        self._arrived.set()
 
 
 class UniformSource(Protocol):
