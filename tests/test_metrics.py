@@ -300,6 +300,17 @@ def test_min_clearance():
     assert metrics.min_clearance(p, None) == math.inf
 
 
+def test_clearance_is_the_distance_to_the_nearest_surface_bit_for_bit() -> None:
+    from formation_mpc.obstacles import clearance
+
+    rng = np.random.default_rng(0)
+    for shape in ((7,), (5, 40), (3, 4, 25)):
+        p = rng.uniform(-20.0, 20.0, (*shape, 2)) * rng.uniform(1e-3, 1e3)
+        obs = np.c_[rng.uniform(-20.0, 20.0, (13, 2)), rng.uniform(0.1, 1.0, 13)]
+        ref = (np.linalg.norm(p[..., None, :] - obs[:, :2], axis=-1) - obs[:, 2]).min(axis=-1)
+        np.testing.assert_array_equal(clearance(p, obs), ref)  # the run logs' min_clearance stays as it was
+
+
 @pytest.mark.parametrize(
     ("call", "field"),
     [
