@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
+import math
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
@@ -226,6 +227,7 @@ class Node:
         # lock-step with the safety filter on: sender → plant step → POSE (`_lockstep_poses`), and the plant each
         # robot of the scenario moves by (`plant.default_plant` of its limits), to move a POSE on to a later step
         self.step_poses: dict[int, dict[int, PoseMessage]] = {}
+        self._newest_step: dict[int, int] = {}  # sender → its latest plant step in step_poses
         self._plants: dict[int, Plant] = {}
         self.rounds: dict[tuple[int, int], dict[int, RoundMessage]] = {}
         self.switches: dict[int, SwitchMessage] = {}
@@ -630,8 +632,10 @@ class Node:
         """Lock-step, safety filter on: keep robot j's POSE of plant step k (the last two cycles of each sender)."""
         by_step = self.step_poses.setdefault(j, {})
         by_step[k] = msg
+        newest = self._newest_step.get(j, k)
+        if k >= newest:
+            newest = self._newest_step[j] = k
         if len(by_step) > 4 * self.spc:
-            newest = max(by_step)
             for old in [s for s in by_step if s < newest - 2 * self.spc]:
                 del by_step[old]
 
@@ -659,15 +663,16 @@ class Node:
             return np.array(su.poses0[others], dtype=float)
         s = (g - 1) // self.pose_every * self.pose_every
         running = su.alive_in(s // self.spc)
-        v, far = self._reach
-        p_own = np.asarray(own, dtype=float).reshape(3)[:2]
+        v, far = self._reach_floats
+        ox, oy = np.asarray(own, dtype=float).reshape(3)[:2].tolist()
 
         def near(j: int) -> bool:  # robot j may be within the filter's reach at step g
             by_step = self.step_poses.get(j)
-            if not by_step or not np.isfinite(v[j]):
+            if not by_step or not math.isfinite(v[j]):
                 return True
-            k = max(by_step)
-            gap = float(np.hypot(*(np.asarray(by_step[k].pose[:2]) - p_own)))
+            k = self._newest_step[j]  # (this runs for every robot at every plant step: no max over the steps)
+            x, y = by_step[k].pose[:2]
+            gap = float(np.hypot(x - ox, y - oy))
             return gap - v[j] * abs(g - k) * su.plant_dt <= far * (1.0 + 1e-9) + 1e-9
 
         skip = {j for j in others if running[j] and not near(j)}
@@ -705,6 +710,12 @@ class Node:
         lim = np.asarray(su.limits, dtype=float)
         v = lim[:, V_MAX]
         return v, reach(su.safety, float(v.max()), float(np.hypot(v, lim[:, EPS] * lim[:, OMEGA_MAX]).max()))
+
+    @functools.cached_property
+    def _reach_floats(self) -> tuple[list[float], float]:
+        """`_reach` with the speed limits as a list of floats (what `_lockstep_poses` reads per robot and step)."""
+        v, far = self._reach
+        return v.tolist(), far
 
     def _plant(self, j: int) -> Plant:
         if j not in self._plants:

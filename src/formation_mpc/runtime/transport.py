@@ -13,6 +13,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import operator
 import random
 import threading
 import time
@@ -68,6 +69,9 @@ def check_agent_id(agent_id: object) -> int:
     return agent_id
 
 
+_ARRIVAL = operator.itemgetter(0)
+
+
 class _Inbox:
     """Bounded FIFOs, one per sender, each dropping its oldest entry when full (counted in `overflowed`);
     `drain` returns everything in arrival order."""
@@ -94,8 +98,8 @@ class _Inbox:
             return []
         if len(self.queues) == 1:
             out = [d for _, d in next(iter(self.queues.values()))]
-        else:
-            out = [d for _, d in heapq.merge(*self.queues.values())]
+        else:  # each queue is in arrival order: a sort by arrival number merges them (C's sort beats heapq.merge)
+            out = [d for _, d in sorted(itertools.chain.from_iterable(self.queues.values()), key=_ARRIVAL)]
         self.queues.clear()
         return out
 
