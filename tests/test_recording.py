@@ -206,7 +206,8 @@ def test_summary_leaves_dead_robots_out_of_the_formation_measures() -> None:
 
 
 def _stream_peak(out: Path, n: int, steps: int) -> tuple[int, dict]:
-    """Peak Python heap [bytes] while `steps` logged steps of n robots go through ChunkLog and `finalize`."""
+    """Peak Python heap [bytes] while `steps` logged steps of n robots, and a cycle at each, go through ChunkLog
+    and `finalize`."""
     import tracemalloc
 
     rng = np.random.default_rng(0)
@@ -218,10 +219,10 @@ def _stream_peak(out: Path, n: int, steps: int) -> tuple[int, dict]:
         for k in range(steps):
             p = np.concatenate([tau + 0.01 * k + rng.normal(0.0, 0.01, (n, 2)), np.zeros((n, 1))], axis=1)
             log.add_step(time=0.1 * k, poses=p, inputs=np.zeros((n, 2)), desired=p[:, :2] + 0.01)
-            if k % 4 == 0:
-                log.add_cycle(cycle_time=0.1 * k, theta=np.zeros((n, 4)), leader=np.zeros((n, 3)),
-                              theta_spread=np.zeros(4), leader_spread=np.zeros(2), team_cost=0.0,
-                              goal=np.zeros(2), waypoint_index=0, optimality_gap=None)  # fmt: skip
+            # a cycle at every logged step: per-agent cycle records as big as the steps'
+            log.add_cycle(cycle_time=0.1 * k, theta=np.full((n, 4), k), leader=np.full((n, 3), -k),
+                          theta_spread=np.zeros(4), leader_spread=np.zeros(2), team_cost=0.0,
+                          goal=np.zeros(2), waypoint_index=0, optimality_gap=None)  # fmt: skip
         log.close(complete=True)
         summary = runlog.finalize(out, loop_time=1.0)
         return tracemalloc.get_traced_memory()[1], summary
@@ -230,13 +231,19 @@ def _stream_peak(out: Path, n: int, steps: int) -> tuple[int, dict]:
 
 
 def test_streamed_log_and_its_metrics_do_not_grow_with_the_duration(tmp_path: Path) -> None:
-    """100 robots, 500 and then 2,000 logged steps (2.8 and 11 MB of records) through the chunk writer and
-    `finalize` (run.npz streamed, metrics chunk by chunk): 4x the duration, about the same peak heap (the
-    chunks and the metrics' fixed-size blocks); run.npz holds every step."""
+    """100 robots, 500 and then 2,000 logged steps with a cycle at each (5.6 and 22 MB of records, half of them
+    θ and leader poses per cycle) through the chunk writer and `finalize` (run.npz streamed, the per-agent cycle
+    records too, metrics chunk by chunk): 4x the duration, about the same peak heap (the chunks and the
+    metrics' fixed-size blocks); run.npz holds every step and every cycle in order."""
     short, _ = _stream_peak(tmp_path / "short", 100, 500)
     long, summary = _stream_peak(tmp_path / "long", 100, 2000)
     assert long < 1.25 * short + (1 << 20), f"peak {short / 2**20:.1f} MB, then {long / 2**20:.1f} MB"
     with np.load(tmp_path / "long" / "run.npz") as z:
         assert z["poses"].shape == (2000, 100, 3)
+        assert z["theta"].shape == (2000, 100, 4)
+        assert z["leader"].shape == (2000, 100, 3)
+        np.testing.assert_array_equal(z["theta"][:, 0, 0], np.arange(2000.0))
+        np.testing.assert_array_equal(z["leader"][:, -1, 2], -np.arange(2000.0))
+    assert summary["cycles"] == 2000
     assert summary["partial"] is False
     assert summary["naive_mean_distance_m"] == pytest.approx(0.01 * np.sqrt(2), rel=1e-9)

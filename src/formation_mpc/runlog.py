@@ -13,11 +13,11 @@ complete: a reader concatenates the numbered chunks in order and gets a consiste
 NumPy .npz files, not HDF5: an HDF5 file killed in the middle of a write can be left unreadable (unless written
 in its single-writer mode with care), a renamed .npz cannot, and NumPy alone reads them.
 
-When the run ends, `finalize` streams the chunks into run.npz (one chunk in memory at a time), writes run.json
-and summary.json (each atomically) and last manifest.json (which files, their sizes and SHA-256, complete or
-partial), then removes the chunks. A folder with a manifest is read from its final files; one with chunks from
-its chunks (marked partial unless the index says complete); older folders (run.npz and run.json, no
-manifest) as they are.
+When the run ends, `finalize` streams the chunks into run.npz (one chunk in memory at a time, the per-agent
+cycle records too), writes run.json and summary.json (each atomically) and last manifest.json (which files,
+their sizes and SHA-256, complete or partial), then removes the chunks. A folder with a manifest is read from
+its final files; one with chunks from its chunks (marked partial unless the index says complete); older folders
+(run.npz and run.json, no manifest) as they are.
 """
 
 from __future__ import annotations
@@ -62,6 +62,8 @@ CYCLE_FIELDS: dict[str, tuple[tuple[str | int, ...], str]] = {
     "optimality_gap": ((), "f8"),
 }
 STATIC_FIELDS = ("tau", "obstacles", "waypoints")
+#: The cycle fields with a row per agent: they grow with team size × cycles, so they are streamed, never kept.
+_AGENT_CYCLES = tuple(k for k, (spec, _) in CYCLE_FIELDS.items() if "N" in spec)
 #: A run log whose step chunks hold at most this many bytes (paper-line: 2.4 MB) is read once and kept in memory
 #: while it is summarized; a bigger one is read chunk by chunk for each pass.
 CACHE_BYTES = 4 << 20
@@ -262,16 +264,27 @@ class ChunkedRun:
         return self._small[name]
 
     def cycle_field(self, name: str) -> np.ndarray:
+        """Cycle field `name` of the whole run: the per-agent ones (θ, leader poses) read on their own, the small
+        ones all together in one pass over the cycle chunks (and kept)."""
         key = "c:" + name
-        if key not in self._small:  # every cycle field in one pass over the cycle chunks (they are small)
-            parts: dict[str, list[np.ndarray]] = {k: [] for k in CYCLE_FIELDS}
-            for c in self.cycles(list(CYCLE_FIELDS)):
-                for k in CYCLE_FIELDS:
+        if key not in self._small:
+            names = [name] if name in _AGENT_CYCLES else [k for k in CYCLE_FIELDS if k not in _AGENT_CYCLES]
+            parts: dict[str, list[np.ndarray]] = {k: [] for k in names}
+            for c in self.cycles(names):
+                for k in names:
                     parts[k].append(c[k])
-            for k, (spec, dt) in CYCLE_FIELDS.items():
+            for k in names:
+                spec, dt = CYCLE_FIELDS[k]
                 empty = np.zeros((0, *_shape(spec, self.n)), dtype=dt)
-                self._small["c:" + k] = np.concatenate(parts[k]) if parts[k] else empty
+                whole = np.concatenate(parts[k]) if parts[k] else empty
+                if k in _AGENT_CYCLES:  # (cycles, N, ·): read again when asked, not kept
+                    return whole
+                self._small["c:" + k] = whole
         return self._small[key]
+
+    @property
+    def cycle_rows(self) -> int:
+        return int(self.cycle_field("cycle_time").shape[0])
 
     @property
     def time(self) -> np.ndarray:
@@ -403,7 +416,11 @@ def finalize(
     for name, (spec, dt) in STEP_FIELDS.items():
         members.append((name, np.dtype(dt), (t_rows, *_shape(spec, run.n)), _blocks(run, name)))
     gap = run.cycle_field("optimality_gap")
-    for name, (_, dt) in CYCLE_FIELDS.items():
+    c_rows = run.cycle_rows
+    for name, (spec, dt) in CYCLE_FIELDS.items():
+        if name in _AGENT_CYCLES:  # chunk by chunk, as the steps
+            members.append((name, np.dtype(dt), (c_rows, *_shape(spec, run.n)), _cycle_blocks(run, name)))
+            continue
         a = run.cycle_field(name) if name != "optimality_gap" else gap[~np.isnan(gap)]
         members.append((name, np.dtype(dt), a.shape, iter([a])))
     for name, a in run.static.items():
@@ -423,6 +440,11 @@ def finalize(
 
 def _blocks(run: ChunkedRun, name: str) -> Iterator[np.ndarray]:
     for c in run.steps([name]):
+        yield c[name]
+
+
+def _cycle_blocks(run: ChunkedRun, name: str) -> Iterator[np.ndarray]:
+    for c in run.cycles([name]):
         yield c[name]
 
 
