@@ -218,6 +218,119 @@ def test_sampled_pairs_for_large_teams_are_deterministic_and_robust():
     assert few.gamma == pytest.approx(0.8, abs=1e-9)
 
 
+def _lmeds_teams():
+    """(positions (T, N, 2), tau (N, 2), max_pairs) of teams of 2 to 250 robots: exact, noisy, with outliers, on a
+    rounded lattice (ties in the medians), 1e6 m off the origin, with duplicate offsets; all pairs and drawn."""
+    rng = np.random.default_rng(11)
+    for n, kind in itertools.product((2, 3, 4, 7, 8, 20, 99, 100, 101, 250), ("exact", "noisy", "outliers",
+                                                                         "lattice", "far", "duplicates")):  # fmt: skip
+        if kind == "duplicates" and n < 4:
+            continue
+        n_t = 12 if n < 200 else 3
+        tau = rng.normal(size=(n, 2)) * 2.0
+        if kind == "lattice":
+            tau = 0.5 * np.stack([np.arange(n) % 5, np.arange(n) // 5], axis=1)
+        if kind == "duplicates":
+            tau[: n // 2] = tau[0]
+        p = np.stack([_similar(tau, *_random_similarity(rng)) for _ in range(n_t)])
+        if kind != "exact":
+            p += rng.normal(scale=0.01, size=p.shape)
+        if kind == "outliers":
+            p[:, : n // 3] += rng.normal(scale=3.0, size=(n_t, n // 3, 2))
+        if kind == "far":
+            p += 1e6
+        if kind == "lattice":
+            p = np.round(p, 2)
+        yield p, tau, None
+        if n > 100:
+            yield p, tau, 300
+
+
+def test_the_compiled_lmeds_search_gives_the_numpy_searchs_fits_bit_for_bit(monkeypatch) -> None:
+    """With numba, the LMedS search of `formation_error` runs compiled (`metrics._lmeds_best`: no (T, P, N)
+    temporary, and only the pairs that can beat the best median so far are ranked); without, in NumPy. Both give
+    the same fits bit for bit; squares that overflow (a robot 1e160 m out) send the compiled search's chunk to
+    NumPy, which ranks the medians as before."""
+    fields = ("distance", "gamma", "Psi", "centre", "residual", "inliers", "sigma")
+    calls: list[bool] = []
+    kernel = metrics._lmeds_best
+
+    def spy(*args):
+        calls.append(kernel(*args))
+        return calls[-1]
+
+    monkeypatch.setattr(metrics, "_lmeds_best", spy)
+    n_cases = 0
+    for p, tau, max_pairs in _lmeds_teams():
+        calls.clear()
+        monkeypatch.setattr(metrics, "HAVE_NUMBA", True)
+        compiled = metrics.formation_error(p, tau, max_pairs=max_pairs)
+        assert calls
+        assert all(calls)  # the compiled search ran, all of it
+        monkeypatch.setattr(metrics, "HAVE_NUMBA", False)
+        plain = metrics.formation_error(p, tau, max_pairs=max_pairs)
+        for name in fields:
+            assert getattr(compiled, name).tobytes() == getattr(plain, name).tobytes(), (p.shape, name)
+        n_cases += 1
+    assert n_cases == 70
+    tau = formation.line(7)
+    p = _similar(tau, 1.0, 0.3, np.array([2.0, 1.0]))[None]
+    p[0, 2] = [1e160, 0.0]
+    calls.clear()
+    with np.errstate(over="ignore"):  # its square (and the summary's) is inf
+        monkeypatch.setattr(metrics, "HAVE_NUMBA", True)
+        compiled = metrics.formation_error(p, tau)
+        assert calls == [False]  # handed to NumPy
+        monkeypatch.setattr(metrics, "HAVE_NUMBA", False)
+        plain = metrics.formation_error(p, tau)
+    for name in fields:
+        np.testing.assert_array_equal(getattr(compiled, name), getattr(plain, name), err_msg=name)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_the_compiled_lmeds_search_squares_as_numpy_multiplies(fused: bool) -> None:
+    """`_lmeds_best` with fused multiply-adds (NumPy's complex product where the CPU has FMA) and without (where
+    not), against the medians computed from either product in Python (fma exact in rationals): the first pair
+    with the smallest median below the best so far, bit for bit; none where no median is below it."""
+    from fractions import Fraction
+
+    def fma(x: float, y: float, z: float) -> float:
+        return float(Fraction(x) * Fraction(y) + Fraction(z))
+
+    rng = np.random.default_rng(3)
+    n_t, n_p = 3, 40
+    for n in (5, 8):
+        z = rng.normal(size=(n_t, n)) + 1j * rng.normal(size=(n_t, n))
+        w = rng.normal(size=n) + 1j * rng.normal(size=n)
+        a = rng.normal(size=(n_t, n_p)) + 1j * rng.normal(size=(n_t, n_p))
+        b = rng.normal(size=(n_t, n_p)) + 1j * rng.normal(size=(n_t, n_p))
+        a[:, 7] = a[:, 3]  # a tie: the first pair wins
+        b[:, 7] = b[:, 3]
+        med = np.empty((n_t, n_p))
+        for t, q in itertools.product(range(n_t), range(n_p)):
+            ar, ai, br, bi = a[t, q].real, a[t, q].imag, b[t, q].real, b[t, q].imag
+            sq = []
+            for k in range(n):
+                wr, wi = w[k].real, w[k].imag
+                pr, pi = (fma(ar, wr, -(ai * wi)), fma(ar, wi, ai * wr)) if fused else (ar * wr - ai * wi,
+                                                                                         ar * wi + ai * wr)  # fmt: skip
+                xr, xi = (z[t, k].real - pr) - br, (z[t, k].imag - pi) - bi
+                sq.append(xr * xr + xi * xi)
+            sq.sort()
+            med[t, q] = 0.5 * (sq[(n - 1) // 2] + sq[n // 2])
+        k_lo, k_hi = (n - 1) // 2, n // 2
+        best0 = np.array([np.inf, float(np.sort(med[1])[5]), 0.0])  # nothing yet, a middling best, unbeatable
+        best, pick = best0.copy(), np.empty(n_t, dtype=np.int64)
+        assert metrics._lmeds_best(z, w, a, b, k_lo, k_hi, fused, best, pick)
+        for t in range(n_t):
+            k = int(np.argmin(med[t]))
+            if med[t, k] < best0[t]:
+                assert (pick[t], best[t]) == (k, med[t, k])
+            else:
+                assert (pick[t], best[t]) == (-1, best0[t])
+        assert pick[0] != 7
+
+
 def test_naive_measure_misleads_when_shape_is_held():
     """Paper Fig. 3: agents hold the line, rotated and shrunk about a shifted centre — naive large, robust ~0."""
     tau = formation.line(8, spacing=0.5)

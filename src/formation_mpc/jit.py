@@ -9,7 +9,7 @@ numba. With numba installed, nothing changes.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,6 +33,37 @@ except ImportError:  # pragma: no cover - exercised by the exported experiment's
         return wrap
 
 
+if HAVE_NUMBA:
+    from numba import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _fma(typingctx: Any, x: Any, y: Any, z: Any) -> Any:
+        """fma(x, y, z) in compiled code: x y + z rounded once (LLVM's fma: the CPU's fused multiply-add, or
+        libm's where it has none)."""
+        if not all(isinstance(t, types.Float) for t in (x, y, z)):
+            return None
+        sig = types.float64(types.float64, types.float64, types.float64)
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            args = [context.cast(builder, v, t, types.float64) for v, t in zip(args, signature.args, strict=True)]
+            return builder.fma(*args)
+
+        return sig, codegen
+
+    fma = cast(Callable[[float, float, float], float], _fma)
+
+else:  # pragma: no cover - exercised by the exported experiment's test in a numba-free venv
+
+    def _fma_exact(x: float, y: float, z: float) -> float:
+        """x y + z rounded once (exact in rationals, then rounded: slow, but no kernel runs without numba)."""
+        from fractions import Fraction
+
+        return float(Fraction(x) * Fraction(y) + Fraction(z))
+
+    fma = _fma_exact
+
+
 def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
     """`a` as a writable C-contiguous float64 array, the one layout the kernels are compiled for (copied only if
     needed): a read-only or strided array is another numba type, and each one more compilation on a first run."""
@@ -40,4 +71,4 @@ def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
     return out if out.flags.writeable else out.copy()
 
 
-__all__ = ["HAVE_NUMBA", "kernel_array", "njit", "prange"]
+__all__ = ["HAVE_NUMBA", "fma", "kernel_array", "njit", "prange"]

@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from formation_mpc.geometry import wrap_angle
+from formation_mpc.jit import HAVE_NUMBA, fma, njit
 from formation_mpc.obstacles import clearance
 
 #: Pairs tried by LMedS: all pairs while N(N−1)/2 ≤ MAX_PAIRS (N ≤ 100); beyond, `sampled_pairs(N)` pairs drawn
@@ -353,6 +354,15 @@ def _fit_batch(z: NDArray[np.complex128], w: NDArray[np.complex128], max_pairs: 
             ik, jk = ii[k0 : k0 + p_step], jj[k0 : k0 + p_step]
             a = (zc[:, ik] - zc[:, jk]) / dw[k0 : k0 + p_step]  # (Tc, Pc)
             b = zc[:, ik] - a * w[ik]
+            if HAVE_NUMBA:
+                best, pick = best_med.copy(), np.empty(zc.shape[0], dtype=np.int64)
+                c = np.ascontiguousarray  # one layout: one compilation, and rows the loop reads in order
+                if _lmeds_best(c(zc), c(w), c(a), c(b), kth[0], kth[-1], _FUSED, best, pick):
+                    got, k = pick >= 0, np.maximum(pick, 0)
+                    best_med = best
+                    best_a = np.where(got, a[rows, k], best_a)
+                    best_b = np.where(got, b[rows, k], best_b)
+                    continue
             res = a[:, :, None] * w  # (Tc, Pc, N): z − a τ − b, in place, in that order
             np.subtract(zc[:, None, :], res, out=res)
             res -= b[:, :, None]
@@ -390,6 +400,107 @@ def _fit_batch(z: NDArray[np.complex128], w: NDArray[np.complex128], max_pairs: 
     b = np.where(ok, z_bar - a * w_bar, b0)
     r = z - a[:, None] * w - b[:, None]
     return _Batch(a=a, b=b, r=r, inliers=inliers, sigma=sigma)
+
+
+@njit(cache=True)
+def _lmeds_best(
+    z: NDArray[np.complex128],
+    w: NDArray[np.complex128],
+    a: NDArray[np.complex128],
+    b: NDArray[np.complex128],
+    k_lo: int,
+    k_hi: int,
+    fused: bool,
+    best: NDArray[np.float64],
+    pick: NDArray[np.int64],
+) -> bool:
+    """The LMedS search of `_fit_batch` over one chunk of pairs, without its (Tc, Pc, N) temporary: at each time t
+    the first pair p (in order) with the smallest median over the agents of |z[t] − a[t, p] w − b[t, p]|², the
+    mean of order statistics k_lo and k_hi, if that median is below best[t]: best[t] becomes it and pick[t] = p,
+    else pick[t] = −1. The same as the NumPy path's argmin and strict comparison, and each square computed as it
+    computes it (a w as NumPy multiplies complex numbers: with fused multiply-adds if `fused`, see
+    `_numpy_fuses_complex_products`; then z − a w − b, then re² + im²), so the same numbers bit for bit.
+
+    A pair with at most k_lo squares below best[t] cannot beat it (its k_lo-th smallest, and so its median, is
+    not below), and is not ranked: the median is selected for the few that can. z (Tc, N), w (N,), a and b
+    (Tc, Pc). False (best and pick then partly written) if a square or their sum is not finite: NumPy's
+    partition orders NaN last, which the selection here does not, so the caller takes the NumPy path."""
+    n_t, n_p = a.shape
+    n = w.shape[0]
+    sq = np.empty(n)
+    for t in range(n_t):
+        bt = best[t]
+        pk = -1
+        for p in range(n_p):
+            ar, ai = a[t, p].real, a[t, p].imag
+            br, bi = b[t, p].real, b[t, p].imag
+            total = 0.0
+            below = 0
+            for k in range(n):
+                wr, wi = w[k].real, w[k].imag
+                if fused:
+                    pr, pi = fma(ar, wr, -(ai * wi)), fma(ar, wi, ai * wr)
+                else:
+                    pr, pi = ar * wr - ai * wi, ar * wi + ai * wr
+                xr = (z[t, k].real - pr) - br
+                xi = (z[t, k].imag - pi) - bi
+                s = xr * xr
+                s += xi * xi
+                sq[k] = s
+                total += s
+                below += s < bt
+            if not math.isfinite(total):
+                return False
+            if below <= k_lo:
+                continue
+            # Wirth's selection: sq[k_lo] the k_lo-th smallest, nothing smaller after it, nothing larger before
+            lo, hi = 0, n - 1
+            while lo < hi:
+                x = sq[k_lo]
+                i, j = lo, hi
+                while i <= j:
+                    while sq[i] < x:
+                        i += 1
+                    while x < sq[j]:
+                        j -= 1
+                    if i <= j:
+                        sq[i], sq[j] = sq[j], sq[i]
+                        i += 1
+                        j -= 1
+                if j < k_lo:
+                    lo = i
+                if k_lo < i:
+                    hi = j
+            first = sq[k_lo]
+            second = first
+            if k_hi > k_lo:  # the next order statistic: the smallest of what lies after k_lo
+                second = sq[k_lo + 1]
+                for k in range(k_lo + 2, n):
+                    if sq[k] < second:
+                        second = sq[k]
+            med = 0.5 * (first + second)
+            if med < bt:
+                bt = med
+                pk = p
+        best[t] = bt
+        pick[t] = pk
+    return True
+
+
+def _numpy_fuses_complex_products() -> bool:
+    """Whether NumPy's a[:, :, None] * w (complex, as `_fit_batch` multiplies) rounds each part once, as fused
+    multiply-adds: re = fma(ar, wr, −ai wi), im = fma(ar, wi, ai wr). Its SIMD loops do on a CPU with FMA
+    instructions, and round each product on one without."""
+    rng = np.random.default_rng(0)
+    a = (rng.normal() + 1j * rng.normal()) * np.ones((1, 1))
+    w = rng.normal(size=64) + 1j * rng.normal(size=64)
+    got = (a[:, :, None] * w)[0, 0]
+    ar, ai = float(a[0, 0].real), float(a[0, 0].imag)
+    plain = [complex(ar * x.real - ai * x.imag, ar * x.imag + ai * x.real) for x in w]
+    return bool(any(g != q for g, q in zip(got.tolist(), plain, strict=True)))
+
+
+_FUSED = _numpy_fuses_complex_products()
 
 
 def _pairs(w: NDArray[np.complex128], max_pairs: int, seed: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:

@@ -13,7 +13,8 @@ import sys
 import time
 from typing import Any
 
-#: The kernels a simulation calls from Python, as module:function; their cache tells whether a run compiles.
+#: The kernels a run (its simulation and its summary) calls from Python, as module:function; their cache tells
+#: whether a run compiles.
 #: A test checks that these are exactly the kernels `compile_kernels` compiles (add a new one here).
 RUN_KERNELS = (
     "formation_mpc.rollout:rollout_batch",
@@ -22,6 +23,7 @@ RUN_KERNELS = (
     "formation_mpc.consensus:_leader_consensus_kernel",
     "formation_mpc.graph:_laplacian_masked_kernel",
     "formation_mpc.unicycle:_arc_values",
+    "formation_mpc.metrics:_lmeds_best",
 )
 
 
@@ -49,14 +51,16 @@ def missing_kernels() -> list[str]:
 
 
 def compile_kernels() -> float:
-    """Compile (or load) the kernels by simulating two cycles of the built-in paper-line; returns seconds."""
+    """Compile (or load) the kernels by simulating two cycles of the built-in paper-line and summarizing them (the
+    formation measure's search); returns seconds."""
+    from formation_mpc.io import summarize
     from formation_mpc.scenario import load_scenario
     from formation_mpc.setup import TeamSetup
     from formation_mpc.sim import simulate
 
     t0 = time.perf_counter()
     scn = load_scenario("paper-line", ["world.duration=0.8"])
-    simulate(TeamSetup.from_scenario(scn))
+    summarize(simulate(TeamSetup.from_scenario(scn)))
     return time.perf_counter() - t0
 
 
