@@ -11,6 +11,7 @@ from formation_mpc import backend
 from formation_mpc.centralized import solve_centralized, team_cost
 from formation_mpc.follower import follower_control, limits_array
 from formation_mpc.formation import desired_points
+from formation_mpc.jit import PARALLEL_ROWS
 from formation_mpc.leader import desired_velocity, leader_pose
 from formation_mpc.obstacles import FieldParams, reachable
 from formation_mpc.plant import plant_step
@@ -117,7 +118,10 @@ def test_gradient_count_covers_two_hundred_configurations() -> None:
 
 
 def test_batched_equals_looped() -> None:
-    problem, theta = _configs("near_obstacles", 20, seed=3)
+    """A batch large enough to run across threads (`jit.PARALLEL_ROWS`) equals each row alone (one thread), bit for
+    bit, in the rollout and in the plant step."""
+    n = PARALLEL_ROWS + 8
+    problem, theta = _configs("near_obstacles", n, seed=3)
     j, g = problem.evaluate(theta)
     for i in range(problem.n_agents):
         one = RolloutProblem(problem.x0[i], problem.leader0[i], problem.tau[i], problem.limits[i], problem.goal[i],
@@ -125,6 +129,16 @@ def test_batched_equals_looped() -> None:
         j1, g1 = one.evaluate(theta[i])
         assert j1[0] == j[i]
         np.testing.assert_array_equal(g1[0], g[i])
+    s = np.linspace(0.0, 2.0, n)
+    args = (problem.tau, problem.limits, problem.obstacles, problem.active, problem.count, FIELD)
+    poses, inputs = plant_step(problem.x0, problem.leader0, theta, s, 0.05, *args)
+    for i in range(n):
+        one_args = (problem.tau[i : i + 1], problem.limits[i : i + 1], problem.obstacles, problem.active[i : i + 1],
+                    problem.count[i : i + 1], FIELD)  # fmt: skip
+        p1, u1 = plant_step(problem.x0[i : i + 1], problem.leader0[i : i + 1], theta[i : i + 1], s[i : i + 1], 0.05,
+                            *one_args)  # fmt: skip
+        np.testing.assert_array_equal(p1[0], poses[i])
+        np.testing.assert_array_equal(u1[0], inputs[i])
 
 
 def _numpy_plant(x0, leader0, theta, tau, limits, obstacles, steps, dt):

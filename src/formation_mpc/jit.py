@@ -64,6 +64,14 @@ else:  # pragma: no cover - exercised by the exported experiment's test in a num
     fma = _fma_exact
 
 
+#: The fewest rows (agents, or agents times parameter sets) a batch kernel (`rollout.rollout_batch`, the plant
+#: step) runs across threads with `prange`; fewer run in a plain loop on one thread. Each row is the same compiled
+#: per-agent function either way, so the numbers are the same bit for bit, and the threaded kernel is compiled
+#: only when the first batch this large comes: numba compiles a `prange` loop a second time as a gufunc, which
+#: was a third of a small team's first-run compile time (paper-line).
+PARALLEL_ROWS = 32
+
+
 def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
     """`a` as a writable C-contiguous float64 array, the one layout the kernels are compiled for (copied only if
     needed): a read-only or strided array is another numba type, and each one more compilation on a first run."""
@@ -71,4 +79,4 @@ def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
     return out if out.flags.writeable else out.copy()
 
 
-__all__ = ["HAVE_NUMBA", "fma", "kernel_array", "njit", "prange"]
+__all__ = ["HAVE_NUMBA", "PARALLEL_ROWS", "fma", "kernel_array", "njit", "prange"]

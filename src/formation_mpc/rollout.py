@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import EPS, V_MAX, as_limits, follower_step
-from formation_mpc.jit import kernel_array, njit, prange
+from formation_mpc.jit import PARALLEL_ROWS, kernel_array, njit, prange
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
 from formation_mpc.safety import Separation, separation_cost
 
@@ -168,25 +168,34 @@ def rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_ac
     return total
 
 
-@njit(cache=True, parallel=True)
 def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad):
-    """Value and gradient for N agents, each at its own θ_i (rows of every (N, ·) input); fills out_j, out_grad."""
+    """Value and gradient for N agents, each at its own θ_i (rows of every (N, ·) input); fills out_j, out_grad.
+
+    From `jit.PARALLEL_ROWS` rows on, the rows run across threads; the numbers are the same either way."""
+    kernel = _rollout_threads if x0.shape[0] >= PARALLEL_ROWS else _rollout_loop
+    kernel(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad)
+
+
+@njit(cache=True)
+def _rollout_loop(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad):
     no_traj = out_grad[:0]  # no rows: rollout_agent records nothing (and numba compiles no array constructor)
+    for i in range(x0.shape[0]):
+        r = rollout_agent(x0[i], leader0[i], theta[i], tau[i], limits[i], goal[i], obstacles, active[i], count[i],
+                          field, cost, no_traj)  # fmt: skip
+        out_j[i] = r[0]
+        out_grad[i, 0] = r[1]
+        out_grad[i, 1] = r[2]
+        out_grad[i, 2] = r[3]
+        out_grad[i, 3] = r[4]
+
+
+@njit(cache=True, parallel=True)
+def _rollout_threads(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad):
+    # `_rollout_loop` across threads
+    no_traj = out_grad[:0]
     for i in prange(x0.shape[0]):
-        r = rollout_agent(
-            x0[i],
-            leader0[i],
-            theta[i],
-            tau[i],
-            limits[i],
-            goal[i],
-            obstacles,
-            active[i],
-            count[i],
-            field,
-            cost,
-            no_traj,
-        )
+        r = rollout_agent(x0[i], leader0[i], theta[i], tau[i], limits[i], goal[i], obstacles, active[i], count[i],
+                          field, cost, no_traj)  # fmt: skip
         out_j[i] = r[0]
         out_grad[i, 0] = r[1]
         out_grad[i, 1] = r[2]

@@ -15,10 +15,12 @@ from typing import Any
 
 #: The kernels a run (its simulation and its summary) calls from Python, as module:function; their cache tells
 #: whether a run compiles.
-#: A test checks that these are exactly the kernels `compile_kernels` compiles (add a new one here).
+#: A test checks that these are exactly the kernels `compile_kernels` compiles (add a new one here). The threaded
+#: twins of the batch kernels (`rollout._rollout_threads`, `plant._step_threads`) are not among them: they compile
+#: on a team's first batch of `jit.PARALLEL_ROWS` rows or more, which a small team never has.
 RUN_KERNELS = (
-    "formation_mpc.rollout:rollout_batch",
-    "formation_mpc.plant:_step_batch",
+    "formation_mpc.rollout:_rollout_loop",
+    "formation_mpc.plant:_step_loop",
     "formation_mpc.consensus:_average_kernel",
     "formation_mpc.consensus:_leader_consensus_kernel",
     "formation_mpc.graph:_laplacian_masked_kernel",
