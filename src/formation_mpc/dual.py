@@ -218,18 +218,21 @@ def arc_terms(a):
 #: built-ins turns by at most ω_max dt = 4 · 0.05 = 0.2 rad.
 SERIES_TURN = 0.25
 _F = tuple(1.0 / math.factorial(k) for k in range(17))
+# the same numbers as module floats, which numba folds into the code as constants (indexing the tuple inside a
+# kernel builds the tuple of 17 constants at each use: _arc_series compiled in 0.6 s instead of 0.37)
+_F2, _F3, _F4, _F5, _F6, _F7, _F8, _F9, _F10, _F11, _F12, _F13, _F14, _F15, _F16 = _F[2:]
 
 
 @_jit
 def _arc_series(x):
     """(S, dS/dx, C, dC/dx, sin x, cos x) for |x| ≤ SERIES_TURN, by Horner in x² (S = sin x / x, C = (1 − cos x)/x)."""
     u = x * x
-    S = 1.0 - u * (_F[3] - u * (_F[5] - u * (_F[7] - u * (_F[9] - u * (_F[11] - u * (_F[13] - u * _F[15]))))))
-    dS = -x * (2 * _F[3] - u * (4 * _F[5] - u * (6 * _F[7] - u * (8 * _F[9] - u * (10 * _F[11] - u * (
-        12 * _F[13] - u * 14 * _F[15]))))))  # fmt: skip
-    Cx = _F[2] - u * (_F[4] - u * (_F[6] - u * (_F[8] - u * (_F[10] - u * (_F[12] - u * (_F[14] - u * _F[16]))))))
-    dC = _F[2] - u * (3 * _F[4] - u * (5 * _F[6] - u * (7 * _F[8] - u * (9 * _F[10] - u * (11 * _F[12] - u * (
-        13 * _F[14] - u * 15 * _F[16]))))))  # fmt: skip
+    S = 1.0 - u * (_F3 - u * (_F5 - u * (_F7 - u * (_F9 - u * (_F11 - u * (_F13 - u * _F15))))))
+    dS = -x * (2 * _F3 - u * (4 * _F5 - u * (6 * _F7 - u * (8 * _F9 - u * (10 * _F11 - u * (
+        12 * _F13 - u * 14 * _F15))))))  # fmt: skip
+    Cx = _F2 - u * (_F4 - u * (_F6 - u * (_F8 - u * (_F10 - u * (_F12 - u * (_F14 - u * _F16))))))
+    dC = _F2 - u * (3 * _F4 - u * (5 * _F6 - u * (7 * _F8 - u * (9 * _F10 - u * (11 * _F12 - u * (
+        13 * _F14 - u * 15 * _F16))))))  # fmt: skip
     return S, dS, x * Cx, dC, x * S, 1.0 - u * Cx
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
-from formation_mpc.jit import njit, prange
+from formation_mpc.jit import prange, threaded_kernel
 from formation_mpc.leader import desired_motion_h
 from formation_mpc.obstacles import FieldParams, as_obstacles, avoid
 from formation_mpc.unicycle import arc, arc_h
@@ -113,7 +113,7 @@ def _control_one(pose, q_fd, h_fd, v_fd, omega_fd, limits, obstacles, active, co
     out[1] = w[0]
 
 
-@njit(cache=True, parallel=True)
+@threaded_kernel
 def _control_batch(poses, q_fd, h_fd, v_fd, omega_fd, limits, obstacles, active, count, field, out):
     for i in prange(poses.shape[0]):
         _control_one(poses[i], q_fd[i], h_fd[i], v_fd[i], omega_fd[i], limits[i], obstacles, active[i], count[i],

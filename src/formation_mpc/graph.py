@@ -52,7 +52,7 @@ from scipy.spatial import cKDTree
 
 from formation_mpc.errors import UsageError
 from formation_mpc.inputs import check_yaml_limits, read_user_file
-from formation_mpc.jit import njit
+from formation_mpc.jit import kernel
 
 KINDS = ("range", "knn", "complete", "file")
 
@@ -432,7 +432,7 @@ def _reverse_slots(nbr: IntArray, deg: IntArray) -> IntArray:
 # ------------------------------------------------------------------------------------------- Laplacian
 
 
-@njit(cache=True)
+@kernel
 def _laplacian_kernel(nbr, deg, values, out):
     n, d = values.shape
     for i in range(n):
@@ -445,7 +445,7 @@ def _laplacian_kernel(nbr, deg, values, out):
     return out
 
 
-@njit(cache=True)
+@kernel
 def _laplacian_masked_kernel(nbr, deg, mask, values, out):
     n, d = values.shape
     for i in range(n):

@@ -64,6 +64,12 @@ else:  # pragma: no cover - exercised by the exported experiment's test in a num
     fma = _fma_exact
 
 
+#: The decorators of the kernels Python calls: compiled on first use and cached, with a Python entry but no C
+#: entry (numba would build and compile a C-callable wrapper of each too, which nothing here calls).
+_NO_C_ENTRY: dict[str, Any] = {"no_cfunc_wrapper": True}
+kernel: Any = njit(cache=True, **_NO_C_ENTRY)
+threaded_kernel: Any = njit(cache=True, parallel=True, **_NO_C_ENTRY)
+
 #: The fewest rows (agents, or agents times parameter sets) a batch kernel (`rollout.rollout_batch`, the plant
 #: step) runs across threads with `prange`; fewer run in a plain loop on one thread. Each row is the same compiled
 #: per-agent function either way, so the numbers are the same bit for bit, and the threaded kernel is compiled
@@ -79,4 +85,4 @@ def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
     return out if out.flags.writeable else out.copy()
 
 
-__all__ = ["HAVE_NUMBA", "PARALLEL_ROWS", "fma", "kernel_array", "njit", "prange"]
+__all__ = ["HAVE_NUMBA", "PARALLEL_ROWS", "fma", "kernel", "kernel_array", "njit", "prange", "threaded_kernel"]

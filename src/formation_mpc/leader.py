@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
 from formation_mpc.geometry import J, h, rot
-from formation_mpc.jit import njit
+from formation_mpc.jit import kernel
 
 #: Regularization of v_fd = sqrt(‖q̇_fd‖² + δ²) [m/s] for a desired point at the arc centre.
 V_FD_DELTA = 1e-9
@@ -103,7 +103,7 @@ def desired_motion_case_split(
     return -np.sign(omega_l) * np.pi / 2.0 + phi_fd, float(np.hypot(*to_c) * abs(omega_l))
 
 
-@njit(cache=True)
+@kernel
 def _desired_motion_batch(tau, q_l, psi_l, Psi, gamma, v_l, omega_l, q_fd, h_fd, v_fd):
     for i in range(tau.shape[0]):
         qx, qy, hx, hy, v = desired_motion(

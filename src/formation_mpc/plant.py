@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import HALF_AXLE, N_LIMITS, WHEEL_MAX, as_limits, closed_loop_step
-from formation_mpc.jit import PARALLEL_ROWS, njit, prange
+from formation_mpc.jit import PARALLEL_ROWS, kernel, prange, threaded_kernel
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.unicycle import arc_step
 
@@ -44,14 +44,14 @@ def _step_batch(poses, leader0, theta, s, dt, tau, limits, obstacles, active, co
     kernel(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_poses, out_inputs)
 
 
-@njit(cache=True)
+@kernel
 def _step_loop(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_poses, out_inputs):
     for i in range(poses.shape[0]):
         _step_one(poses[i], leader0[i], theta[i], s[i], dt, tau[i], limits[i], obstacles, active[i], count[i], field,
                   out_poses[i], out_inputs[i])  # fmt: skip
 
 
-@njit(cache=True, parallel=True)
+@threaded_kernel
 def _step_threads(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_poses, out_inputs):
     for i in prange(poses.shape[0]):
         _step_one(poses[i], leader0[i], theta[i], s[i], dt, tau[i], limits[i], obstacles, active[i], count[i], field,

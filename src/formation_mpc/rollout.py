@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import EPS, V_MAX, as_limits, follower_step
-from formation_mpc.jit import PARALLEL_ROWS, kernel_array, njit, prange
+from formation_mpc.jit import PARALLEL_ROWS, kernel, kernel_array, prange, threaded_kernel
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
 from formation_mpc.safety import Separation, separation_cost
 
@@ -176,7 +176,7 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
     kernel(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad)
 
 
-@njit(cache=True)
+@kernel
 def _rollout_loop(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad):
     no_traj = out_grad[:0]  # no rows: rollout_agent records nothing (and numba compiles no array constructor)
     for i in range(x0.shape[0]):
@@ -189,7 +189,7 @@ def _rollout_loop(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
         out_grad[i, 3] = r[4]
 
 
-@njit(cache=True, parallel=True)
+@threaded_kernel
 def _rollout_threads(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad):
     # `_rollout_loop` across threads
     no_traj = out_grad[:0]
@@ -203,7 +203,7 @@ def _rollout_threads(x0, leader0, theta, tau, limits, goal, obstacles, active, c
         out_grad[i, 3] = r[4]
 
 
-@njit(cache=True)
+@kernel
 def _trajectory(x0, leader0, theta, tau, limits, goal, obstacles, active, n_active, field, cost, traj):
     # the Python entry of one agent's rollout recording its trajectory (`rollout_agent` itself has none)
     rollout_agent(x0, leader0, theta, tau, limits, goal, obstacles, active, n_active, field, cost, traj)

@@ -64,7 +64,7 @@ from scipy.spatial import cKDTree
 
 from formation_mpc import backend, numpy_kernels
 from formation_mpc.follower import EPS, V_MAX, as_limits
-from formation_mpc.jit import njit
+from formation_mpc.jit import kernel
 from formation_mpc.obstacles import FieldParams
 
 #: The filter keeps robots this much [m] beyond the minimum distance: room for the plant's rounding.
@@ -91,7 +91,7 @@ class SafetyParams(NamedTuple):
 # -------------------------------------------------------------------------------------------------- the filter
 
 
-@njit(cache=True)
+@kernel
 def _neighbour_offset(pose, others, nbr, k):
     """The robot's k-th heard neighbour: (dx, dy) from it to the robot [m] and their distance [m]
     (`numpy_kernels._neighbour_offsets` for one row)."""
@@ -101,7 +101,7 @@ def _neighbour_offset(pose, others, nbr, k):
     return dx, dy, math.sqrt(dx * dx + dy * dy)
 
 
-@njit(cache=True)
+@kernel
 def _steer_one(pose, u, lim, others, nbr, count, distance, gain, fence):
     """(v, ω, moved): the command with its ε-point velocity pushed off the heard robots (see the module)."""
     v = u[0]
@@ -165,7 +165,7 @@ def _steer_one(pose, u, lim, others, nbr, count, distance, gain, fence):
     return v * scale, w * scale, True
 
 
-@njit(cache=True)
+@kernel
 def _filter_one(pose, u, lim, others, nbr, count, distance, gain, dt, steer, fence, out):
     v = u[0]
     w = u[1]
@@ -195,7 +195,7 @@ def _filter_one(pose, u, lim, others, nbr, count, distance, gain, dt, steer, fen
     out[1] = w
 
 
-@njit(cache=True)
+@kernel
 def _filter_batch(poses, u, lim, others, nbr, count, distance, gain, dt, steer, fence, out):
     # one thread: a robot's few neighbours cost less than waking a second one (measured at N = 1,000 under load:
     # 23 µs per robot with prange, mostly the parallel region's wait)

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc import dual as d
-from formation_mpc.jit import kernel_array, njit
+from formation_mpc.jit import kernel, kernel_array
 
 
 @d.helper
@@ -47,7 +47,7 @@ def arc_h(qx, qy, c, sn, v, omega, s):
     return qx1, qy1, c1, s1, turn
 
 
-@njit(cache=True)
+@kernel
 def _arc_values(poses, inputs, s, out):
     # poses (N, 3), inputs (N, 2) [v, ω], s (N,), out (N, 3): the one exact-arc kernel (step_exact, arc_step)
     for k in range(poses.shape[0]):
