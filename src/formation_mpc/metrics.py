@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from formation_mpc.geometry import wrap_angle
-from formation_mpc.jit import HAVE_NUMBA, fma, njit
+from formation_mpc.jit import HAVE_NUMBA, fma, kernel
 from formation_mpc.obstacles import clearance
 
 #: Pairs tried by LMedS: all pairs while N(N−1)/2 ≤ MAX_PAIRS (N ≤ 100); beyond, `sampled_pairs(N)` pairs drawn
@@ -402,7 +402,7 @@ def _fit_batch(z: NDArray[np.complex128], w: NDArray[np.complex128], max_pairs: 
     return _Batch(a=a, b=b, r=r, inliers=inliers, sigma=sigma)
 
 
-@njit(cache=True)
+@kernel
 def _lmeds_best(
     z: NDArray[np.complex128],
     w: NDArray[np.complex128],
