@@ -68,8 +68,9 @@ def test_no_progress_in_a_pipe(tmp_path: Path) -> None:
 def test_warmup_compiles_once_then_says_cached(tmp_path: Path) -> None:
     from formation_mpc.warmup import compile_kernels, missing_kernels
 
-    compile_kernels()
-    assert missing_kernels() == []  # every kernel a run needs is in numba's cache now
+    compile_kernels(threaded=True)
+    # every kernel a run needs is in numba's cache now, the threaded ones of a large team's batches too
+    assert missing_kernels(threaded=True) == []
     code, text = run_on_pty([*CLI, "warmup"], 300, _env())
     assert code == 0, text
     assert "compiled already" in text

@@ -282,7 +282,7 @@ def _add_warmup(sub: Any) -> None:
 def _cmd_warmup(args: argparse.Namespace) -> int:
     from formation_mpc.warmup import compile_kernels, missing_kernels
 
-    missing = missing_kernels()
+    missing = missing_kernels(threaded=True)
     if not missing:
         print("the kernels are compiled already (loaded from numba's cache)")
         return 0
@@ -290,7 +290,7 @@ def _cmd_warmup(args: argparse.Namespace) -> int:
     from formation_mpc.progress import ticking
 
     with ticking("compiling"):
-        seconds = compile_kernels()
+        seconds = compile_kernels(threaded=True)
     print(f"compiled in {seconds:.0f} s; later runs load them from numba's cache")
     return 0
 

@@ -8,7 +8,8 @@ numba. With numba installed, nothing changes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, cast
 
 import numpy as np
@@ -76,6 +77,24 @@ threaded_kernel: Any = njit(cache=True, parallel=True, **_NO_C_ENTRY)
 #: only when the first batch this large comes: numba compiles a `prange` loop a second time as a gufunc, which
 #: was a third of a small team's first-run compile time (paper-line).
 PARALLEL_ROWS = 32
+_threads_from = [PARALLEL_ROWS]
+
+
+def run_threaded(rows: int) -> bool:
+    """Whether a batch kernel runs `rows` rows across threads (from `PARALLEL_ROWS` on)."""
+    return rows >= _threads_from[0]
+
+
+@contextmanager
+def threads_from(rows: int) -> Iterator[None]:
+    """Batches of `rows` rows or more run across threads inside the block (`warmup` compiles the threaded kernels
+    on a small team so)."""
+    before = _threads_from[0]
+    _threads_from[0] = rows
+    try:
+        yield
+    finally:
+        _threads_from[0] = before
 
 
 def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
@@ -85,4 +104,15 @@ def kernel_array(a: ArrayLike) -> NDArray[np.float64]:
     return out if out.flags.writeable else out.copy()
 
 
-__all__ = ["HAVE_NUMBA", "PARALLEL_ROWS", "fma", "kernel", "kernel_array", "njit", "prange", "threaded_kernel"]
+__all__ = [
+    "HAVE_NUMBA",
+    "PARALLEL_ROWS",
+    "fma",
+    "kernel",
+    "kernel_array",
+    "njit",
+    "prange",
+    "run_threaded",
+    "threaded_kernel",
+    "threads_from",
+]

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import HALF_AXLE, N_LIMITS, WHEEL_MAX, as_limits, closed_loop_step
-from formation_mpc.jit import PARALLEL_ROWS, kernel, prange, threaded_kernel
+from formation_mpc.jit import kernel, prange, run_threaded, threaded_kernel
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.unicycle import arc_step
 
@@ -40,7 +40,7 @@ def _step_one(pose, leader0, theta, s, dt, tau, limits, obstacles, active, count
 
 def _step_batch(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_poses, out_inputs):
     # across threads from PARALLEL_ROWS rows (the same numbers: each row is the same compiled `_step_one`)
-    kernel = _step_threads if poses.shape[0] >= PARALLEL_ROWS else _step_loop
+    kernel = _step_threads if run_threaded(poses.shape[0]) else _step_loop
     kernel(poses, leader0, theta, s, dt, tau, limits, obstacles, active, count, field, out_poses, out_inputs)
 
 

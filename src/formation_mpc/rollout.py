@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from formation_mpc import backend, numpy_kernels
 from formation_mpc import dual as d
 from formation_mpc.follower import EPS, V_MAX, as_limits, follower_step
-from formation_mpc.jit import PARALLEL_ROWS, kernel, kernel_array, prange, threaded_kernel
+from formation_mpc.jit import kernel, kernel_array, prange, run_threaded, threaded_kernel
 from formation_mpc.obstacles import FieldParams, as_obstacles, proximity_cost, reachable
 from formation_mpc.safety import Separation, separation_cost
 
@@ -172,7 +172,7 @@ def rollout_batch(x0, leader0, theta, tau, limits, goal, obstacles, active, coun
     """Value and gradient for N agents, each at its own θ_i (rows of every (N, ·) input); fills out_j, out_grad.
 
     From `jit.PARALLEL_ROWS` rows on, the rows run across threads; the numbers are the same either way."""
-    kernel = _rollout_threads if x0.shape[0] >= PARALLEL_ROWS else _rollout_loop
+    kernel = _rollout_threads if run_threaded(x0.shape[0]) else _rollout_loop
     kernel(x0, leader0, theta, tau, limits, goal, obstacles, active, count, field, cost, out_j, out_grad)
 
 

@@ -17,7 +17,8 @@ from typing import Any
 #: whether a run compiles.
 #: A test checks that these are exactly the kernels `compile_kernels` compiles (add a new one here). The threaded
 #: twins of the batch kernels (`rollout._rollout_threads`, `plant._step_threads`) are not among them: they compile
-#: on a team's first batch of `jit.PARALLEL_ROWS` rows or more, which a small team never has.
+#: on a team's first batch of `jit.PARALLEL_ROWS` rows or more, which a small team never has; `formation-mpc warmup`
+#: compiles them too (THREADED_KERNELS).
 RUN_KERNELS = (
     "formation_mpc.rollout:_rollout_loop",
     "formation_mpc.plant:_step_loop",
@@ -27,11 +28,13 @@ RUN_KERNELS = (
     "formation_mpc.unicycle:_arc_values",
     "formation_mpc.metrics:_lmeds_best",
 )
+#: The threaded twins of the batch kernels, which only batches of `jit.PARALLEL_ROWS` rows or more run.
+THREADED_KERNELS = ("formation_mpc.rollout:_rollout_threads", "formation_mpc.plant:_step_threads")
 
 
-def _dispatchers() -> list[Any]:
+def _dispatchers(threaded: bool = False) -> list[Any]:
     out = []
-    for spec in RUN_KERNELS:
+    for spec in RUN_KERNELS + (THREADED_KERNELS if threaded else ()):
         mod, name = spec.split(":")
         fn = getattr(importlib.import_module(mod), name, None)
         if fn is not None and hasattr(fn, "_cache"):
@@ -39,10 +42,11 @@ def _dispatchers() -> list[Any]:
     return out
 
 
-def missing_kernels() -> list[str]:
-    """The run kernels without compiled machine code in numba's cache (empty: a run loads, not compiles)."""
+def missing_kernels(threaded: bool = False) -> list[str]:
+    """The run kernels (and with `threaded` their threaded twins) without compiled machine code in numba's cache
+    (empty: a run loads, not compiles)."""
     missing = []
-    for fn in _dispatchers():
+    for fn in _dispatchers(threaded):
         try:
             index = fn._cache._cache_file._load_index()  # {} when no file, or stale after a source edit
         except Exception:  # numba internals moved: assume it compiles (only the message depends on it)
@@ -52,9 +56,10 @@ def missing_kernels() -> list[str]:
     return missing
 
 
-def compile_kernels() -> float:
+def compile_kernels(threaded: bool = False) -> float:
     """Compile (or load) the kernels by simulating two cycles of the built-in paper-line and summarizing them (the
-    formation measure's search); returns seconds."""
+    formation measure's search), and with `threaded` the threaded twins (`THREADED_KERNELS`) by simulating them
+    once more with every batch across threads; returns seconds."""
     from formation_mpc.io import summarize
     from formation_mpc.scenario import load_scenario
     from formation_mpc.setup import TeamSetup
@@ -63,6 +68,11 @@ def compile_kernels() -> float:
     t0 = time.perf_counter()
     scn = load_scenario("paper-line", ["world.duration=0.8"])
     summarize(simulate(TeamSetup.from_scenario(scn)))
+    if threaded:
+        from formation_mpc.jit import threads_from
+
+        with threads_from(1):
+            simulate(TeamSetup.from_scenario(scn))
     return time.perf_counter() - t0
 
 
