@@ -19,11 +19,14 @@ from formation_mpc.follower import limits_array
 from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges, is_connected, round_mask, union_connected
 from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
 
+#: the tracking rule's settings (the scenario defaults; the fixed and jacobi rules do not read them)
+TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1)}
+
 BOUNDS = np.array([[-np.pi, np.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
 FREE = np.array([True, True, False, True])
-GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed", damping=0.5)
-#: the shipped rule: per-agent, per-component steps from curvature and degree
-JACOBI = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="jacobi", damping=0.5)
+GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed", damping=0.5, **TRACKING)
+#: the paper's PI dynamics with per-agent, per-component steps from curvature and degree
+JACOBI = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="jacobi", damping=0.5, **TRACKING)
 RULES = pytest.mark.parametrize("gains", [GAINS, JACOBI], ids=["fixed", "jacobi"])
 
 

@@ -1,5 +1,5 @@
 """The per-cycle problem and the distributed optimizer at the shipped settings: change term, pseudo-Huber
-terms, Jacobi steps, the optimality gap, and the paper's headline claim."""
+terms, Jacobi steps, tracked Newton steps, the optimality gap, and the paper's headline claim."""
 
 from __future__ import annotations
 
@@ -12,12 +12,16 @@ from formation_mpc import mpc as mpc_module
 from formation_mpc.consensus import PIGains, jacobi_steps
 from formation_mpc.follower import limits_array
 from formation_mpc.io import summarize
+from formation_mpc.mpc import MPCSettings, Negotiation, negotiation_round
 from formation_mpc.obstacles import FieldParams
 from formation_mpc.optimality import cycle_gap
 from formation_mpc.rollout import CostParams, RolloutProblem
 from formation_mpc.scenario import load_scenario
 from formation_mpc.setup import TeamSetup
 from formation_mpc.sim import simulate
+
+#: the tracking rule's settings (the scenario defaults; the fixed and jacobi rules do not read them)
+TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1)}
 
 
 def _problem(robust: float, w: np.ndarray, n: int = 8, seed: int = 1) -> tuple[RolloutProblem, np.ndarray]:
@@ -75,14 +79,14 @@ def test_pseudo_huber_is_quadratic_near_the_target_and_linear_far_from_it() -> N
 
 
 def test_jacobi_steps_follow_curvature_and_degree() -> None:
-    gains = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="jacobi", damping=0.5)
+    gains = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="jacobi", damping=0.5, **TRACKING)
     curv = np.array([[2.0, 10.0, 0.0, 200.0], [2.0, 10.0, 0.0, 200.0]])
     steps = jacobi_steps(curv, np.array([0, 4]), gains)
     np.testing.assert_allclose(steps[0], 0.5 / (curv[0] + 2.5 * 1))  # a lone agent counts one neighbour
     np.testing.assert_allclose(steps[1], 0.5 / (curv[1] + 2.5 * 4))
     assert gains.integral_step == pytest.approx(0.3 * 2.5 / (0.5 * 1.5))
     with pytest.raises(ValueError, match="step_rule"):
-        PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="newton", damping=0.5)
+        PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.01, step_rule="newton", damping=0.5, **TRACKING)
 
 
 def _frozen_cycle(name: str, cycle: int) -> tuple[mpc_module.TeamMPC, dict]:
@@ -111,7 +115,8 @@ def _frozen_cycle(name: str, cycle: int) -> tuple[mpc_module.TeamMPC, dict]:
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("name", "cycle"), [("paper-line", 40), ("paper-line", 80), ("paper-gt", 5), ("paper-gt", 60), ("paper-gt", 110)]
+    ("name", "cycle"),
+    [("paper-line", 5), ("paper-line", 40), ("paper-line", 80), ("paper-gt", 5), ("paper-gt", 60), ("paper-gt", 110)],
 )
 def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_optimum(name: str, cycle: int) -> None:
     team, cap = _frozen_cycle(name, cycle)
@@ -121,14 +126,17 @@ def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_opti
     x0, t0, tau, limits, goal, obstacles, graph = cap["args"]
     rng = np.random.default_rng(0)
     t_switch = team.t_switch
-    for _ in range(30):  # the same cycle again and again: the leader estimate restarts from the executed arc
+    gaps = []
+    for k in range(30):  # the same cycle again and again: the leader estimate restarts from the executed arc
         team.t_switch = t_switch
         team.optimize(x0, t0, tau, limits, goal, obstacles, graph, rng)
-    assert team.last_problem is not None
-    gap, j_sw, j_star = cycle_gap(team.last_problem, team.theta, team.cycle_bounds())
-    # measured: |gap| < 1e-9 on these cycles (one cycle's rounds: 5e-5 to 7e-2); the bound is 1e-3. Not all
-    # cycles settle: paper-line's cycle 5 (the line shrinking before gate A) stays at 7e-2 after 30 cycles
-    assert gap <= 1e-3, (gap, j_sw, j_star)
+        assert team.last_problem is not None
+        if k in (0, 29):
+            gaps.append(cycle_gap(team.last_problem, team.theta, team.cycle_bounds()))
+    # measured (tracking rule): one cycle's rounds from the warm start 4e-10 to 2.1e-5 (paper-line 80), 30
+    # cycles 0 to 1.1e-6 (paper-line 5, the line shrinking before gate A, where the PI rounds stayed at 7e-2)
+    assert gaps[0][0] <= 1e-2, gaps[0]
+    assert gaps[-1][0] <= 1e-5, gaps[-1]
 
 
 @pytest.mark.slow
@@ -180,18 +188,34 @@ def test_check_optimality_fills_the_summary_with_the_gap() -> None:
     assert s["optimality_gap_max"] == pytest.approx(float(res.optimality_gap.max()))
     # every gap is measured against a local optimum at least as good as the switched θ (up to disagreement)
     assert res.optimality_gap.min() > -1e-3
-    # measured per cycle: 0 in the first three, 1e-2 to 2e-1 in cycles 4-13 (the line shrinking before gate A,
-    # the optimizer's known shortfall), then 2e-6 and below; the median of the 20 falls between 7e-4 and 2e-2:
-    # 0.0107 (0.0050 without the secant guard, whose per-cycle gaps differ in cycles 9-14 only)
-    assert s["optimality_gap_median"] <= 2e-2, s
-    assert res.optimality_gap[15:].max() <= 1e-5  # measured 2.0e-6 (straight on past the gate)
+    # measured per cycle (tracking rule): 0 in the first three, at most 2.9e-5 in cycles 4-13 (the line
+    # shrinking before gate A, where the PI rounds of the jacobi rule stayed 1e-2 to 2e-1 off), median 1.4e-9
+    assert s["optimality_gap_median"] <= 1e-6, s
+    assert res.optimality_gap.max() <= 1e-3, s
+    assert res.optimality_gap[15:].max() <= 1e-8  # measured 6.9e-11 (straight on past the gate)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper-line", "paper-gt"])
+def test_the_switches_are_within_1pct_of_the_team_optimum_in_95pct_of_the_cycles(name: str, builtin_run) -> None:
+    # measured: paper-line 100 % of 123 cycles (median gap 6.9e-11, max 2.5e-4), paper-gt 96.7 % (median 2.4e-11,
+    # max 0.35); the paper's PI rounds (step_rule jacobi) 77 % and 71 %
+    setup = dataclasses.replace(TeamSetup.from_scenario(load_scenario(name)), check_optimality=True)
+    res = simulate(setup)
+    s = summarize(res)
+    assert s["optimality_gap_within_1pct"] >= 0.95, s
+    assert s["optimality_gap_median"] <= 1e-8, s
+    ref = builtin_run(name).arrays()  # measuring the gap changes nothing the run does
+    for key, value in res.arrays().items():
+        if key != "optimality_gap":
+            np.testing.assert_array_equal(value, ref[key], err_msg=key)
 
 
 @pytest.mark.slow
 def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
-    """The measurement behind graph.drop_model's default: PI rounds with 30 % of messages lost, on a static
-    problem with a known centralized optimum. Symmetric loss keeps Σ_i z_i = 0 (shift 2e-9 measured), one-sided
-    loss lets it drift and moves the agreed θ (0.008 with the fixed rule, 0.025 with jacobi)."""
+    """The measurement behind graph.drop_model's default: rounds with 30 % of messages lost, on a static problem
+    with a known centralized optimum. Symmetric loss keeps Σ_i z_i = 0 (the PI rules) and Σ_i y_i = Σ_i ∇J_i
+    (tracking); one-sided loss lets them drift and moves the agreed θ."""
     from formation_mpc.centralized import solve_centralized
     from formation_mpc.consensus import pi_step_batch
     from formation_mpc.graph import graph_from_edges, round_mask
@@ -209,8 +233,8 @@ def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
     g = graph_from_edges(n, [(i, i + 1) for i in range(n - 1)] + [(0, 2), (3, 5)], drop_probability=0.3)
     shift = {}
     for symmetric in (True, False):
-        fixed = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed", damping=0.5)
-        jacobi = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="jacobi", damping=0.5)
+        fixed = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="fixed", damping=0.5, **TRACKING)
+        jacobi = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="jacobi", damping=0.5, **TRACKING)
         for gains in (fixed, jacobi):
             rng = np.random.default_rng(0)
             theta, z, steps = np.tile([0.0, 1.0, 0.5, 0.0], (n, 1)), np.zeros((n, 4)), None
@@ -221,8 +245,21 @@ def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
                     steps = jacobi_steps(problem.curvature(theta), g.deg, gains)
                 theta, z = pi_step_batch(theta, z, grad, g.nbr, g.deg, heard, gains, free, bounds, steps)
             shift[symmetric, gains.step_rule] = float(np.abs(theta.mean(axis=0) - star).max())
-    assert shift[True, "fixed"] < 1e-7
-    assert shift[True, "jacobi"] < 1e-7
-    assert shift[False, "fixed"] > 1e-3
-    assert shift[False, "jacobi"] > 1e-3
+        # the tracking rule (the default): the sums of y and q are kept only when both directions are lost
+        gains = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="tracking", damping=0.5, **TRACKING)
+        st = MPCSettings(cost, FieldParams(), free, bounds, np.inf, gains, 2, 1, "average", 1.0, 0.4, np.zeros(4),
+                         symmetric)  # fmt: skip
+        rng = np.random.default_rng(0)
+        state = Negotiation(np.tile([0.0, 1.0, 0.5, 0.0], (n, 1)), np.zeros((n, 4)), np.zeros((n, 3)), np.arange(n))
+        state.start_tracking(problem.hessian(state.theta, state.leader), free, np.inf)
+        for _ in range(1500):
+            heard = round_mask(g, rng, symmetric=symmetric)
+            negotiation_round(st, 0, state, problem.evaluate, g.nbr, g.deg, heard, bounds, np.ones(n, dtype=bool),
+                              g.deg, problem.hessian)  # fmt: skip
+        shift[symmetric, "tracking"] = float(np.abs(state.theta.mean(axis=0) - star).max())
+    # measured: symmetric 2e-9 (fixed, jacobi and tracking alike), one-sided 0.008 (fixed), 0.025 (jacobi),
+    # 0.017 (tracking)
+    for rule in ("fixed", "jacobi", "tracking"):
+        assert shift[True, rule] < 1e-7, (rule, shift)
+        assert shift[False, rule] > 1e-3, (rule, shift)
     assert load_scenario("paper-line").graph.drop_model == "symmetric"

@@ -35,17 +35,19 @@ from numpy.typing import ArrayLike, NDArray
 from formation_mpc.graph import laplacian_apply_masked
 from formation_mpc.jit import njit
 
-STEP_RULES = ("jacobi", "fixed")
+STEP_RULES = ("tracking", "jacobi", "fixed")
 
 
 @dataclass(frozen=True)
 class PIGains:
-    """Gains of the PI optimizer and how a round discretizes it.
+    """Gains of the PI optimizer and how a round steps θ.
 
-    k_G on the gradient, k_P and k_I on the disagreement (the paper's gains); step_rule "jacobi" (steps from
-    each agent's curvature and degree, `jacobi_steps`, with `damping` β) or "fixed" (one step α = `step` [s]
-    for θ and z, the plain Euler discretization). No defaults here: the scenario schema (`scenario.Optimizer`)
-    holds the one set.
+    k_G on the gradient, k_P and k_I on the disagreement (the paper's gains); step_rule "tracking" (a damped
+    Newton step on the team's tracked gradient and curvature, `tracking_direction`: β = `tracking_damping`, at
+    least `curvature_floor` of curvature, at most `step_max` (4,) per component and round; the PI gains do not
+    enter), "jacobi" (steps from each agent's curvature and degree, `jacobi_steps`, with `damping` β) or
+    "fixed" (one step α = `step` [s] for θ and z, the plain Euler discretization). No defaults here: the
+    scenario schema (`scenario.Optimizer`) holds the one set.
     """
 
     k_G: float
@@ -54,6 +56,9 @@ class PIGains:
     step: float
     step_rule: str
     damping: float
+    tracking_damping: float
+    curvature_floor: float
+    step_max: tuple[float, float, float, float]
 
     def __post_init__(self) -> None:
         if self.step_rule not in STEP_RULES:
@@ -159,6 +164,100 @@ def _pi_update(theta, z, grad, dis, gains: PIGains, free, bounds, theta_step=Non
     new = np.where(free, np.clip(new, bounds[..., 0], bounds[..., 1]), theta)
     z_new = np.where(free, z + gains.integral_step * dis, z)
     return new, z_new
+
+
+def metropolis_batch(
+    values: NDArray[np.float64], nbr: NDArray[np.int64], heard: NDArray[np.bool_], deg: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """One Metropolis averaging round (N, d) of values (N, d): v_i + Σ_j w_ij (v_j − v_i) over the neighbours
+    heard, w_ij = 1 / (1 + max(deg_i, deg_j)) with deg (N,) the agents' degrees this cycle.
+
+    The weights are symmetric, so over a round in which every link is heard both ways (or lost both ways) the
+    sum Σ_i v_i is unchanged: what gradient tracking needs to keep Σ_i y_i = Σ_i ∇J_i. nbr (N, K) padded −1,
+    in ascending id order (a local team sums alike).
+    """
+    out = np.empty_like(values)
+    _metropolis_kernel(np.ascontiguousarray(values), nbr, heard, np.asarray(deg, dtype=np.int64), out)
+    return out
+
+
+@njit(cache=True)
+def _metropolis_kernel(values, nbr, heard, deg, out):
+    n, dim = values.shape
+    for i in range(n):
+        for c in range(dim):
+            out[i, c] = values[i, c]
+        for k in range(nbr.shape[1]):
+            if heard[i, k]:
+                j = nbr[i, k]
+                w = 1.0 / (1.0 + max(deg[i], deg[j]))
+                for c in range(dim):
+                    out[i, c] += w * (values[j, c] - values[i, c])
+
+
+def psd_part(hess: NDArray[np.float64], free: ArrayLike) -> NDArray[np.float64]:
+    """Each agent's Hessian (N, 4, 4) with its negative eigenvalues over the free components set to zero.
+
+    What a robot contributes to the team's tracked curvature: one robot's cost is often concave along θ (a
+    robot at the end of a line gains from the rotation its neighbours pay for) while the team's is not; its
+    negative curvature, and the large ones a hinge's kink gives a forward difference, made the tracked Newton
+    step of a few cycles leave the team optimum's basin. The positive part overstates the team's curvature,
+    which only shortens steps.
+    """
+    f = np.flatnonzero(np.asarray(free, dtype=bool))
+    sub = hess[:, f][:, :, f]
+    w, v = np.linalg.eigh(sub)
+    out = np.zeros_like(hess)
+    out[np.ix_(np.arange(hess.shape[0]), f, f)] = np.einsum("nij,nj,nkj->nik", v, np.maximum(w, 0.0), v)
+    # exactly symmetric (the product's two triangles round differently): a robot sends the upper triangle only
+    return 0.5 * (out + out.transpose(0, 2, 1))
+
+
+def upper_triangle(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The 10 entries q00 q01 q02 q03 q11 ... q33 (row-major) of symmetric 4 × 4 matrices (..., 4, 4)."""
+    return q[..., _TRIU[0], _TRIU[1]]
+
+
+def from_upper_triangle(u: ArrayLike) -> NDArray[np.float64]:
+    """The symmetric 4 × 4 matrices (..., 4, 4) of `upper_triangle`'s entries (..., 10)."""
+    u = np.asarray(u, dtype=float)
+    q = np.zeros((*u.shape[:-1], 4, 4))
+    q[..., _TRIU[0], _TRIU[1]] = u
+    q[..., _TRIU[1], _TRIU[0]] = u
+    return q
+
+
+_TRIU = np.triu_indices(4)
+
+
+def tracking_direction(
+    curvature: NDArray[np.float64],
+    grad: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    bounds: NDArray[np.float64],
+    free: ArrayLike,
+    floor: float,
+    step_max: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Each agent's Newton direction (N, 4) from its tracked team curvature (N, 4, 4) and gradient (N, 4).
+
+    d_i = −Q_i⁺ y_i over the free components that are not held by the box (θ at a bound with y pushing out),
+    Q_i⁺ the inverse with every eigenvalue λ replaced by max(|λ|, floor) (a tracked Q can be indefinite before
+    the average has spread, and a small eigenvalue would make a huge step); each component clipped to
+    ±step_max (4,). theta (N, 4) the point the step starts from, bounds (4, 2) or (N, 4, 2).
+    """
+    n = theta.shape[0]
+    b = np.broadcast_to(np.asarray(bounds, dtype=float), (n, 4, 2))
+    free = np.asarray(free, dtype=bool)
+    held = ((theta <= b[..., 0]) & (grad > 0.0)) | ((theta >= b[..., 1]) & (grad < 0.0))
+    move = free & ~held  # (N, 4)
+    q = np.where(move[:, :, None] & move[:, None, :], curvature, 0.0)
+    q[:, np.arange(4), np.arange(4)] += np.where(move, 0.0, 1.0)  # the held components decouple
+    w, v = np.linalg.eigh(q)
+    w = np.maximum(np.abs(w), floor)
+    y = np.where(move, grad, 0.0)
+    d = -np.einsum("nij,nj->ni", v, np.einsum("nji,nj->ni", v, y) / w)
+    return np.clip(np.where(move, d, 0.0), -step_max, step_max)
 
 
 def leader_consensus_batch(

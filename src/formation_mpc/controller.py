@@ -412,9 +412,16 @@ class RobotController:
         """Ascending ids of the peers (id → pose or position) this robot at `pose` talks to this cycle."""
         return range_neighbours(self.setup, pose, peers)
 
-    def hear(self, r: int, theta_nbrs: ArrayLike, leader_nbrs: ArrayLike, owners_nbrs: Sequence[int]) -> None:
+    def hear(
+        self,
+        r: int,
+        theta_nbrs: ArrayLike,
+        leader_nbrs: ArrayLike,
+        owners_nbrs: Sequence[int],
+        tracking_nbrs: tuple[ArrayLike, ArrayLike, ArrayLike] | None = None,
+    ) -> None:
         """Round r with the neighbours' values heard (ascending ids): `AgentMPC.hear`."""
-        self.agent.hear(r, theta_nbrs, leader_nbrs, owners_nbrs)
+        self.agent.hear(r, theta_nbrs, leader_nbrs, owners_nbrs, tracking_nbrs)
 
     def switch(self, t0: float) -> None:
         """Execute the negotiated values from t0 on."""

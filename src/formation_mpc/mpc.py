@@ -33,9 +33,12 @@ from formation_mpc.consensus import (
     flood_batch,
     jacobi_steps,
     leader_consensus_batch,
+    metropolis_batch,
     pi_step_batch,
+    psd_part,
     secant_curvature,
     spread,
+    tracking_direction,
 )
 from formation_mpc.errors import ScenarioError
 from formation_mpc.graph import Graph, round_mask
@@ -109,8 +112,8 @@ class MPCSettings:
 
     def curvature(self, problem: RolloutProblem, theta, leader0) -> NDArray[np.float64] | None:
         """The agents' curvature at their warm start (N, 4), which sizes their first steps under the "jacobi"
-        rule (None under "fixed")."""
-        if self.gains.step_rule == "fixed":
+        rule (None under the others)."""
+        if self.gains.step_rule != "jacobi":
             return None
         return problem.curvature(theta, leader0)
 
@@ -139,6 +142,10 @@ class CycleLog:
 
 
 Evaluate = Callable[[NDArray[np.float64], NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
+#: (θ (N, 4), leader (N, 3)) → (J (N,), ∇J (N, 4), ∇²J (N, 4, 4)): `RolloutProblem.hessian`
+Hessian = Callable[
+    [NDArray[np.float64], NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+]
 
 
 @dataclass
@@ -146,7 +153,9 @@ class Negotiation:
     """The values a team's rounds change: θ^i and z^i (N, 4), leader estimates (N, 3), flood owners (N,); under
     the jacobi step rule also each agent's curvature estimate (N, 4), its θ^i and ∇J_i at its last PI round
     (None before the cycle's first) and the longest of its steps this cycle (N,), Δθᵀ C Δθ (None before its
-    first step)."""
+    first step). Under the tracking rule: each agent's tracked team gradient y (N, 4) and curvature q (N, 4, 4),
+    and its own gradient and Hessian where it last evaluated them (grad (N, 4), hess (N, 4, 4), the positive
+    part), which the next round's tracking update subtracts."""
 
     theta: NDArray[np.float64]
     z: NDArray[np.float64]
@@ -156,6 +165,10 @@ class Negotiation:
     last_theta: NDArray[np.float64] | None = None
     last_grad: NDArray[np.float64] | None = None
     longest: NDArray[np.float64] | None = None
+    y: NDArray[np.float64] | None = None
+    q: NDArray[np.float64] | None = None
+    grad: NDArray[np.float64] | None = None
+    hess: NDArray[np.float64] | None = None
 
     def rows(self, k: int) -> Negotiation:
         """A copy of the first k rows."""
@@ -165,7 +178,16 @@ class Negotiation:
 
         return Negotiation(self.theta[:k].copy(), self.z[:k].copy(), self.leader[:k].copy(), self.owner[:k].copy(),
                            cut(self.curvature), cut(self.last_theta), cut(self.last_grad),
-                           cut(self.longest))  # fmt: skip
+                           cut(self.longest), cut(self.y), cut(self.q), cut(self.grad),
+                           cut(self.hess))  # fmt: skip
+
+    def start_tracking(self, j_g_h: tuple[NDArray, NDArray, NDArray], free: NDArray[np.bool_], clip: float) -> None:
+        """The tracking rule's start of a cycle: y = ∇J_i and q = the positive part of ∇²J_i at θ^i, from
+        `RolloutProblem.hessian`'s (J, ∇J, ∇²J)."""
+        _, g, h = j_g_h
+        self.grad = bound_gradient(g, clip)
+        self.hess = psd_part(h, free)
+        self.y, self.q = self.grad.copy(), self.hess.copy()
 
 
 def negotiation_round(
@@ -179,6 +201,7 @@ def negotiation_round(
     bounds: NDArray[np.float64],
     live: NDArray[np.bool_],
     cycle_deg: NDArray[np.int64] | None = None,
+    hessian: Hessian | None = None,
 ) -> float | None:
     """Round r of a cycle for the agents of `state`, in place; returns Σ_live J_i in a PI round, else None.
 
@@ -190,7 +213,15 @@ def negotiation_round(
     (`consensus.jacobi_steps`; the curvature grows by `consensus.secant_curvature` from round to round);
     agents with live False keep their values. The one implementation of a round: the team simulator and each
     robot (on its local team) call it.
+
+    Under the tracking rule a gradient round instead mixes θ, y and q with the neighbours heard (Metropolis
+    weights from cycle_deg, `consensus.metropolis_batch`), steps θ by β times the Newton direction of the
+    mixed y and q (`consensus.tracking_direction`), moves the leader estimate, evaluates each agent's own
+    (J, ∇J, ∇²J) at the new θ and leader with `hessian`, and adds the change of its own gradient and Hessian
+    to its y and q (docs/math.md §4). The state must hold the cycle's start (`Negotiation.start_tracking`).
     """
+    if r < st.pi_rounds and st.gains.step_rule == "tracking":
+        return _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian)
     if r >= st.pi_rounds and st.agreement == "flood":
         both = np.concatenate([state.theta, state.leader], axis=1)
         both, owner = flood_batch(both, state.owner, nbr, heard)
@@ -223,6 +254,34 @@ def negotiation_round(
     state.z = np.where(live[:, None], z, state.z)
     state.leader = np.where(live[:, None], leader, state.leader)
     return cost
+
+
+def _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian) -> float:
+    if hessian is None or cycle_deg is None or state.y is None or state.q is None:
+        raise ValueError("the tracking step rule needs the hessian, the cycle's degrees and start_tracking")
+    assert state.grad is not None
+    assert state.hess is not None
+    n = state.theta.shape[0]
+    gains = st.gains
+    theta = metropolis_batch(state.theta, nbr, heard, cycle_deg)
+    y = metropolis_batch(state.y, nbr, heard, cycle_deg)
+    q = metropolis_batch(state.q.reshape(n, 16), nbr, heard, cycle_deg).reshape(n, 4, 4)
+    step = gains.tracking_damping * tracking_direction(q, y, theta, bounds, st.free, gains.curvature_floor,
+                                              np.asarray(gains.step_max))  # fmt: skip
+    b = np.asarray(bounds, dtype=float)
+    theta = np.where(st.free, np.clip(theta + step, b[..., 0], b[..., 1]), state.theta)
+    leader = leader_consensus_batch(state.leader, nbr, heard, st.consensus_gain)
+    j, g, h = hessian(theta, leader)
+    g = bound_gradient(g, st.gradient_clip)
+    h = psd_part(h, st.free)
+    keep, keep3 = live[:, None], live[:, None, None]
+    state.y = np.where(keep, y + g - state.grad, state.y)
+    state.q = np.where(keep3, q + h - state.hess, state.q)
+    state.grad = np.where(keep, g, state.grad)
+    state.hess = np.where(keep3, h, state.hess)
+    state.theta = np.where(keep, theta, state.theta)
+    state.leader = np.where(keep, leader, state.leader)
+    return float(j[live].sum())
 
 
 class TeamMPC:
@@ -321,6 +380,8 @@ class TeamMPC:
         self.cycle_deg = np.array(np.broadcast_to(np.asarray(degree, dtype=np.int64), (n,)))
         self.state.curvature = st.curvature(self.problem, self.theta, self.leader_est)
         self.state.last_theta = self.state.last_grad = self.state.longest = None
+        if st.gains.step_rule == "tracking":
+            self.state.start_tracking(self.problem.hessian(self.theta, self.leader_est), st.free, st.gradient_clip)
         self.bounds = self.cycle_bounds()
         self.state.owner = self.ids.copy()
         self.cost = float("nan")
@@ -331,7 +392,7 @@ class TeamMPC:
             raise RuntimeError("TeamMPC.round called before begin_cycle")
         live = np.ones(self.n_agents, dtype=bool) if alive is None else alive
         cost = negotiation_round(self.settings, r, self.state, self.problem.evaluate, graph.nbr, graph.deg, heard,
-                                 self.bounds, live, self.cycle_deg)  # fmt: skip
+                                 self.bounds, live, self.cycle_deg, self.problem.hessian)  # fmt: skip
         if cost is not None:
             self.cost = cost
 
@@ -396,11 +457,19 @@ class AgentMPC(TeamMPC):
         super().__init__(settings, theta0, leader0, 1, t0, ids=[agent_id])
         self.agent_id = int(agent_id)
 
-    def hear(self, r: int, theta_nbrs: ArrayLike, leader_nbrs: ArrayLike, owners_nbrs: ArrayLike | None = None) -> None:
+    def hear(
+        self,
+        r: int,
+        theta_nbrs: ArrayLike,
+        leader_nbrs: ArrayLike,
+        owners_nbrs: ArrayLike | None = None,
+        tracking_nbrs: tuple[ArrayLike, ArrayLike, ArrayLike] | None = None,
+    ) -> None:
         """Round r after hearing neighbours' θ^j (K, 4), leader estimates (K, 3) and flood owners (K,), K ≥ 0.
 
         Neighbours must be given in ascending id order (the order the team's Laplacian sums them in); the owners
-        are required in flood agreement rounds.
+        are required in flood agreement rounds; tracking_nbrs, the neighbours' tracked (y (K, 4), q (K, 4, 4),
+        degree this cycle (K,)), in the gradient rounds of the tracking rule.
         """
         if self.problem is None:
             raise RuntimeError("AgentMPC.hear called before begin_cycle")
@@ -413,15 +482,27 @@ class AgentMPC(TeamMPC):
             owners_nbrs = np.full(k, np.iinfo(np.int64).max)
 
         def pad(a, fill):  # this agent's row, then rows for the neighbours that are not kept
-            return None if a is None else np.concatenate([a, np.full((k, 4), fill)])
+            return None if a is None else np.concatenate([a, np.full((k, *a.shape[1:]), fill)])
 
         mine = self.state
+        cycle_deg = np.concatenate([self.cycle_deg, np.ones(k, dtype=np.int64)])
+        y, q = mine.y, mine.q
+        if st.gains.step_rule == "tracking" and r < st.pi_rounds:
+            if tracking_nbrs is None or y is None or q is None:
+                raise ValueError("a tracking round needs the neighbours' tracked values (tracking_nbrs)")
+            y_n, q_n, deg_n = tracking_nbrs
+            y = np.concatenate([y, np.asarray(y_n, dtype=float).reshape(k, 4)])
+            q = np.concatenate([q, np.asarray(q_n, dtype=float).reshape(k, 4, 4)])
+            cycle_deg = np.concatenate([self.cycle_deg, np.asarray(deg_n, dtype=np.int64).reshape(k)])
+        else:
+            y, q = pad(y, 0.0), pad(q, 0.0)
         local = Negotiation(
             np.concatenate([mine.theta, th]), np.concatenate([mine.z, np.zeros((k, 4))]),
             np.concatenate([mine.leader, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)]),
             np.concatenate([mine.owner, np.asarray(owners_nbrs, dtype=np.int64).reshape(k)]),
             pad(mine.curvature, 1.0), None if mine.last_theta is None else np.concatenate([mine.last_theta, th]),
             pad(mine.last_grad, 0.0), None if mine.longest is None else np.concatenate([mine.longest, np.zeros(k)]),
+            y, q, pad(mine.grad, 0.0), pad(mine.hess, 0.0),
         )  # fmt: skip
         nbr = np.full((k + 1, max(k, 1)), -1, dtype=np.int64)
         nbr[0, :k] = np.arange(1, k + 1)
@@ -435,9 +516,13 @@ class AgentMPC(TeamMPC):
             j, g = problem.evaluate(theta[:1], leader[:1])
             return np.concatenate([j, np.zeros(k)]), np.concatenate([g, np.zeros((k, 4))])
 
-        # bounds: (4, 2) or this agent's (1, 4, 2); degrees: this agent's row (the neighbours' rows are not kept)
-        cycle_deg = np.concatenate([self.cycle_deg, np.ones(k, dtype=np.int64)])
-        cost = negotiation_round(st, r, local, evaluate, nbr, deg, nbr >= 0, self.bounds, live, cycle_deg)
+        def hessian(theta, leader):  # the same for (J, ∇J, ∇²J)
+            j, g, h = problem.hessian(theta[:1], leader[:1])
+            return np.concatenate([j, np.zeros(k)]), np.concatenate([g, np.zeros((k, 4))]), pad(h, 0.0)
+
+        # bounds: (4, 2) or this agent's (1, 4, 2); degrees: this agent's, and its neighbours' under tracking
+        # (their Metropolis weights; the jacobi rule reads only this agent's row)
+        cost = negotiation_round(st, r, local, evaluate, nbr, deg, nbr >= 0, self.bounds, live, cycle_deg, hessian)
         self.state = local.rows(1)
         if cost is not None:
             self.cost = cost

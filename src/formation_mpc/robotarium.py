@@ -161,12 +161,12 @@ def spread_rounds(setup: TeamSetup, free_agreement: bool = False) -> int:
 
 def setup_rounds(setup: TeamSetup, rounds_per_step: int) -> int:
     """How many fewer rounds the step that begins a cycle runs (`FormationController`'s setup_rounds): its
-    curvature (the "jacobi" step rule: one more rollout per free component of θ, batched on the NumPy backend)
-    and x_0 prediction take about as long as that many rounds; at most rounds_per_step − 1, and none when the
-    cycle's gradient rounds would then not fit in its steps (agreement rounds, which roll nothing out, may run
-    at the switch)."""
+    curvature (the "tracking" and "jacobi" step rules: one more rollout per free component of θ, batched on the
+    NumPy backend) and x_0 prediction take about as long as that many rounds; at most rounds_per_step − 1, and
+    none when the cycle's gradient rounds would then not fit in its steps (agreement rounds, which roll nothing
+    out, may run at the switch)."""
     st = setup.mpc
-    if st.gains.step_rule != "jacobi":
+    if st.gains.step_rule == "fixed":
         return 0
     steps = max(1, round(st.delta_execute / TIME_STEP))
     n = min(int(np.count_nonzero(st.free)), rounds_per_step - 1)

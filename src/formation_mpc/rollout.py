@@ -379,6 +379,25 @@ class RolloutProblem:
             out[:, c] = np.maximum(np.abs(g[1 + k, :, c] - g[0, :, c]) / steps[:, k], self.change_weight[c])
         return out
 
+    def hessian(
+        self, theta: ArrayLike, leader0: ArrayLike | None = None, rel_step: float = 1e-4
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(J (N,), ∇J (N, 4), ∇²J (N, 4, 4)) of each agent's own cost at theta (N, 4), the Hessian by forward
+        differences of the exact gradient (one batched evaluation of 1 + the free components' sets), symmetrized;
+        rows and columns of the components that are not free are zero. The step is rel_step · max(1, |θ_c|) per
+        agent, so that a row does not depend on the others (a robot computes its own row alone)."""
+        th = _rows(theta, self.n_agents, 4).copy()
+        free = np.flatnonzero(self.free)
+        sets = np.repeat(th[None], 1 + free.size, axis=0)
+        steps = rel_step * np.maximum(1.0, np.abs(th[:, free]))
+        for k, c in enumerate(free):
+            sets[1 + k, :, c] += steps[:, k]
+        j, g = self._evaluate_sets(sets, leader0)
+        hess = np.zeros((self.n_agents, 4, 4))
+        for k, c in enumerate(free):
+            hess[:, :, c] = (g[1 + k] - g[0]) / steps[:, k : k + 1]
+        return j[0], g[0], 0.5 * (hess + hess.transpose(0, 2, 1))
+
     def trajectory(self, i: int, theta: ArrayLike) -> NDArray[np.float64]:
         """Agent i's predicted closed loop (H+1, 5): rows [x, y, ψ, v, ω], the input of row k applied over step k."""
         traj = np.zeros((self.cost.steps + 1, 5))

@@ -27,8 +27,8 @@ from formation_mpc.sweep import SweepPoint, run_sweep, validate_points
 
 #: The neighbourhood of the study: dotted scenario key (as `--set` takes it) → the values tried, one at a time,
 #: each replacing the built-in's value of that key alone (the built-in itself is always run, as "baseline").
-#: Around the built-ins' k_track 1.5, horizon 4.0 s, 10 of 40 rounds agreement-only, jacobi PI steps with
-#: damping 0.5 (the PI step's scale; `optimizer.step` only acts with `step_rule: fixed`) and a 2.0 m range,
+#: Around the built-ins' k_track 1.5, horizon 4.0 s, 10 of 40 rounds agreement-only, tracking steps with
+#: damping 0.3 (the fraction of the tracked Newton step taken each round) and a 2.0 m range,
 #: roughly ±20 % (the horizon by whole δ_execute). `seed` varies the start headings (`VARIATION_EXTRAS`). Edit
 #: this mapping (or pass `neighbourhood=`, or `--vary KEY=V1,V2` on the command line) to change the study; a key
 #: the scenario does not know is a one-line error before anything runs.
@@ -36,7 +36,7 @@ NEIGHBOURHOOD: dict[str, tuple[Any, ...]] = {
     "agents.limits.k_track": (1.2, 1.8),
     "mpc.horizon": (3.2, 4.8),
     "optimizer.agreement_rounds": (8, 12),
-    "optimizer.damping": (0.4, 0.6),
+    "optimizer.tracking_damping": (0.24, 0.36),
     "graph.range": (1.8, 2.5),
     "seed": (1, 2, 3),
 }

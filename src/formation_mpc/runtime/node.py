@@ -44,6 +44,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from formation_mpc.consensus import from_upper_triangle, upper_triangle
 from formation_mpc.controller import GoalRule, RobotController
 from formation_mpc.errors import RunError, UsageError
 from formation_mpc.follower import EPS, OMEGA_MAX, V_MAX
@@ -517,8 +518,12 @@ class Node:
                 self.stats.skipped += 1
                 step = self._advance_to_now(t, step)
                 continue
+            y, q = a.state.y, a.state.q
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
+            if y is not None and q is not None:  # the tracking rule's values (zeros otherwise)
+                msg = dataclasses.replace(msg, grad=tuple(y[0]), curvature=tuple(upper_triangle(q[0])),
+                                          degree=int(a.cycle_deg[0]))  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
             self._last_round = msg
             box = self.rounds.setdefault((c, r), {})
@@ -529,7 +534,10 @@ class Node:
             self.stats.missing += len(nbrs) - len(heard)
             th = np.array([box[j].theta for j in heard]).reshape(-1, 4)
             ld = np.array([box[j].leader_pose for j in heard]).reshape(-1, 3)
-            self.controller.hear(r, th, ld, [box[j].owner for j in heard])
+            tr = (np.array([box[j].grad for j in heard]).reshape(-1, 4),
+                  from_upper_triangle(np.array([box[j].curvature for j in heard]).reshape(-1, 10)),
+                  np.array([box[j].degree for j in heard], dtype=np.int64))  # fmt: skip
+            self.controller.hear(r, th, ld, [box[j].owner for j in heard], tr)
             del self.rounds[(c, r)]
             if not self.lockstep:
                 step = self._advance_to_now(t, step)

@@ -215,6 +215,17 @@ class MPC:
 
 
 @dataclass(frozen=True)
+class StepMax:
+    """The largest change of each θ component in one round of the tracking step rule (a trust region: far from
+    its optimum a robot's tracked Newton model is only a model)."""
+
+    Psi: float = 0.2  #: [rad]
+    gamma: float = 0.2  #: [-]
+    v_l: float = 0.2  #: [m/s]
+    omega_l: float = 0.1  #: [rad/s]
+
+
+@dataclass(frozen=True)
 class Optimizer:
     """The distributed PI optimizer (docs/math.md §4), or the centralized SciPy reference."""
 
@@ -222,10 +233,19 @@ class Optimizer:
     k_G: float = 1.0  #: gradient gain [-]
     k_P: float = 2.5  #: proportional consensus gain [-]
     k_I: float = 1.5  #: integral consensus gain [-]
-    #: how a round discretizes the PI dynamics: jacobi (per-agent, per-component steps from the agent's own
-    #: curvature and degree) | fixed (one step α = `step` for θ and z, the plain Euler step)
-    step_rule: str = "jacobi"
+    #: how a round steps θ: tracking (a Newton step on the team's gradient and curvature, which each robot
+    #: tracks by averaging with its neighbours; an addition to the paper) | jacobi (the paper's PI dynamics,
+    #: per-agent, per-component steps from the agent's own curvature and degree) | fixed (the PI dynamics with
+    #: one step α = `step` for θ and z, the plain Euler step)
+    step_rule: str = "tracking"
     damping: float = 0.5  #: β of the jacobi rule, in (0, 1]: the fraction of the diagonal-Newton step taken
+    #: β of the tracking rule, in (0, 1]: the fraction of the tracked Newton step taken
+    tracking_damping: float = 0.3
+    #: the smallest curvature a tracking step assumes per robot [cost per unit of θ_c squared]: it bounds the
+    #: step where the tracked curvature is small or not yet averaged
+    curvature_floor: float = 10.0
+    #: the largest change of each θ component in one tracking round
+    step_max: StepMax = field(default_factory=lambda: StepMax())
     step: float = 0.01  #: α of the fixed rule, integration step per communication round [s]
     rounds: int = 40  #: communication rounds per MPC cycle
     agreement_rounds: int = 10  #: of those, the last ones that only agree on θ and the leader pose (no gradient)
@@ -526,6 +546,7 @@ def _sections() -> dict[str, type]:
         "mpc.change_weights": ChangeWeights,
         "mpc.bounds": ParamBounds,
         "optimizer": Optimizer,
+        "optimizer.step_max": StepMax,
         "graph": GraphSettings,
         "safety": Safety,
         "faults[i]": FaultEvent,
@@ -954,6 +975,7 @@ def _mpc(raw: Any, world: World) -> MPC:
 
 def _optimizer(raw: Any) -> Optimizer:
     s = _Section(raw, "optimizer", Optimizer)
+    sm = _Section(s.raw.get("step_max"), "optimizer.step_max", StepMax)
     rounds = integer(s.get("rounds"), s.path_of("rounds"), ge=1)
     agreement = integer(s.get("agreement_rounds"), s.path_of("agreement_rounds"), ge=0)
     if agreement >= rounds:
@@ -966,6 +988,9 @@ def _optimizer(raw: Any) -> Optimizer:
         k_I=s.number("k_I", ge=0.0),
         step_rule=choice(s.get("step_rule"), s.path_of("step_rule"), STEP_RULES),
         damping=s.number("damping", gt=0.0, le=1.0),
+        tracking_damping=s.number("tracking_damping", gt=0.0, le=1.0),
+        curvature_floor=s.number("curvature_floor", gt=0.0),
+        step_max=StepMax(**{k: sm.number(k, gt=0.0) for k in THETA_NAMES}),
         step=s.number("step", gt=0.0),
         rounds=rounds,
         agreement_rounds=agreement,

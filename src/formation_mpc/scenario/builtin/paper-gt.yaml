@@ -55,7 +55,7 @@ optimizer:
   k_I: 1.5
   rounds: 40              # per cycle: one round every 0.01 s of delta_execute = 0.4 s
   agreement_rounds: 10    # the last 10 only average theta and the leader pose: disagreement at the switch < 2e-4
-  step_rule: jacobi       # steps from each agent's curvature and degree (damping 0.5); `fixed` uses `step`
+  step_rule: tracking     # Newton steps on the tracked team gradient and curvature; `jacobi`: the paper's PI steps
   consensus_gain: 1.0
 graph:
   kind: range
