@@ -312,22 +312,22 @@ class RolloutProblem:
     def _evaluate_sets(self, thetas: NDArray[np.float64], leader0: ArrayLike | None) -> tuple[NDArray, NDArray]:
         """`evaluate` at S sets of per-agent parameters thetas (S, N, 4): (J (S, N), ∇_θ J (S, N, 4)).
 
-        On the NumPy backend the S sets go through one rollout of S N rows (its cost is per call, not per
-        row, at a few agents); on numba one call per set. Either way each row is its own rollout."""
+        The S sets go through one rollout call of S N rows on either backend (one parallel region instead of S:
+        at a few agents the cost is per call, not per row); each row is its own rollout, so a set's values do
+        not depend on the others."""
         n_sets = thetas.shape[0]
         lead = self.leader0 if leader0 is None else _rows(leader0, self.n_agents, 3)
+        k = n_sets
+        args = (_tile(self.x0, k), _tile(lead, k), np.ascontiguousarray(thetas.reshape(-1, 4)), _tile(self.tau, k),
+                _tile(self.limits, k), _tile(self.goal, k), self.obstacles, _tile(self.active, k),
+                _tile(self.count, k), self.field, self.cost)  # fmt: skip
         if backend.current() == "numpy":
-            k = n_sets
-            out_j, out_g = numpy_kernels.rollout_batch(_tile(self.x0, k), _tile(lead, k), thetas.reshape(-1, 4),
-                                                       _tile(self.tau, k), _tile(self.limits, k), _tile(self.goal, k),
-                                                       self.obstacles, _tile(self.active, k), _tile(self.count, k),
-                                                       self.field, self.cost, self.free)  # fmt: skip
-            out_j = out_j.reshape(n_sets, self.n_agents)
-            out_g = out_g.reshape(n_sets, self.n_agents, 4)
+            out_j, out_g = numpy_kernels.rollout_batch(*args, self.free)
         else:
-            pairs = [self._evaluate_numba(np.ascontiguousarray(th), lead) for th in thetas]
-            out_j = np.stack([jg[0] for jg in pairs]) if n_sets > 1 else pairs[0][0][None]
-            out_g = np.stack([jg[1] for jg in pairs]) if n_sets > 1 else pairs[0][1][None]
+            out_j, out_g = np.empty(k * self.n_agents), np.empty((k * self.n_agents, 4))
+            rollout_batch(*args, out_j, out_g)
+        out_j = out_j.reshape(n_sets, self.n_agents)
+        out_g = out_g.reshape(n_sets, self.n_agents, 4)
         diff = thetas - self.theta_ref
         out_j += 0.5 * (self.change_weight * diff * diff).sum(axis=-1)
         out_g += self.change_weight * diff
@@ -339,26 +339,6 @@ class RolloutProblem:
         out_g[..., ~self.free] = 0.0
         object.__setattr__(self, "_memo", (backend.current(), thetas[0].copy(), lead.copy(), out_j[0].copy(),
                                            out_g[0].copy()))  # fmt: skip
-        return out_j, out_g
-
-    def _evaluate_numba(self, th: NDArray[np.float64], lead: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
-        out_j = np.empty(self.n_agents)
-        out_g = np.empty((self.n_agents, 4))
-        rollout_batch(
-            self.x0,
-            lead,
-            th,
-            self.tau,
-            self.limits,
-            self.goal,
-            self.obstacles,
-            self.active,
-            self.count,
-            self.field,
-            self.cost,
-            out_j,
-            out_g,
-        )
         return out_j, out_g
 
     def curvature(self, theta: ArrayLike, leader0: ArrayLike | None = None, rel_step: float = 1e-3) -> NDArray:
