@@ -141,7 +141,7 @@ def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_opti
 
 @pytest.mark.slow
 def test_headline_claim_all_ones_beats_leader_only_and_both_reach(builtin_run) -> None:
-    # measured (built-ins): line mean 0.0579 → 0.0037 m, max 1.54 → 0.069 m; GT 0.0288 → 0.0055, 0.81 → 0.035
+    # measured (built-ins): line mean 0.0597 → 0.0013 m, max 1.54 → 0.080 m; GT 0.0313 → 0.0047, 0.81 → 0.035
     leader_only = ["mpc.weights.obstacle=0", "mpc.weights.scale=0", "mpc.weights.formation=0"]
     for name in ("paper-line", "paper-gt"):
         lo = summarize(simulate(TeamSetup.from_scenario(load_scenario(name, leader_only))))
@@ -154,7 +154,7 @@ def test_headline_claim_all_ones_beats_leader_only_and_both_reach(builtin_run) -
 
 @pytest.mark.slow
 def test_centralized_optimizer_reaches_the_last_waypoint_as_well_as_the_distributed_one(builtin_run) -> None:
-    # measured: line mean 0.0013 m (distributed 0.0033), max 0.080 m (0.058); GT mean 0.0049 (0.0056)
+    # measured: line mean 0.00125 m, max 0.080 m, as the distributed run's to 3 digits; GT mean 0.00468 (0.00468)
     for name in ("paper-line", "paper-gt"):
         scn = load_scenario(name, [])
         central = summarize(simulate(TeamSetup.from_scenario(scn, optimizer="centralized")))

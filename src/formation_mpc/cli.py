@@ -358,7 +358,8 @@ def _add_run(sub: Any) -> None:
     _add_force(p)
     p.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
     p.add_argument("--optimizer", choices=["pi", "centralized"], default=None,
-                   help="distributed PI or the SciPy centralized reference (default: the scenario's)")  # fmt: skip
+                   help="distributed (the scenario's step rule) or the SciPy centralized reference (default: the "
+                        "scenario's)")  # fmt: skip
     p.add_argument("--log-every", type=count_at_least_1, default=None,
                    help="record every k-th plant step (default: the scenario's world.log_every)")  # fmt: skip
     p.add_argument("--check-optimality", action="store_true",

@@ -227,9 +227,10 @@ class StepMax:
 
 @dataclass(frozen=True)
 class Optimizer:
-    """The distributed PI optimizer (docs/math.md §4), or the centralized SciPy reference."""
+    """The distributed optimizer (docs/math.md §4): tracked Newton steps or the paper's PI steps
+    (`step_rule`), or the centralized SciPy reference."""
 
-    method: str = "pi"  #: pi | centralized
+    method: str = "pi"  #: pi (distributed, the rounds of `step_rule`) | centralized
     k_G: float = 1.0  #: gradient gain [-]
     k_P: float = 2.5  #: proportional consensus gain [-]
     k_I: float = 1.5  #: integral consensus gain [-]

@@ -66,6 +66,10 @@ optimizer:
   k_G: 1.0
   k_P: 2.5
   k_I: 1.5
+  step_rule: jacobi       # the paper's PI steps: with 15 gradient rounds on a 13-hop graph the tracked Newton
+                          # steps cannot average the team's gradient either, and over the first 30 s they took
+                          # 5.5x the time (515 s against 93 s) for a larger error (mean 0.023 m, max 2.04 m
+                          # against 0.016 m, 1.55 m)
   rounds: 40
   agreement_rounds: 25
   agreement: average
