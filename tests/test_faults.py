@@ -87,7 +87,7 @@ def test_the_schedule_round_trips_and_resolves_to_cycles() -> None:
 
 def test_simulator_kills_and_rejoins_through_the_controller() -> None:
     """Killed: zero commands from its cycle start on, the robot stands, nobody negotiates with it (it reports
-    NaN); rejoined: at its cycle start it executes agent 0's values, with a zero integral."""
+    NaN); rejoined: at its cycle start it executes agent 0's values, tracking from its own gradient."""
     from formation_mpc.controller import FormationController
 
     setup = TeamSetup.from_scenario(load_scenario("paper-line", OV))
@@ -96,7 +96,9 @@ def test_simulator_kills_and_rejoins_through_the_controller() -> None:
 
     def spy(event) -> None:
         if hasattr(event, "log"):
-            seen[event.cycle] = {"z2": ctrl.team.z[2].copy(), "exec": ctrl.team.theta_exec.copy()}
+            y = ctrl.team.state.y
+            assert y is not None  # the tracking rule (the built-in's)
+            seen[event.cycle] = {"y2": y[2].copy(), "exec": ctrl.team.theta_exec.copy()}
 
     ctrl.listeners.append(spy)
     res = simulate(setup, controller=ctrl)
@@ -114,12 +116,12 @@ def test_simulator_kills_and_rejoins_through_the_controller() -> None:
     assert np.all(np.isfinite(res.theta[~dead2, 2]))
     assert np.all(np.isnan(res.theta[res.cycle_time > 1.6 + 1e-9, 5]))
     assert np.all(np.isfinite(res.theta[:, [0, 1, 3, 4, 6]]))
-    # the rejoin at cycle 7 (t = 2.8 s): agent 0's executed values; its integral restarted from zero, so after
-    # the cycle's rounds it differs from where it was when it died
+    # the rejoin at cycle 7 (t = 2.8 s): agent 0's executed values; its tracked gradient restarted from its own,
+    # so after the cycle's rounds it differs from where it was when it died
     assert 2 in ctrl.alive.nonzero()[0]
     last_dead, first_back = seen[6], seen[7]
     np.testing.assert_array_equal(last_dead["exec"][2], seen[2]["exec"][2])  # dead: its values froze at the kill
-    assert not np.allclose(first_back["z2"], last_dead["z2"])
+    assert not np.allclose(first_back["y2"], last_dead["y2"])
     assert res.theta_spread[-1].max() < 1e-3  # it agrees with the team again
 
 

@@ -133,10 +133,12 @@ def _late_node_rounds(round_cost_s: float) -> tuple[list[tuple[int, int, float]]
     """One wall-clock node, alone, whose every gradient round takes `round_cost_s` of its clock: (cycle, round,
     lateness [s] when it is heard) of each round it ran, the gradient rounds it skipped and the gradient rounds
     per cycle."""
+    from formation_mpc.runtime.launch import warm_up
     from formation_mpc.runtime.node import Node
     from formation_mpc.runtime.transport import InProcBus
 
     setup = TeamSetup.from_scenario(load_scenario("paper-line"))
+    warm_up(setup)  # as a launch does: loading the compiled kernels on a first call would make cycle 0 late
     spent = [0.0]
     node = Node(setup, 0, InProcBus().connect(0), b"k" * 16, lockstep=False, start_time=time.time() + 0.05,
                 n_cycles=2, clock=lambda: time.time() + spent[0])  # fmt: skip

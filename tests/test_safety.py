@@ -256,11 +256,11 @@ CASES = {"paper-line": ("paper-line", []), "paper-gt": ("paper-gt", []), "wedge"
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str, builtin_run) -> None:
-    """Closest pair off → on [m] (D), formation error mean off → on [m], measured: paper-line 0.207 → 0.207 (0.1),
-    0.0032 → 0.0032; paper-gt 0.091 → 0.106 (0.1), 0.0050 → 0.0048; wedge 0.153 → 0.218 (0.16), 0.0061 → 0.0056;
-    pair 0.331 → 0.423 (0.3); the pair's fitted formation error is 0 by construction, so its distance to the
-    commanded points is compared: 0.0146 → 0.0102 m. With safety.steer: paper-gt 0.121, 0.0052; wedge 0.218,
-    0.0058; pair 0.423, 0.0102 m."""
+    """Closest pair off → on [m] (D), formation error mean off → on [m], measured: paper-line 0.356 → 0.356 (0.1),
+    0.0013 → 0.0013; paper-gt 0.090 → 0.106 (0.1), 0.0052 → 0.0047; wedge 0.154 → 0.218 (0.16), 0.0061 → 0.0056;
+    pair 0.285 → 0.339 (0.3); the pair's fitted formation error is 0 by construction, so its distance to the
+    commanded points is compared: 0.144 → 0.148 m. With safety.steer: paper-gt 0.120, 0.0058; wedge 0.218,
+    0.0058; pair 0.352, 0.144 m."""
     name, overrides = CASES[case]
     scn = load_scenario(name, overrides)
     on = simulate(scn)
@@ -269,7 +269,7 @@ def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str, 
     assert on.reached
     assert off.reached
     assert on.min_separation.min() >= d
-    if case in ("paper-gt", "wedge"):  # paper-line's robots stay 0.2 m apart, the pair's 0.33 m: nothing to keep
+    if case in ("paper-gt", "wedge", "pair"):  # paper-line's robots stay 0.36 m apart: nothing to keep
         assert off.min_separation.min() < d
     key = "naive_mean_distance_m" if case == "pair" else "formation_mean_distance_m"
     e_on, e_off = on.summary()[key], off.summary()[key]

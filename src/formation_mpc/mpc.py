@@ -489,9 +489,9 @@ class AgentMPC(TeamMPC):
         cycle_deg = np.concatenate([self.cycle_deg, np.ones(k, dtype=np.int64)])
         y, q = mine.y, mine.q
         if st.gains.step_rule == "tracking" and r < st.pi_rounds:
-            if tracking_nbrs is None or y is None or q is None:
+            if y is None or q is None or (tracking_nbrs is None and k > 0):
                 raise ValueError("a tracking round needs the neighbours' tracked values (tracking_nbrs)")
-            y_n, q_n, deg_n = tracking_nbrs
+            y_n, q_n, deg_n = tracking_nbrs or (np.zeros((0, 4)), np.zeros((0, 4, 4)), np.zeros(0, dtype=np.int64))
             y = np.concatenate([y, np.asarray(y_n, dtype=float).reshape(k, 4)])
             q = np.concatenate([q, np.asarray(q_n, dtype=float).reshape(k, 4, 4)])
             cycle_deg = np.concatenate([self.cycle_deg, np.asarray(deg_n, dtype=np.int64).reshape(k)])
