@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from formation_mpc.graph import laplacian_apply_masked
-from formation_mpc.jit import njit
+from formation_mpc.jit import kernel, njit
 
 STEP_RULES = ("tracking", "jacobi", "fixed")
 
@@ -181,7 +181,7 @@ def metropolis_batch(
     return out
 
 
-@njit(cache=True)
+@kernel
 def _metropolis_kernel(values, nbr, heard, deg, out):
     n, dim = values.shape
     for i in range(n):

@@ -7,8 +7,9 @@ Every δ_execute, at time t, each agent i (docs/math.md §5):
 2. runs communication rounds until t_0: exchange θ^i and the leader-pose estimate with the neighbours it
    hears, one step on θ with the gradient of its own rollout from x_0^i (by default a damped Newton step on the
    team gradient and curvature it tracks with its neighbours, `consensus.tracking_direction`; or the paper's PI
-   step, `consensus.pi_step_batch`), one consensus step on the leader pose; optionally the last `agreement_rounds` rounds only agree on θ and the
-   leader pose (no gradient): by local averaging, or by adopting the lowest id's values (flooding);
+   step, `consensus.pi_step_batch`), one consensus step on the leader pose; optionally the last
+   `agreement_rounds` rounds only agree on θ and the leader pose (no gradient): by local averaging, or by
+   adopting the lowest id's values (flooding);
 3. at t_0 switches its executed values Ψ̄, γ̄, v̄_l, ω̄_l, q̄_l, ψ̄_l to the negotiated ones (γ̄ included, which
    the paper's step 5 omits) and keeps θ^i and z^i as the warm start of the next cycle.
 

@@ -51,9 +51,6 @@ mpc:
   robust_scale: 0.2
 optimizer:
   method: pi
-  step_rule: jacobi       # the paper's PI steps: the Robotarium's servers run the NumPy backend, where a tracking
-                          # round (1 + 3 rollouts for its Hessian) took 36 ms of CPU per control step (median)
-                          # against the 33 ms period; these rounds take a quarter of that
   rounds: 30
   agreement_rounds: 10
 graph:
