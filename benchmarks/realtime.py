@@ -1,4 +1,4 @@
-"""Real-time factor of the team simulator (issue 4): simulated seconds per wall second.
+"""Real-time factor of the team simulator: simulated seconds per wall second.
 
 `paper-line` run to its last waypoint, and synthetic teams of 100, 1,000 and 10,000 agents (grid formation,
 20 obstacles ahead of the team, range graph, the paper defaults: 40 rounds per 0.4 s cycle) for a few cycles

@@ -1,4 +1,4 @@
-"""Benchmark of issue 3: value and gradient of every agent's rollout cost, numba kernel vs a NumPy baseline.
+"""Value and gradient of every agent's rollout cost, numba kernel vs a NumPy baseline.
 
 For N = 10, 100, 1,000, 10,000 agents in a grid formation, H = 80 steps of 0.05 s, M = 20 obstacles in and
 around the formation, each agent at its own θ_i: time one `RolloutProblem.evaluate` (J and the exact forward-mode

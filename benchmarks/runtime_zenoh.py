@@ -1,4 +1,4 @@
-"""The per-robot runtime over Zenoh (issue 6): bytes on the wire, loopback latency, processes sustained.
+"""The per-robot runtime over Zenoh: bytes on the wire, loopback latency, processes sustained.
 
 1. Payload per round per agent: our ROUND message (θ, leader estimate, x_0, indices; header and a 16-byte
    HMAC tag included) against what a trajectory-sharing distributed MPC sends per round for the same horizon:

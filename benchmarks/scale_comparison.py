@@ -1,4 +1,4 @@
-"""Scale and comparison (issue 7): ours against centralized trajectory MPC, and ours from 10 to 10,000 robots.
+"""Scale and comparison: ours against centralized trajectory MPC, and ours from 10 to 10,000 robots.
 
 All figures come from one run, on the same synthetic task (`realtime.synthetic`: a grid team heading +x at
 v_l = 0.5 m/s towards a waypoint 50 m ahead, 20 obstacles of r 0.4 m in its path, the paper defaults of
@@ -22,7 +22,7 @@ v_l = 0.5 m/s towards a waypoint 50 m ahead, 20 obstacles of r 0.4 m in its path
   (straight-line code, so LLVM vectorizes it; throughput-bound, not latency-bound). NumPy's dgemm is shown as
   a second reference: it uses 512-bit vectors, which numba's code (ours and the FMA loop's) does not.
 
-Targets (issue 7), reported, not asserted: N = 1,000 at ≥ 2× real time; slope ≤ 1.1; kernel ≥ 25 % of the FMA
+Targets, reported, not asserted: N = 1,000 at ≥ 2× real time; slope ≤ 1.1; kernel ≥ 25 % of the FMA
 rate; ours faster per cycle than the baseline from N = 10 on, by a widening margin.
 """
 
@@ -240,7 +240,7 @@ def run() -> dict[str, Any]:
 
 
 def print_table(result: dict[str, Any]) -> None:
-    """The issue-7 table."""
+    """The comparison table: ours against the centralized baseline, and ours by team size."""
     print("time per MPC cycle, ms (ours: one cycle's rounds, 40 rounds; baseline: one warm IPOPT solve)")
     print(f"{'N':>6} {'ours':>9} {'baseline':>10} {'ratio':>8} {'base cold':>10} {'base max':>9} {'iters':>6} "
           f"{'ms/iter':>8} {'unconv':>6} {'vars':>6} {'build s':>8}")  # fmt: skip

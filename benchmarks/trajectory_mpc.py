@@ -1,4 +1,4 @@
-"""The centralized baseline (issue 7): conventional trajectory MPC of the whole team, CasADi + IPOPT.
+"""The centralized baseline: conventional trajectory MPC of the whole team, CasADi + IPOPT.
 
 What a practitioner would write for the same team and task, and what the distributed method is compared to in
 `scale_comparison`. ONE nonlinear program over all N robots' input trajectories per cycle:
