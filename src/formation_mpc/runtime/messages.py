@@ -50,6 +50,8 @@ saves 16 of 152 bytes on the message every robot sends every round.
 
 `Decoder.decode` never raises: every input yields either a message or a `Drop` reason, and the decoder's
 state (the per-sender replay window) changes only for a message that is authentic and valid.
+A decoder that trusts its member's `Gate` (`Decoder.trust`) does not compute again the tag of bytes that gate
+admitted (it checked them under the same team, keys and goal sender); it checks everything else in full.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ import hmac
 import math
 import re
 import struct
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
@@ -313,8 +316,31 @@ _FIELD_NAMES: dict[type, tuple[str, ...]] = {
 }
 
 
+_IPAD = bytes(b ^ 0x36 for b in range(256))
+_OPAD = bytes(b ^ 0x5C for b in range(256))
+#: key → SHA-256 states after its inner and outer padded key block (RFC 2104), so a tag costs the message's
+#: blocks and one outer block, not two more blocks and OpenSSL's per-call setup (`hmac.digest` took twice as long).
+_PADS: dict[bytes, tuple[Any, Any]] = {}
+_MAX_PADS = 1024
+
+
+def _pads(key: bytes) -> tuple[Any, Any]:
+    block = (hashlib.sha256(key).digest() if len(key) > 64 else key).ljust(64, b"\0")
+    pads = (hashlib.sha256(block.translate(_IPAD)), hashlib.sha256(block.translate(_OPAD)))
+    if len(_PADS) >= _MAX_PADS:
+        _PADS.clear()
+    _PADS[key] = pads
+    return pads
+
+
 def _mac(key: bytes, signed: bytes) -> bytes:
-    return hmac.digest(key, signed, "sha256")[:MAC_BYTES]  # the one-shot C path (no HMAC object per message)
+    """HMAC-SHA256(key, signed) truncated to MAC_BYTES (the RFC 2104 construction from cached key states)."""
+    pads = _PADS.get(key) or _pads(key)
+    inner = pads[0].copy()
+    inner.update(signed)
+    outer = pads[1].copy()
+    outer.update(inner.digest())
+    return outer.digest()[:MAC_BYTES]
 
 
 def _unpacked(cls: type, *values: Any) -> Any:
@@ -489,7 +515,7 @@ class Limits:
 
 
 def _all_finite(values: tuple[float, ...]) -> bool:
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))
 
 
 def _theta_in_range(theta: tuple[float, ...], lim: Limits) -> bool:
@@ -534,6 +560,20 @@ class _Authenticator:
         self._trailer = trailer
         self._lengths = {k: n + trailer for k, n in _SIGNED.items()}
         self.goal_sender = None if goal_sender is None else _uint("goal_sender", goal_sender, _U32)
+        #: A gate's: the messages it admitted that its member's `Decoder` has not read yet (None: no decoder
+        #: trusts this gate). Guarded by `_verified_lock` (the gate runs on a transport's receiving thread).
+        self.verified: dict[bytes, None] | None = None
+        self._verified_lock = threading.Lock()
+
+    def same_checks(self, other: _Authenticator) -> bool:
+        """True if `other` accepts exactly what this one accepts (the same team, key(s) and goal sender)."""
+        return (
+            self.team_id == other.team_id
+            and self._version == other._version
+            and self.goal_sender == other.goal_sender
+            and hmac.compare_digest(self._key, other._key)
+            and (self._member is other._member or _same_member_keys(self._member, other._member))
+        )
 
     def check(self, buf: bytes, channel: int | None) -> tuple[Kind, int] | Drop:
         """(kind, sender) of an authentic message of this team, or the Drop reason; `channel`: the sender id of
@@ -570,6 +610,19 @@ class _Authenticator:
 
 
 _PREFIX = struct.Struct("<4sBBII")
+
+#: Most admitted messages a gate remembers for its decoder (the inbox keeps at most DEFAULT_MAX_QUEUE per
+#: sender; what overflowed there is never read). Past it the oldest is forgotten and the decoder checks that
+#: message's tag itself.
+MAX_VERIFIED = 4096
+
+
+def _same_member_keys(a: MemberKeys | None, b: MemberKeys | None) -> bool:
+    if a is None or b is None:
+        return False
+    if a.me != b.me or a.members != b.members:
+        return False
+    return all(hmac.compare_digest(a.pairs[j], b.pairs[j]) for j in a.pairs)
 
 
 #: Rejections per second at which a `Gate` reports a flood.
@@ -643,6 +696,12 @@ class Gate:
             return False
         self.admitted += 1
         self.last_heard[got[1]] = self._clock()
+        verified = self._auth.verified
+        if verified is not None:  # its decoder reads this message without checking the tag again
+            with self._auth._verified_lock:
+                verified[data] = None
+                if len(verified) > MAX_VERIFIED:
+                    del verified[next(iter(verified))]
         return True
 
     def total_rejected(self) -> int:
@@ -696,6 +755,22 @@ class Decoder:
         self.drops: dict[Drop, int] = dict.fromkeys(Drop, 0)
         self.accepted = 0
         self._last_seq: dict[tuple[int, Kind], int] = {}
+        self._trusted: _Authenticator | None = None  # the gate whose admitted messages need no tag check
+
+    def can_trust(self, gate: Gate) -> bool:
+        """True if `gate` runs this decoder's tag checks: the same team, key(s) and goal sender."""
+        return self._auth.same_checks(gate._auth)
+
+    def trust(self, gate: Gate) -> None:
+        """Reads the messages `gate` admitted without checking their tags again: the gate has checked these very
+        bytes under the same team, key(s) and goal sender (ValueError otherwise), so each message's tag is
+        computed once per receiver. Anything else (not through that gate, or forgotten by it) is checked here
+        in full; replays, staleness and value ranges are checked here for every message."""
+        if not self.can_trust(gate):
+            raise ValueError("this gate checks under another team, key or goal sender than the decoder")
+        if gate._auth.verified is None:
+            gate._auth.verified = {}
+        self._trusted = gate._auth
 
     def last_sequence(self, sender: int, kind: Kind) -> int | None:
         """Returns the last accepted sequence number from `sender` for `kind`, or None if none yet."""
@@ -723,11 +798,21 @@ class Decoder:
         if not isinstance(data, bytes | bytearray | memoryview):
             return self._drop(Drop.BAD_LENGTH)
         buf = bytes(data)
-        got = self._auth.check(buf, None)
-        if isinstance(got, Drop):
-            return self._drop(got)
-        kind, sender = got
-        _, _, _, team, _, seq, t = _HEADER.unpack_from(buf)
+        trusted = self._trusted
+        if trusted is not None and trusted.verified:
+            with trusted._verified_lock:
+                admitted = trusted.verified.pop(buf, 0) is None
+        else:
+            admitted = False
+        if admitted:  # the trusted gate admitted these bytes: the checks of `check` passed
+            _, _, kind_byte, team, sender, seq, t = _HEADER.unpack_from(buf)
+            kind = _KIND_OF[kind_byte]
+        else:
+            got = self._auth.check(buf, None)
+            if isinstance(got, Drop):
+                return self._drop(got)
+            kind, sender = got
+            _, _, _, team, _, seq, t = _HEADER.unpack_from(buf)
 
         lim = self.limits
         msg: Message

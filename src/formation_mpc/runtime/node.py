@@ -52,6 +52,7 @@ from formation_mpc.plant import Plant, default_plant
 from formation_mpc.runtime.messages import (
     Decoder,
     Drop,
+    Gate,
     GoalMessage,
     Limits,
     MemberKeys,
@@ -103,16 +104,23 @@ def runtime_support(setup: TeamSetup, *, lockstep: bool = False) -> None:
 
 
 def team_decoder(setup: TeamSetup, team: str, key: bytes | MemberKeys, *, lockstep: bool,
-                 max_age_cycles: float) -> Decoder:  # fmt: skip
+                 max_age_cycles: float, transport: object = None) -> Decoder:  # fmt: skip
     """The `Decoder` of a team member or listener: plausibility bounds from the team's limits (10× the largest
     v_max / ω_max, plus 10), messages up to max_age_cycles δ_execute old and one δ_execute early (clock skew);
-    in lock-step mode time is simulated, so age is not checked."""
+    in lock-step mode time is simulated, so age is not checked. If `transport` (or the transport it wraps) has
+    a `Gate` with the decoder's team, key and goal sender, the decoder trusts it (`Decoder.trust`): a message
+    that gate admitted has its tag checked once, there."""
     limits = Limits(v_max=float(np.max(setup.limits[:, 2])) * 10 + 10,
                     omega_max=float(np.max(setup.limits[:, 3])) * 10 + 10)  # fmt: skip
     delta = setup.mpc.delta_execute
     if lockstep:
-        return Decoder(team, key, 1e9, limits, max_future_s=1e9, goal_sender=BROADCASTER_ID)
-    return Decoder(team, key, max_age_cycles * delta, limits, max_future_s=delta, goal_sender=BROADCASTER_ID)
+        decoder = Decoder(team, key, 1e9, limits, max_future_s=1e9, goal_sender=BROADCASTER_ID)
+    else:
+        decoder = Decoder(team, key, max_age_cycles * delta, limits, max_future_s=delta, goal_sender=BROADCASTER_ID)
+    gate = getattr(getattr(transport, "inner", transport), "gate", None)
+    if isinstance(gate, Gate) and decoder.can_trust(gate):
+        decoder.trust(gate)
+    return decoder
 
 
 class NodeError(RunError):
@@ -219,7 +227,7 @@ class Node:
         self.controller = RobotController(setup, agent_id)
         self.agent = self.controller.agent
         self.n_cycles = n_cycles if n_cycles is not None else setup.n_cycles
-        self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=2.0)
+        self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=2.0, transport=transport)
         self.seq = SequenceCounter()
         self.stats = NodeStats()
         self.log = log or (lambda event: None)

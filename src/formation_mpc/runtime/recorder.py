@@ -65,7 +65,9 @@ class Recorder:
         # time): messages are authenticated and replay-checked by sequence number, so only one older than the run
         # itself is stale.
         cycles = math.ceil(setup.duration / setup.mpc.delta_execute - 1e-9)
-        self.decoder = team_decoder(setup, team, key, lockstep=lockstep, max_age_cycles=cycles + 4.0)
+        self.decoder = team_decoder(
+            setup, team, key, lockstep=lockstep, max_age_cycles=cycles + 4.0, transport=transport
+        )
         self.broadcaster = GoalBroadcaster(setup, transport, key, team, copies=1 if lockstep else GOAL_COPIES)
         self.expected = set(range(setup.n_agents))
         self.poses: dict[int, dict[int, tuple[tuple[float, ...], tuple[float, ...]]]] = {}  # step → agent → (p, u)
