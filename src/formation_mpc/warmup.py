@@ -24,7 +24,7 @@ RUN_KERNELS = (
     "formation_mpc.plant:_step_loop",
     "formation_mpc.consensus:_average_kernel",
     "formation_mpc.consensus:_leader_consensus_kernel",
-    "formation_mpc.graph:_laplacian_masked_kernel",
+    "formation_mpc.consensus:_metropolis_kernel",
     "formation_mpc.unicycle:_arc_values",
     "formation_mpc.metrics:_lmeds_best",
 )
