@@ -527,11 +527,11 @@ class Node:
                 step = self._advance_to_now(t, step)
                 continue
             y, q = a.state.y, a.state.q
+            tracked: tuple[tuple[float, ...], tuple[float, ...], int] = ((0.0,) * 4, (0.0,) * 10, 0)
+            if y is not None and q is not None:  # the tracking rule's values (zeros under the others)
+                tracked = tuple(y[0]), tuple(upper_triangle(q[0])), int(a.cycle_deg[0])
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
-                               tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i)  # fmt: skip
-            if y is not None and q is not None:  # the tracking rule's values (zeros otherwise)
-                msg = dataclasses.replace(msg, grad=tuple(y[0]), curvature=tuple(upper_triangle(q[0])),
-                                          degree=int(a.cycle_deg[0]))  # fmt: skip
+                               tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i, *tracked)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
             self._last_round = msg
             box = self.rounds.setdefault((c, r), {})
