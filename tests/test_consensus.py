@@ -20,7 +20,7 @@ from formation_mpc.graph import GraphSpec, build_graph, graph_from_edges, is_con
 from formation_mpc.rollout import CostParams, RolloutProblem, bound_gradient
 
 #: the tracking rule's settings (the scenario defaults; the fixed and jacobi rules do not read them)
-TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1)}
+TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1), "overshoot_shrink": 0.5}
 
 BOUNDS = np.array([[-np.pi, np.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
 FREE = np.array([True, True, False, True])
@@ -248,3 +248,18 @@ def test_secant_curvature_is_the_curvature_met_along_the_step_and_ignores_short_
     # at exactly the fraction it still counts
     edge = secant_curvature(c, d_theta, d_grad, longest=den / SECANT_MIN_STEP**2)
     np.testing.assert_allclose(edge[0], c[0] * kappa[0], rtol=1e-14)
+
+
+def test_overshoot_scale_shrinks_after_a_reversed_slope_and_grows_back_to_one() -> None:
+    from formation_mpc.consensus import OVERSHOOT_REGROW, OVERSHOOT_REVERSAL, overshoot_scale
+
+    s = np.array([[0.0, 0.1, 0.0, 0.0]] * 4)  # each agent's last step
+    before = np.full(4, -1.0)  # slope along it before the step
+    # slope after: still descending, reversed by less than the fraction, by more, and the first round (no step)
+    grad = np.array([[0.0, -5.0, 0.0, 0.0], [0.0, 4.9, 0.0, 0.0], [0.0, 5.1, 0.0, 0.0], [0.0, 9.0, 0.0, 0.0]])
+    scale = np.array([0.25, 0.8, 1.0, 1.0])
+    out = overshoot_scale(scale, grad, s, before, 0.5)
+    assert OVERSHOOT_REVERSAL == 0.5
+    np.testing.assert_allclose(out, [0.25 * OVERSHOOT_REGROW, 1.0, 0.5, 0.5])
+    np.testing.assert_allclose(overshoot_scale(np.ones(4), grad, np.zeros((4, 4)), np.zeros(4), 0.5), 1.0)
+    np.testing.assert_allclose(overshoot_scale(scale, grad, s, before, 1.0), [0.5, 1.0, 1.0, 1.0])  # off

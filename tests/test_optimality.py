@@ -21,7 +21,7 @@ from formation_mpc.setup import TeamSetup
 from formation_mpc.sim import simulate
 
 #: the tracking rule's settings (the scenario defaults; the fixed and jacobi rules do not read them)
-TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1)}
+TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1), "overshoot_shrink": 0.5}
 
 
 def _problem(robust: float, w: np.ndarray, n: int = 8, seed: int = 1) -> tuple[RolloutProblem, np.ndarray]:
@@ -263,3 +263,67 @@ def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
         assert shift[True, rule] < 1e-7, (rule, shift)
         assert shift[False, rule] > 1e-3, (rule, shift)
     assert load_scenario("paper-line").graph.drop_model == "symmetric"
+
+
+def _kinked_rounds(shrink: float, rounds: int = 30) -> np.ndarray:
+    """ω_l (rounds,) of 3 agents after each tracking round on J_i = ½ c (ω − t_i)² + k √(ε² + (ω − w₀)²), a
+    cost with a bend at w₀ whose Hessian away from it is only c (ω_l free alone, all links heard)."""
+    from formation_mpc.graph import graph_from_edges
+
+    c, k, eps, w0, t = 1.0, 20.0, 1e-4, 0.05, np.array([0.3, -0.2, 0.4])
+    n = len(t)
+    free = np.array([False, False, False, True])
+    bounds = np.array([[-np.pi, np.pi], [0.3, 2.0], [0.0, 1.0], [-1.0, 1.0]])
+
+    def hessian(theta: np.ndarray, leader: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        d = theta[:, 3] - w0
+        root = np.sqrt(eps**2 + d**2)
+        g, h = np.zeros((n, 4)), np.zeros((n, 4, 4))
+        g[:, 3] = c * (theta[:, 3] - t) + k * d / root
+        h[:, 3, 3] = c + k * eps**2 / root**3
+        return 0.5 * c * (theta[:, 3] - t) ** 2 + k * root, g, h
+
+    gains = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.1, step_rule="tracking", damping=0.5,
+                    **{**TRACKING, "overshoot_shrink": shrink})  # fmt: skip
+    st = MPCSettings(CostParams(1, 1, 1, 1, 0, 1, 20, 0.05), FieldParams(), free, bounds, np.inf, gains, 2, 1,
+                     "average", 1.0, 0.4, np.zeros(4), True)  # fmt: skip
+    g = graph_from_edges(n, [(0, 1), (1, 2), (0, 2)])
+    theta0 = np.tile([0.0, 1.0, 0.5, w0 + 0.015], (n, 1))  # half a clipped step (β Δ_max = 0.03) past the bend
+    state = Negotiation(theta0, np.zeros((n, 4)), np.zeros((n, 3)), np.arange(n))
+    state.start_tracking(hessian(state.theta, state.leader), free, np.inf)
+    out = []
+    for _ in range(rounds):
+        negotiation_round(st, 0, state, lambda th, ld: hessian(th, ld)[:2], g.nbr, g.deg, np.ones_like(g.nbr, bool),
+                          bounds, np.ones(n, dtype=bool), g.deg, hessian)  # fmt: skip
+        out.append(state.theta[:, 3].mean())
+    return np.array(out)
+
+
+def test_tracking_steps_settle_on_a_bend_their_curvature_does_not_show() -> None:
+    # the team optimum: Σ_i J_i is minimal where 3 c (ω − mean t) + 3 k (ω − w₀)/√(ε² + (ω − w₀)²) = 0, at
+    # ω* = w₀ + ε a/√(1 − a²) with a = c (mean t − w₀)/k (closed form; 0.05 + 5.8e-7)
+    a = (0.5 / 3 - 0.05) / 20.0
+    star = 0.05 + 1e-4 * a / np.sqrt(1 - a * a)
+    off = _kinked_rounds(1.0)  # without the safeguard: the clipped Newton step jumps across the bend and back
+    np.testing.assert_allclose(np.abs(off[-10:] - star), 0.015, atol=1e-6)
+    on = _kinked_rounds(0.5)
+    # measured: within 3.0e-11 of ω* after 30 rounds (the step scale halves at each crossing)
+    assert abs(on[-1] - star) < 1e-9, (on[-5:], star)
+
+
+@pytest.mark.slow
+def test_a_line_of_3_with_a_noisy_start_passes_gate_a_as_fast_as_from_a_clean_one() -> None:
+    """The closed-loop effect of the overshoot safeguard: 3 robots abreast through gate A to a second waypoint
+    from a start 5 cm / 0.05 rad off the formation. Without it, the tracked steps of cycles 15-19 jumped back
+    and forth across a robot's bend (avoidance switching sides) and the team arrived 3.6 s later."""
+    ov = ["agents.count=3", "formation.count=3", "waypoints.points=[[3.0,0.0],[5.0,0.5]]", "world.duration=15.0",
+          "agents.initial_noise=[0.05,0.05]"]  # fmt: skip
+    arrival = {}
+    for shrink in (0.5, 1.0):
+        scn = load_scenario("paper-line", [*ov, f"optimizer.overshoot_shrink={shrink}"])
+        res = simulate(TeamSetup.from_scenario(scn))
+        assert res.reached
+        arrival[shrink] = float(res.time[-1])
+    # measured: 8.4 s (as from the clean start) with the shipped safeguard, 12.0 s without
+    assert arrival[0.5] <= 8.4 + 1e-9, arrival
+    assert arrival[1.0] >= arrival[0.5] + 2.0, arrival

@@ -17,7 +17,7 @@ from formation_mpc.setup import TeamSetup, speed_feasible_limits
 from formation_mpc.sim import simulate
 
 #: the tracking rule's settings (the scenario defaults; the fixed and jacobi rules do not read them)
-TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1)}
+TRACKING = {"tracking_damping": 0.3, "curvature_floor": 10.0, "step_max": (0.2, 0.2, 0.2, 0.1), "overshoot_shrink": 0.5}
 
 FIELD = FieldParams()
 GAINS = PIGains(k_G=1.0, k_P=2.5, k_I=1.5, step=0.05, step_rule="fixed", damping=0.5, **TRACKING)

@@ -44,10 +44,11 @@ class PIGains:
 
     k_G on the gradient, k_P and k_I on the disagreement (the paper's gains); step_rule "tracking" (a damped
     Newton step on the team's tracked gradient and curvature, `tracking_direction`: β = `tracking_damping`, at
-    least `curvature_floor` of curvature, at most `step_max` (4,) per component and round; the PI gains do not
-    enter), "jacobi" (steps from each agent's curvature and degree, `jacobi_steps`, with `damping` β) or
-    "fixed" (one step α = `step` [s] for θ and z, the plain Euler discretization). No defaults here: the
-    scenario schema (`scenario.Optimizer`) holds the one set.
+    least `curvature_floor` of curvature, at most `step_max` (4,) per component and round, scaled down by
+    `overshoot_shrink` after an overshoot, `overshoot_scale`; the PI gains do not enter), "jacobi" (steps from
+    each agent's curvature and degree, `jacobi_steps`, with `damping` β) or "fixed" (one step α = `step` [s]
+    for θ and z, the plain Euler discretization). No defaults here: the scenario schema (`scenario.Optimizer`)
+    holds the one set.
     """
 
     k_G: float
@@ -59,6 +60,7 @@ class PIGains:
     tracking_damping: float
     curvature_floor: float
     step_max: tuple[float, float, float, float]
+    overshoot_shrink: float
 
     def __post_init__(self) -> None:
         if self.step_rule not in STEP_RULES:
@@ -228,6 +230,37 @@ def from_upper_triangle(u: ArrayLike) -> NDArray[np.float64]:
 
 
 _TRIU = np.triu_indices(4)
+
+
+#: an overshoot: the slope of the tracked team gradient along the last step turned positive by at least this
+#: fraction of its magnitude before the step
+OVERSHOOT_REVERSAL = 0.5
+#: the step scale's growth back toward 1 in a round without an overshoot
+OVERSHOOT_REGROW = 2.0
+
+
+def overshoot_scale(
+    scale: NDArray[np.float64],
+    grad: NDArray[np.float64],
+    last_step: NDArray[np.float64],
+    last_slope: NDArray[np.float64],
+    shrink: float,
+) -> NDArray[np.float64]:
+    """Each agent's tracking step scale (N,) for this round, from its last scale (N,).
+
+    grad (N, 4): the tracked team gradient now (mixed); last_step (N, 4): the agent's last step s (its θ^i after
+    it minus before, mixing excluded); last_slope (N,): the slope along s before it, the tracked gradient then
+    times s (negative: s descends). A damped Newton step stops short of the minimum along its direction, so the
+    slope after it is still negative. Where it is positive by at least `OVERSHOOT_REVERSAL` of the slope before,
+    the step crossed a bend its curvature did not show, and the scale is multiplied by shrink (in (0, 1]; 1: no
+    safeguard); else it grows by `OVERSHOOT_REGROW`, at most to 1. A robot's J_i can bend sharply between two
+    evaluations where its Hessian at either end is small (the avoidance field switching sides as its predicted
+    path crosses an obstacle's axis: measured ∇J_i jumping from −153 to +347 in ω_l over 0.006 rad/s), and
+    without the scale the tracked Newton step jumped back and forth across the bend for the whole cycle, the
+    team's cost unchanged. Needs nothing but the agent's own values.
+    """
+    over = (grad * last_step).sum(axis=1) > OVERSHOOT_REVERSAL * np.abs(last_slope)
+    return np.where(over, scale * shrink, np.minimum(scale * OVERSHOOT_REGROW, 1.0))
 
 
 def tracking_direction(

@@ -36,6 +36,7 @@ from formation_mpc.consensus import (
     jacobi_steps,
     leader_consensus_batch,
     metropolis_batch,
+    overshoot_scale,
     pi_step_batch,
     psd_part,
     secant_curvature,
@@ -157,7 +158,8 @@ class Negotiation:
     (None before the cycle's first) and the longest of its steps this cycle (N,), Δθᵀ C Δθ (None before its
     first step). Under the tracking rule: each agent's tracked team gradient y (N, 4) and curvature q (N, 4, 4),
     and its own gradient and Hessian where it last evaluated them (grad (N, 4), hess (N, 4, 4), the positive
-    part), which the next round's tracking update subtracts."""
+    part), which the next round's tracking update subtracts; its step scale (N,), its last step (N, 4) and
+    the tracked gradient's slope along that step before it (N,) (`consensus.overshoot_scale`)."""
 
     theta: NDArray[np.float64]
     z: NDArray[np.float64]
@@ -171,6 +173,9 @@ class Negotiation:
     q: NDArray[np.float64] | None = None
     grad: NDArray[np.float64] | None = None
     hess: NDArray[np.float64] | None = None
+    scale: NDArray[np.float64] | None = None
+    last_step: NDArray[np.float64] | None = None
+    last_slope: NDArray[np.float64] | None = None
 
     def rows(self, k: int) -> Negotiation:
         """A copy of the first k rows."""
@@ -181,15 +186,19 @@ class Negotiation:
         return Negotiation(self.theta[:k].copy(), self.z[:k].copy(), self.leader[:k].copy(), self.owner[:k].copy(),
                            cut(self.curvature), cut(self.last_theta), cut(self.last_grad),
                            cut(self.longest), cut(self.y), cut(self.q), cut(self.grad),
-                           cut(self.hess))  # fmt: skip
+                           cut(self.hess), cut(self.scale), cut(self.last_step),
+                           cut(self.last_slope))  # fmt: skip
 
     def start_tracking(self, j_g_h: tuple[NDArray, NDArray, NDArray], free: NDArray[np.bool_], clip: float) -> None:
         """The tracking rule's start of a cycle: y = ∇J_i and q = the positive part of ∇²J_i at θ^i, from
-        `RolloutProblem.hessian`'s (J, ∇J, ∇²J)."""
+        `RolloutProblem.hessian`'s (J, ∇J, ∇²J); step scale 1, no last step yet."""
         _, g, h = j_g_h
         self.grad = bound_gradient(g, clip)
         self.hess = psd_part(h, free)
         self.y, self.q = self.grad.copy(), self.hess.copy()
+        self.scale = np.ones(g.shape[0])
+        self.last_step = np.zeros_like(self.grad)
+        self.last_slope = np.zeros(g.shape[0])
 
 
 def negotiation_round(
@@ -218,9 +227,10 @@ def negotiation_round(
 
     Under the tracking rule a gradient round instead mixes θ, y and q with the neighbours heard (Metropolis
     weights from cycle_deg, `consensus.metropolis_batch`), steps θ by β times the Newton direction of the
-    mixed y and q (`consensus.tracking_direction`), moves the leader estimate, evaluates each agent's own
-    (J, ∇J, ∇²J) at the new θ and leader with `hessian`, and adds the change of its own gradient and Hessian
-    to its y and q (docs/math.md §4). The state must hold the cycle's start (`Negotiation.start_tracking`).
+    mixed y and q (`consensus.tracking_direction`) times the agent's step scale (`consensus.overshoot_scale`),
+    moves the leader estimate, evaluates each agent's own (J, ∇J, ∇²J) at the new θ and leader with `hessian`,
+    and adds the change of its own gradient and Hessian to its y and q (docs/math.md §4). The state must hold
+    the cycle's start (`Negotiation.start_tracking`).
     """
     if r < st.pi_rounds and st.gains.step_rule == "tracking":
         return _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian)
@@ -263,15 +273,21 @@ def _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian) -> 
         raise ValueError("the tracking step rule needs the hessian, the cycle's degrees and start_tracking")
     assert state.grad is not None
     assert state.hess is not None
+    assert state.scale is not None
+    assert state.last_step is not None
+    assert state.last_slope is not None
     n = state.theta.shape[0]
     gains = st.gains
     theta = metropolis_batch(state.theta, nbr, heard, cycle_deg)
     y = metropolis_batch(state.y, nbr, heard, cycle_deg)
     q = metropolis_batch(state.q.reshape(n, 16), nbr, heard, cycle_deg).reshape(n, 4, 4)
-    step = gains.tracking_damping * tracking_direction(q, y, theta, bounds, st.free, gains.curvature_floor,
-                                              np.asarray(gains.step_max))  # fmt: skip
+    scale = overshoot_scale(state.scale, y, state.last_step, state.last_slope, gains.overshoot_shrink)
+    step = (gains.tracking_damping * scale)[:, None] * tracking_direction(q, y, theta, bounds, st.free,
+                                                                         gains.curvature_floor,
+                                                                         np.asarray(gains.step_max))  # fmt: skip
     b = np.asarray(bounds, dtype=float)
-    theta = np.where(st.free, np.clip(theta + step, b[..., 0], b[..., 1]), state.theta)
+    mixed, theta = theta, np.where(st.free, np.clip(theta + step, b[..., 0], b[..., 1]), state.theta)
+    taken = theta - mixed
     leader = leader_consensus_batch(state.leader, nbr, heard, st.consensus_gain)
     j, g, h = hessian(theta, leader)
     g = bound_gradient(g, st.gradient_clip)
@@ -281,6 +297,9 @@ def _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian) -> 
     state.q = np.where(keep3, q + h - state.hess, state.q)
     state.grad = np.where(keep, g, state.grad)
     state.hess = np.where(keep3, h, state.hess)
+    state.scale = np.where(live, scale, state.scale)
+    state.last_step = np.where(keep, taken, state.last_step)
+    state.last_slope = np.where(live, (y * taken).sum(axis=1), state.last_slope)
     state.theta = np.where(keep, theta, state.theta)
     state.leader = np.where(keep, leader, state.leader)
     return float(j[live].sum())
@@ -504,7 +523,8 @@ class AgentMPC(TeamMPC):
             np.concatenate([mine.owner, np.asarray(owners_nbrs, dtype=np.int64).reshape(k)]),
             pad(mine.curvature, 1.0), None if mine.last_theta is None else np.concatenate([mine.last_theta, th]),
             pad(mine.last_grad, 0.0), None if mine.longest is None else np.concatenate([mine.longest, np.zeros(k)]),
-            y, q, pad(mine.grad, 0.0), pad(mine.hess, 0.0),
+            y, q, pad(mine.grad, 0.0), pad(mine.hess, 0.0), pad(mine.scale, 1.0), pad(mine.last_step, 0.0),
+            pad(mine.last_slope, 0.0),
         )  # fmt: skip
         nbr = np.full((k + 1, max(k, 1)), -1, dtype=np.int64)
         nbr[0, :k] = np.arange(1, k + 1)

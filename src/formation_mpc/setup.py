@@ -150,7 +150,7 @@ class TeamSetup:
         clip = math.inf if scn.mpc.gradient_clip is None else scn.mpc.gradient_clip
         step_max = (opt.step_max.Psi, opt.step_max.gamma, opt.step_max.v_l, opt.step_max.omega_l)
         gains = PIGains(opt.k_G, opt.k_P, opt.k_I, opt.step, opt.step_rule, opt.damping, opt.tracking_damping,
-                        opt.curvature_floor, step_max)  # fmt: skip
+                        opt.curvature_floor, step_max, opt.overshoot_shrink)  # fmt: skip
         settings = MPCSettings(
             cost=cost, field=scn.field_params(), free=scn.free_mask(), bounds=scn.bounds_array(),
             gradient_clip=clip, gains=gains, change_weight=scn.change_weight_array(),

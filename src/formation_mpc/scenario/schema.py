@@ -247,6 +247,9 @@ class Optimizer:
     curvature_floor: float = 10.0
     #: the largest change of each θ component in one tracking round
     step_max: StepMax = field(default_factory=lambda: StepMax())
+    #: in (0, 1]: a robot's tracking steps are scaled by this after one overshoots (the tracked team gradient
+    #: turns against the step), and grow back by 2× per round without one; 1 turns the safeguard off
+    overshoot_shrink: float = 0.5
     step: float = 0.01  #: α of the fixed rule, integration step per communication round [s]
     rounds: int = 40  #: communication rounds per MPC cycle
     agreement_rounds: int = 10  #: of those, the last ones that only agree on θ and the leader pose (no gradient)
@@ -992,6 +995,7 @@ def _optimizer(raw: Any) -> Optimizer:
         tracking_damping=s.number("tracking_damping", gt=0.0, le=1.0),
         curvature_floor=s.number("curvature_floor", gt=0.0),
         step_max=StepMax(**{k: sm.number(k, gt=0.0) for k in THETA_NAMES}),
+        overshoot_shrink=s.number("overshoot_shrink", gt=0.0, le=1.0),
         step=s.number("step", gt=0.0),
         rounds=rounds,
         agreement_rounds=agreement,
