@@ -68,23 +68,22 @@ def test_each_robots_local_round_is_its_row_of_the_team_round(overrides: list[st
     spread = 0.0
     for r in range(ctrl.setup.mpc.rounds):
         heard = round_mask(graph, rng)
-        sent = [(a.theta_i.copy(), a.leader_est_i.copy(), a.owner_i, a.state.y, a.state.q, int(a.cycle_deg[0]))
-                for a in agents]  # fmt: skip
+        tracking = team.state.sent is not None and r < ctrl.setup.mpc.pi_rounds
+        sent = [(a.theta_i.copy(), a.leader_est_i.copy(), a.owner_i, a.outgoing() if tracking else None,
+                 int(a.cycle_deg[0])) for a in agents]  # fmt: skip
         team.round(r, graph, heard)
         for i, a in enumerate(agents):
             js = [int(j) for j, h in zip(graph.nbr[i, : graph.deg[i]], heard[i, : graph.deg[i]], strict=True) if h]
             tracked = None
-            if team.state.y is not None:  # the tracking rule: what the robots' messages carry besides θ
-                tracked = (np.array([sent[j][3][0] for j in js]).reshape(-1, 4),
-                           np.array([sent[j][4][0] for j in js]).reshape(-1, 4, 4),
-                           [sent[j][5] for j in js])  # fmt: skip
+            if tracking:  # the tracking rule: what the robots' messages carry besides θ
+                tracked = (np.array([sent[j][3] for j in js]).reshape(-1, 21), [sent[j][4] for j in js], js)
             a.hear(r, np.array([sent[j][0] for j in js]).reshape(-1, 4), np.array([sent[j][1] for j in js]).reshape(
                 -1, 3), [sent[j][2] for j in js], tracked)  # fmt: skip
             np.testing.assert_array_equal(a.theta_i, team.theta[i], err_msg=f"round {r}, robot {i}")
             np.testing.assert_array_equal(a.z[0], team.z[i])
             if tracked is not None:
-                np.testing.assert_array_equal(a.state.y[0], team.state.y[i])
-                np.testing.assert_array_equal(a.state.q[0], team.state.q[i])
+                for name in ("y", "q", "v", "sent"):
+                    np.testing.assert_array_equal(getattr(a.state, name)[0], getattr(team.state, name)[i], name)
             np.testing.assert_array_equal(a.leader_est_i, team.leader_est[i])
             assert a.owner_i == team.owner[i]
         spread = max(spread, float(np.ptp(team.theta, axis=0).max()))

@@ -49,7 +49,7 @@ def _signed(msg: m.Message, sender: int) -> bytes:
 
 def test_member_messages_carry_one_tag_per_receiver_and_decode_everywhere() -> None:
     data = m.encode(_round(2), KEYS[2])
-    assert len(data) == m.HEADER_BYTES + m._ROUND_BODY.size + 16 * 7 == 346
+    assert len(data) == m.HEADER_BYTES + m._ROUND_BODY.size + 16 * 7 == 354
     assert data[4] == m.MEMBER_VERSION
     for r in MEMBERS:
         if r != 2:

@@ -106,7 +106,7 @@ def test_round_trip_round_and_pose() -> None:
     dec = decoder()
     r, p = round_msg(seq=7), pose_msg(seq=9)
     br, bp = encode_round(r, KEY), encode_pose(p, KEY)
-    assert (len(br), len(bp)) == (ROUND_BYTES, POSE_BYTES) == (250, 86)
+    assert (len(br), len(bp)) == (ROUND_BYTES, POSE_BYTES) == (258, 86)
     assert br[:4] == MAGIC
     assert br[4] == VERSION
     assert br[5] == Kind.ROUND

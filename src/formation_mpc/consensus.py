@@ -197,6 +197,53 @@ def _metropolis_kernel(values, nbr, heard, deg, out):
                     out[i, c] += w * (values[j, c] - values[i, c])
 
 
+def push_sent(mass: NDArray[np.float64], sent: NDArray[np.float64], deg: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Each agent's running sum (N, d) of the shares of its mass (N, d) it has sent this cycle, after this round's:
+    σ_i + m_i / (1 + d_i), with d (N,) its degree this cycle (every neighbour gets one share, it keeps one)."""
+    return sent + mass / (1.0 + np.asarray(deg, dtype=float))[:, None]
+
+
+def push_sum_batch(
+    mass: NDArray[np.float64],
+    sent: NDArray[np.float64],
+    received: NDArray[np.float64],
+    nbr: NDArray[np.int64],
+    heard: NDArray[np.bool_],
+    deg: NDArray[np.int64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One push-sum round by running sums: (mass (N, d) after it, what each agent has received (N, K, d)).
+
+    mass: each agent's m_i (N, d); sent: σ_j (N, d) after this round's share (`push_sent`); received: ρ_ik
+    (N, K, d), the σ last heard from the neighbour in slot k (zeros at the start of a cycle); nbr (N, K) padded
+    −1, in ascending id order (a local team sums alike); heard (N, K); deg (N,) the degrees this cycle. Agent i
+    keeps m_i / (1 + d_i) and adds Σ_k (σ_nbr[i,k] − ρ_ik) over the slots heard. A share sent in a round whose
+    message was lost is in σ of the sender's next message that arrives, so Σ_i m_i plus the shares not yet
+    heard stays what it was, whichever messages are lost, in either direction (running sums: the sum is kept
+    exactly without acknowledgements; sender-only weights make the matrix column-stochastic, so the ratio of
+    two masses pushed alike estimates the ratio of their team sums).
+    """
+    out = np.empty_like(mass)
+    rec = received.copy()
+    _push_sum_kernel(np.ascontiguousarray(mass), np.ascontiguousarray(sent), rec, nbr, heard,
+                     np.asarray(deg, dtype=np.int64), out)  # fmt: skip
+    return out, rec
+
+
+@kernel
+def _push_sum_kernel(mass, sent, rec, nbr, heard, deg, out):
+    n, dim = mass.shape
+    for i in range(n):
+        share = 1.0 + deg[i]
+        for c in range(dim):
+            out[i, c] = mass[i, c] / share
+        for k in range(nbr.shape[1]):
+            if heard[i, k]:
+                j = nbr[i, k]
+                for c in range(dim):
+                    out[i, c] += sent[j, c] - rec[i, k, c]
+                    rec[i, k, c] = sent[j, c]
+
+
 def psd_part(hess: NDArray[np.float64], free: ArrayLike) -> NDArray[np.float64]:
     """Each agent's Hessian (N, 4, 4) with its negative eigenvalues over the free components set to zero.
 

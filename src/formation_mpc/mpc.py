@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -39,6 +40,8 @@ from formation_mpc.consensus import (
     overshoot_scale,
     pi_step_batch,
     psd_part,
+    push_sent,
+    push_sum_batch,
     secant_curvature,
     spread,
     tracking_direction,
@@ -156,10 +159,13 @@ class Negotiation:
     """The values a team's rounds change: θ^i and z^i (N, 4), leader estimates (N, 3), flood owners (N,); under
     the jacobi step rule also each agent's curvature estimate (N, 4), its θ^i and ∇J_i at its last PI round
     (None before the cycle's first) and the longest of its steps this cycle (N,), Δθᵀ C Δθ (None before its
-    first step). Under the tracking rule: each agent's tracked team gradient y (N, 4) and curvature q (N, 4, 4),
-    and its own gradient and Hessian where it last evaluated them (grad (N, 4), hess (N, 4, 4), the positive
-    part), which the next round's tracking update subtracts; its step scale (N,), its last step (N, 4) and
-    the tracked gradient's slope along that step before it (N,) (`consensus.overshoot_scale`)."""
+    first step). Under the tracking rule: each agent's pushed team gradient y (N, 4), curvature q (N, 4, 4) and
+    push-sum weight v (N,) (y / v and q / v estimate the team's mean gradient and curvature), the running sums
+    of the shares it has sent of them, sent (N, 21: y, q row-major, v), and what it last heard of its
+    neighbours' (received (N, K, 21) by neighbour slot; None until the cycle's first round), its own gradient
+    and Hessian where it last evaluated them (grad (N, 4), hess (N, 4, 4), the positive part), which the next
+    round's tracking update subtracts; its step scale (N,), its last step (N, 4) and the tracked gradient's
+    slope along that step before it (N,) (`consensus.overshoot_scale`)."""
 
     theta: NDArray[np.float64]
     z: NDArray[np.float64]
@@ -176,6 +182,9 @@ class Negotiation:
     scale: NDArray[np.float64] | None = None
     last_step: NDArray[np.float64] | None = None
     last_slope: NDArray[np.float64] | None = None
+    v: NDArray[np.float64] | None = None
+    sent: NDArray[np.float64] | None = None
+    received: NDArray[np.float64] | None = None
 
     def rows(self, k: int) -> Negotiation:
         """A copy of the first k rows."""
@@ -187,11 +196,19 @@ class Negotiation:
                            cut(self.curvature), cut(self.last_theta), cut(self.last_grad),
                            cut(self.longest), cut(self.y), cut(self.q), cut(self.grad),
                            cut(self.hess), cut(self.scale), cut(self.last_step),
-                           cut(self.last_slope))  # fmt: skip
+                           cut(self.last_slope), cut(self.v), cut(self.sent), cut(self.received))  # fmt: skip
+
+    def mass(self) -> NDArray[np.float64]:
+        """The tracking rule's pushed values (N, 21): y, q row-major, v."""
+        assert self.y is not None
+        assert self.q is not None
+        assert self.v is not None
+        n = self.y.shape[0]
+        return np.concatenate([self.y, self.q.reshape(n, 16), self.v[:, None]], axis=1)
 
     def start_tracking(self, j_g_h: tuple[NDArray, NDArray, NDArray], free: NDArray[np.bool_], clip: float) -> None:
         """The tracking rule's start of a cycle: y = ∇J_i and q = the positive part of ∇²J_i at θ^i, from
-        `RolloutProblem.hessian`'s (J, ∇J, ∇²J); step scale 1, no last step yet."""
+        `RolloutProblem.hessian`'s (J, ∇J, ∇²J); weight 1, nothing sent or heard, step scale 1, no last step."""
         _, g, h = j_g_h
         self.grad = bound_gradient(g, clip)
         self.hess = psd_part(h, free)
@@ -199,6 +216,9 @@ class Negotiation:
         self.scale = np.ones(g.shape[0])
         self.last_step = np.zeros_like(self.grad)
         self.last_slope = np.zeros(g.shape[0])
+        self.v = np.ones(g.shape[0])
+        self.sent = np.zeros((g.shape[0], 21))
+        self.received = None
 
 
 def negotiation_round(
@@ -276,11 +296,18 @@ def _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian) -> 
     assert state.scale is not None
     assert state.last_step is not None
     assert state.last_slope is not None
-    n = state.theta.shape[0]
+    assert state.v is not None
+    assert state.sent is not None
+    n, k = nbr.shape
     gains = st.gains
     theta = metropolis_batch(state.theta, nbr, heard, cycle_deg)
-    y = metropolis_batch(state.y, nbr, heard, cycle_deg)
-    q = metropolis_batch(state.q.reshape(n, 16), nbr, heard, cycle_deg).reshape(n, 4, 4)
+    keep, keep3 = live[:, None], live[:, None, None]
+    heard_before = np.zeros((n, k, 21)) if state.received is None else state.received
+    sent = np.where(keep, push_sent(state.mass(), state.sent, cycle_deg), state.sent)
+    mass, received = push_sum_batch(state.mass(), sent, heard_before, nbr, heard, cycle_deg)
+    v = mass[:, 20]
+    w = np.where(v > 0.0, v, 1.0)  # positive for a team's agents; 0 in a local team's neighbour rows
+    y, q = mass[:, :4] / w[:, None], mass[:, 4:20].reshape(n, 4, 4) / w[:, None, None]  # the team means
     scale = overshoot_scale(state.scale, y, state.last_step, state.last_slope, gains.overshoot_shrink)
     step = (gains.tracking_damping * scale)[:, None] * tracking_direction(q, y, theta, bounds, st.free,
                                                                          gains.curvature_floor,
@@ -292,9 +319,11 @@ def _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian) -> 
     j, g, h = hessian(theta, leader)
     g = bound_gradient(g, st.gradient_clip)
     h = psd_part(h, st.free)
-    keep, keep3 = live[:, None], live[:, None, None]
-    state.y = np.where(keep, y + g - state.grad, state.y)
-    state.q = np.where(keep3, q + h - state.hess, state.q)
+    state.y = np.where(keep, mass[:, :4] + g - state.grad, state.y)
+    state.q = np.where(keep3, mass[:, 4:20].reshape(n, 4, 4) + h - state.hess, state.q)
+    state.v = np.where(live, v, state.v)
+    state.sent = sent
+    state.received = np.where(live[:, None, None], received, heard_before)
     state.grad = np.where(keep, g, state.grad)
     state.hess = np.where(keep3, h, state.hess)
     state.scale = np.where(live, scale, state.scale)
@@ -477,6 +506,7 @@ class AgentMPC(TeamMPC):
     ):
         super().__init__(settings, theta0, leader0, 1, t0, ids=[agent_id])
         self.agent_id = int(agent_id)
+        self._received: dict[int, NDArray[np.float64]] = {}
 
     def hear(
         self,
@@ -489,8 +519,9 @@ class AgentMPC(TeamMPC):
         """Round r after hearing neighbours' θ^j (K, 4), leader estimates (K, 3) and flood owners (K,), K ≥ 0.
 
         Neighbours must be given in ascending id order (the order the team's Laplacian sums them in); the owners
-        are required in flood agreement rounds; tracking_nbrs, the neighbours' tracked (y (K, 4), q (K, 4, 4),
-        degree this cycle (K,)), in the gradient rounds of the tracking rule.
+        are required in flood agreement rounds; tracking_nbrs, in the gradient rounds of the tracking rule: the
+        neighbours' running sums of what they pushed (K, 21: y, q row-major, v; `outgoing` of each), their
+        degrees this cycle (K,) and their ids (K,) (what this agent last heard from each is kept by id).
         """
         if self.problem is None:
             raise RuntimeError("AgentMPC.hear called before begin_cycle")
@@ -507,24 +538,26 @@ class AgentMPC(TeamMPC):
 
         mine = self.state
         cycle_deg = np.concatenate([self.cycle_deg, np.ones(k, dtype=np.int64)])
-        y, q = mine.y, mine.q
+        sent, received, ids = pad(mine.sent, 0.0), None, np.zeros(0, dtype=np.int64)
         if st.gains.step_rule == "tracking" and r < st.pi_rounds:
-            if y is None or q is None or (tracking_nbrs is None and k > 0):
+            if mine.sent is None or (tracking_nbrs is None and k > 0):
                 raise ValueError("a tracking round needs the neighbours' tracked values (tracking_nbrs)")
-            y_n, q_n, deg_n = tracking_nbrs or (np.zeros((0, 4)), np.zeros((0, 4, 4)), np.zeros(0, dtype=np.int64))
-            y = np.concatenate([y, np.asarray(y_n, dtype=float).reshape(k, 4)])
-            q = np.concatenate([q, np.asarray(q_n, dtype=float).reshape(k, 4, 4)])
+            s_n, deg_n, ids_n = tracking_nbrs or (np.zeros((0, 21)), np.zeros(0, dtype=np.int64), np.zeros(0))
+            sent = np.concatenate([mine.sent, np.asarray(s_n, dtype=float).reshape(k, 21)])
             cycle_deg = np.concatenate([self.cycle_deg, np.asarray(deg_n, dtype=np.int64).reshape(k)])
-        else:
-            y, q = pad(y, 0.0), pad(q, 0.0)
+            ids = np.asarray(ids_n, dtype=np.int64).reshape(k)
+            received = np.zeros((k + 1, k, 21))
+            for slot, j in enumerate(ids):
+                if int(j) in self._received:
+                    received[0, slot] = self._received[int(j)]
         local = Negotiation(
             np.concatenate([mine.theta, th]), np.concatenate([mine.z, np.zeros((k, 4))]),
             np.concatenate([mine.leader, np.asarray(leader_nbrs, dtype=float).reshape(-1, 3)]),
             np.concatenate([mine.owner, np.asarray(owners_nbrs, dtype=np.int64).reshape(k)]),
             pad(mine.curvature, 1.0), None if mine.last_theta is None else np.concatenate([mine.last_theta, th]),
             pad(mine.last_grad, 0.0), None if mine.longest is None else np.concatenate([mine.longest, np.zeros(k)]),
-            y, q, pad(mine.grad, 0.0), pad(mine.hess, 0.0), pad(mine.scale, 1.0), pad(mine.last_step, 0.0),
-            pad(mine.last_slope, 0.0),
+            pad(mine.y, 0.0), pad(mine.q, 0.0), pad(mine.grad, 0.0), pad(mine.hess, 0.0), pad(mine.scale, 1.0),
+            pad(mine.last_step, 0.0), pad(mine.last_slope, 0.0), pad(mine.v, 0.0), sent, received,
         )  # fmt: skip
         nbr = np.full((k + 1, max(k, 1)), -1, dtype=np.int64)
         nbr[0, :k] = np.arange(1, k + 1)
@@ -545,9 +578,24 @@ class AgentMPC(TeamMPC):
         # bounds: (4, 2) or this agent's (1, 4, 2); degrees: this agent's, and its neighbours' under tracking
         # (their Metropolis weights; the jacobi rule reads only this agent's row)
         cost = negotiation_round(st, r, local, evaluate, nbr, deg, nbr >= 0, self.bounds, live, cycle_deg, hessian)
+        if local.received is not None:
+            for slot, j in enumerate(ids):
+                self._received[int(j)] = local.received[0, slot].copy()
         self.state = local.rows(1)
+        self.state.received = None  # kept by neighbour id in _received
         if cost is not None:
             self.cost = cost
+
+    def begin_cycle(self, *args: Any, **kwargs: Any) -> None:
+        """`TeamMPC.begin_cycle` for this agent; nothing heard yet from any neighbour this cycle."""
+        super().begin_cycle(*args, **kwargs)
+        self._received = {}
+
+    def outgoing(self) -> NDArray[np.float64]:
+        """What this agent's next tracking ROUND message carries (21,): the running sum of the shares of y, q
+        (row-major) and v it has sent this cycle, this round's included (`consensus.push_sent`)."""
+        assert self.state.sent is not None, "outgoing() is for the tracking rule's gradient rounds"
+        return push_sent(self.state.mass(), self.state.sent, self.cycle_deg)[0]
 
     @property
     def theta_i(self) -> NDArray[np.float64]:

@@ -25,6 +25,7 @@ RUN_KERNELS = (
     "formation_mpc.consensus:_average_kernel",
     "formation_mpc.consensus:_leader_consensus_kernel",
     "formation_mpc.consensus:_metropolis_kernel",
+    "formation_mpc.consensus:_push_sum_kernel",
     "formation_mpc.unicycle:_arc_values",
     "formation_mpc.metrics:_lmeds_best",
 )

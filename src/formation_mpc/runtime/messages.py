@@ -5,8 +5,9 @@ Two kinds of message travel between robot processes:
 * ROUND, once per communication round (Algorithm 1, step 2): the sender's negotiated parameters
   θ = (Ψ, γ, v_l, ω_l), its leader-pose estimate (x, y, ψ_l), its predicted state x_0 at the next switch
   time t_0, the cycle index, the round index inside the cycle, the id of the agent whose values it holds
-  (flood agreement; its own id otherwise), and under the tracking step rule its tracked team gradient y, the
-  upper triangle of its tracked curvature q and its degree this cycle (zeros under the other rules).
+  (flood agreement; its own id otherwise), and under the tracking step rule the running sums of the shares it
+  has pushed this cycle of its team gradient y, of the upper triangle of its curvature q and of its push-sum
+  weight v, and its degree this cycle (zeros under the other rules).
 * POSE, at a low rate: the sender's measured pose (x, y, ψ) and its applied input (v, ω), used for the
   communication-range graph and for recording.
 * SWITCH, once per cycle right after the switch at t_0: the values the sender now executes (θ̄, the leader
@@ -18,14 +19,14 @@ Two kinds of message travel between robot processes:
 Layout (little-endian, ``struct``, no padding)::
 
     header  <4s B B I I Q d>   magic b"FMPC", version, kind, team id, sender id, sequence, time [s]   30 B
-    ROUND   <4d 3d 3d I H I    theta, leader pose, x_0, cycle index, round index, owner id,          204 B
-             4d 10d H>         tracked gradient y, q's upper triangle (row-major), degree
+    ROUND   <4d 3d 3d I H I    theta, leader pose, x_0, cycle index, round index, owner id,          212 B
+             4d 10d d H>       pushed sums of y, of q's upper triangle (row-major) and of v, degree
     POSE    <3d 2d>            pose, inputs                                                           40 B
     SWITCH  <4d 3d d I I>      executed theta, leader pose at t_0, cost (may be NaN), cycle, waypoint 72 B
     GOAL    <I I B>            from-cycle index, waypoint index, reached flag (0/1)                    9 B
     trailer 16 B               HMAC-SHA256(team key, header + body), truncated to 16 bytes
 
-A ROUND message is 250 bytes, a POSE message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes.
+A ROUND message is 258 bytes, a POSE message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes.
 
 Two ways to authenticate, told apart by the version byte:
 
@@ -69,11 +70,11 @@ from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 MAGIC = b"FMPC"
-VERSION = 4  # 4: ROUND carries the tracked gradient, curvature and degree; team-key authentication
+VERSION = 6  # 6: ROUND carries the pushed sums of y, q and v and the degree; team-key authentication
 #: Version byte of messages under per-member keys (one tag per receiving member, see the module docstring).
-MEMBER_VERSION = 5
+MEMBER_VERSION = 7
 #: Most members (robots plus the goal broadcaster) a team under per-member keys may have: every message carries
-#: a 16-byte tag per member, so 64 members make a ROUND message 1,242 bytes.
+#: a 16-byte tag per member, so 64 members make a ROUND message 1,250 bytes.
 MAX_MEMBERS = 64
 #: Length of the HMAC-SHA256 tag carried in the trailer (truncated, see the module docstring).
 MAC_BYTES = 16
@@ -81,7 +82,7 @@ MAC_BYTES = 16
 MIN_KEY_BYTES = 16
 
 _HEADER = struct.Struct("<4sBBIIQd")
-_ROUND_BODY = struct.Struct("<4d3d3dIHI4d10dH")
+_ROUND_BODY = struct.Struct("<4d3d3dIHI4d10ddH")
 _POSE_BODY = struct.Struct("<3d2d")
 _SWITCH_BODY = struct.Struct("<4d3ddII")
 _GOAL_BODY = struct.Struct("<IIB")
@@ -195,9 +196,10 @@ class RoundMessage:
     x0: the sender's predicted pose (x [m], y [m], ψ [rad]) at the next switch time t_0;
     cycle: execution-cycle index, u32; round_index: round inside the cycle, u16; owner: id of the agent whose
     values θ and leader_pose are (flood agreement rounds), u32; -1 (the default) stands for the sender;
-    grad: the sender's tracked team gradient y (4,), curvature: the upper triangle of its tracked curvature q
-    (10,, row-major: q00 q01 q02 q03 q11 ... q33), degree: its number of neighbours this cycle, u16 (the tracking
-    step rule; zeros otherwise).
+    pushed_y, pushed_q, pushed_v: the running sums of the shares the sender has pushed this cycle of its team
+    gradient y (4,), of the upper triangle of its curvature q (10,, row-major: q00 q01 q02 q03 q11 ... q33) and
+    of its push-sum weight v (`mpc.AgentMPC.outgoing`); degree: its number of neighbours this cycle, u16 (the
+    tracking step rule; zeros otherwise).
 
     Sequences of numbers are stored as tuples of Python floats (so messages compare and hash by value).
     Non-finite floats are representable on purpose: a sender never crashes on encoding them, receivers drop them.
@@ -213,8 +215,9 @@ class RoundMessage:
     cycle: int
     round_index: int
     owner: int = -1  #: -1: the sender
-    grad: tuple[float, ...] = (0.0,) * 4
-    curvature: tuple[float, ...] = (0.0,) * 10
+    pushed_y: tuple[float, ...] = (0.0,) * 4
+    pushed_q: tuple[float, ...] = (0.0,) * 10
+    pushed_v: float = 0.0
     degree: int = 0
     kind: ClassVar[Kind] = Kind.ROUND
 
@@ -224,8 +227,9 @@ class RoundMessage:
         _set(self, "theta", _floats("theta", self.theta, 4))
         _set(self, "leader_pose", _floats("leader_pose", self.leader_pose, 3))
         _set(self, "x0", _floats("x0", self.x0, 3))
-        _set(self, "grad", _floats("grad", self.grad, 4))
-        _set(self, "curvature", _floats("curvature", self.curvature, 10))
+        _set(self, "pushed_y", _floats("pushed_y", self.pushed_y, 4))
+        _set(self, "pushed_q", _floats("pushed_q", self.pushed_q, 10))
+        _set(self, "pushed_v", _floats("pushed_v", (self.pushed_v,), 1)[0])
         _set(self, "cycle", _uint("cycle", self.cycle, _U32))
         _set(self, "round_index", _uint("round_index", self.round_index, _U16))
         _set(self, "owner", self.sender if self.owner == -1 else _uint("owner", self.owner, _U32))
@@ -427,8 +431,8 @@ def encode_round(msg: RoundMessage, key: bytes | MemberKeys) -> bytes:
     """Returns the wire form of `msg` (ROUND_BYTES long under a team key), authenticated under `key`."""
     if not isinstance(msg, RoundMessage):
         raise ValueError(f"encode_round needs a RoundMessage, got {type(msg).__name__}")
-    body = (*msg.theta, *msg.leader_pose, *msg.x0, msg.cycle, msg.round_index, msg.owner, *msg.grad,
-            *msg.curvature, msg.degree)  # fmt: skip
+    body = (*msg.theta, *msg.leader_pose, *msg.x0, msg.cycle, msg.round_index, msg.owner, *msg.pushed_y,
+            *msg.pushed_q, msg.pushed_v, msg.degree)  # fmt: skip
     signed = _header(Kind.ROUND, msg, key) + _ROUND_BODY.pack(*body)
     return _seal(msg, signed, key)
 
@@ -819,12 +823,12 @@ class Decoder:
         if kind is Kind.ROUND:
             v = _ROUND_BODY.unpack_from(buf, HEADER_BYTES)
             theta, leader, x0 = v[0:4], v[4:7], v[7:10]
-            if not (math.isfinite(t) and _all_finite(v[0:10]) and _all_finite(v[13:27])):
+            if not (math.isfinite(t) and _all_finite(v[0:10]) and _all_finite(v[13:28])):
                 return self._drop(Drop.NON_FINITE)
             if not (_theta_in_range(theta, lim) and _pose_in_range(leader, lim) and _pose_in_range(x0, lim)):
                 return self._drop(Drop.OUT_OF_RANGE)
             msg = _unpacked(RoundMessage, team, sender, seq, t, theta, leader, x0, v[10], v[11], v[12], v[13:17],
-                            v[17:27], v[27])  # fmt: skip
+                            v[17:27], v[27], v[28])  # fmt: skip
         elif kind is Kind.POSE:
             v = _POSE_BODY.unpack_from(buf, HEADER_BYTES)
             if not (math.isfinite(t) and _all_finite(v)):

@@ -526,10 +526,11 @@ class Node:
                 self.stats.skipped += 1
                 step = self._advance_to_now(t, step)
                 continue
-            y, q = a.state.y, a.state.q
-            tracked: tuple[tuple[float, ...], tuple[float, ...], int] = ((0.0,) * 4, (0.0,) * 10, 0)
-            if y is not None and q is not None:  # the tracking rule's values (zeros under the others)
-                tracked = tuple(y[0]), tuple(upper_triangle(q[0])), int(a.cycle_deg[0])
+            tracked: tuple[tuple[float, ...], tuple[float, ...], float, int] = ((0.0,) * 4, (0.0,) * 10, 0.0, 0)
+            if a.state.sent is not None and r < st.pi_rounds:  # the tracking rule's values (zeros otherwise)
+                out = a.outgoing()
+                tracked = (tuple(out[:4]), tuple(upper_triangle(out[4:20].reshape(1, 4, 4))[0]), float(out[20]),
+                           int(a.cycle_deg[0]))  # fmt: skip
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i, *tracked)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
@@ -542,9 +543,10 @@ class Node:
             self.stats.missing += len(nbrs) - len(heard)
             th = np.array([box[j].theta for j in heard]).reshape(-1, 4)
             ld = np.array([box[j].leader_pose for j in heard]).reshape(-1, 3)
-            tr = (np.array([box[j].grad for j in heard]).reshape(-1, 4),
-                  from_upper_triangle(np.array([box[j].curvature for j in heard]).reshape(-1, 10)),
-                  np.array([box[j].degree for j in heard], dtype=np.int64))  # fmt: skip
+            q_n = from_upper_triangle(np.array([box[j].pushed_q for j in heard]).reshape(-1, 10))
+            pushed = np.concatenate([np.array([box[j].pushed_y for j in heard]).reshape(-1, 4), q_n.reshape(-1, 16),
+                                     np.array([box[j].pushed_v for j in heard]).reshape(-1, 1)], axis=1)  # fmt: skip
+            tr = (pushed, np.array([box[j].degree for j in heard], dtype=np.int64), np.array(heard, dtype=np.int64))
             self.controller.hear(r, th, ld, [box[j].owner for j in heard], tr)
             del self.rounds[(c, r)]
             if not self.lockstep:
