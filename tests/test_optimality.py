@@ -133,10 +133,11 @@ def test_production_rounds_iterated_on_a_frozen_cycle_reach_the_centralized_opti
         assert team.last_problem is not None
         if k in (0, 29):
             gaps.append(cycle_gap(team.last_problem, team.theta, team.cycle_bounds()))
-    # measured (tracking rule): one cycle's rounds from the warm start 4e-10 to 2.1e-5 (paper-line 80), 30
-    # cycles 0 to 1.1e-6 (paper-line 5, the line shrinking before gate A, where the PI rounds stayed at 7e-2)
-    assert gaps[0][0] <= 1e-2, gaps[0]
-    assert gaps[-1][0] <= 1e-5, gaps[-1]
+    # measured (tracking rule): one cycle's rounds from the warm start 2e-12 to 1.7e-6 (paper-line 80), 30
+    # cycles 3e-16 to 9.5e-8 (paper-line 80; paper-line 5, the line shrinking before gate A where the PI rounds
+    # stayed at 7e-2: 1.2e-8)
+    assert gaps[0][0] <= 1e-4, gaps[0]
+    assert gaps[-1][0] <= 1e-6, gaps[-1]
 
 
 @pytest.mark.slow
@@ -198,8 +199,8 @@ def test_check_optimality_fills_the_summary_with_the_gap() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-line", "paper-gt"])
 def test_the_switches_are_within_1pct_of_the_team_optimum_in_95pct_of_the_cycles(name: str, builtin_run) -> None:
-    # measured: paper-line 100 % of 123 cycles (median gap 6.9e-11, max 2.5e-4), paper-gt 96.7 % (median 2.4e-11,
-    # max 0.35); the paper's PI rounds (step_rule jacobi) 77 % and 71 %
+    # measured: paper-line 100 % of 123 cycles (median gap 4.5e-11, max 5.6e-5), paper-gt 99.2 % of 124 (median
+    # 3.3e-11, max 0.39); the paper's PI rounds (step_rule jacobi) 77 % and 71 %
     setup = dataclasses.replace(TeamSetup.from_scenario(load_scenario(name)), check_optimality=True)
     res = simulate(setup)
     s = summarize(res)
@@ -212,10 +213,11 @@ def test_the_switches_are_within_1pct_of_the_team_optimum_in_95pct_of_the_cycles
 
 
 @pytest.mark.slow
-def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
+def test_one_sided_drops_move_the_pi_optimum_and_not_the_tracked_one() -> None:
     """The measurement behind graph.drop_model's default: rounds with 30 % of messages lost, on a static problem
-    with a known centralized optimum. Symmetric loss keeps Σ_i z_i = 0 (the PI rules) and Σ_i y_i = Σ_i ∇J_i
-    (tracking); one-sided loss lets them drift and moves the agreed θ."""
+    with a known centralized optimum. Symmetric loss keeps Σ_i z_i = 0 (the PI rules); one-sided loss lets the
+    integrals drift and moves the agreed θ. The tracking rule's running sums keep Σ_i y_i = Σ_i ∇J_i (plus the
+    shares not yet heard) under either."""
     from formation_mpc.centralized import solve_centralized
     from formation_mpc.consensus import pi_step_batch
     from formation_mpc.graph import graph_from_edges, round_mask
@@ -258,10 +260,12 @@ def test_symmetric_drops_keep_the_optimum_and_one_sided_drops_move_it() -> None:
                               g.deg, problem.hessian)  # fmt: skip
         shift[symmetric, "tracking"] = float(np.abs(state.theta.mean(axis=0) - star).max())
     # measured: symmetric 2e-9 (fixed, jacobi and tracking alike), one-sided 0.008 (fixed), 0.025 (jacobi),
-    # 0.017 (tracking)
+    # 2.1e-9 (tracking)
     for rule in ("fixed", "jacobi", "tracking"):
         assert shift[True, rule] < 1e-7, (rule, shift)
+    for rule in ("fixed", "jacobi"):
         assert shift[False, rule] > 1e-3, (rule, shift)
+    assert shift[False, "tracking"] < 1e-7, shift
     assert load_scenario("paper-line").graph.drop_model == "symmetric"
 
 
