@@ -18,6 +18,11 @@ wrap-safe for the heading through sin of differences:
 With c = 1 it is the average of the agent and its neighbours; it reaches agreement (not the average),
 which is all Algorithm 1 needs. The same averaging serves the optional agreement rounds on θ.
 
+The tracking step rule (an addition to the paper) mixes θ with Metropolis weights (`metropolis_batch`) and
+pushes each agent's team-gradient and curvature estimates by push-sum with running sums (`push_sent`,
+`push_sum_batch`), which keeps their team sums whichever messages are lost; the step is a damped Newton step
+on their ratios (`tracking_direction`, `overshoot_scale`).
+
 Each update is written once, batched over the agents of a team with padded neighbour arrays (nbr (N, K),
 padded −1, in ascending id order; heard (N, K) the messages that arrived). A robot alone runs the same
 function on its local team (itself and the neighbours it heard, `mpc.AgentMPC`), so the per-robot runtime
@@ -175,8 +180,8 @@ def metropolis_batch(
     heard, w_ij = 1 / (1 + max(deg_i, deg_j)) with deg (N,) the agents' degrees this cycle.
 
     The weights are symmetric, so over a round in which every link is heard both ways (or lost both ways) the
-    sum Σ_i v_i is unchanged: what gradient tracking needs to keep Σ_i y_i = Σ_i ∇J_i. nbr (N, K) padded −1,
-    in ascending id order (a local team sums alike).
+    sum Σ_i v_i is unchanged (the tracking rule mixes θ with it; its sums go by `push_sum_batch`, which keeps
+    them under any loss). nbr (N, K) padded −1, in ascending id order (a local team sums alike).
     """
     out = np.empty_like(values)
     _metropolis_kernel(np.ascontiguousarray(values), nbr, heard, np.asarray(deg, dtype=np.int64), out)
