@@ -137,3 +137,16 @@ def test_unknown_option_values_are_rejected_by_the_settings() -> None:
     with pytest.raises(ScenarioError, match=re.escape("optimizer.agreement")):
         load_scenario("paper-line", ["optimizer.agreement=flod"])
     assert isinstance(setup.mpc, MPCSettings)
+
+
+def test_a_robot_whose_neighbour_leaves_shares_among_the_others() -> None:
+    ctrl = _mid_run()
+    a = _agents_like(ctrl)[1]
+    d = int(a.cycle_deg[0])
+    assert d >= 2
+    m = a.state.mass()[0]
+    np.testing.assert_array_equal(a.outgoing(), m / (1 + d))  # nothing sent yet this cycle
+    a.drop_neighbours(1)
+    np.testing.assert_array_equal(a.outgoing(), m / d)
+    a.drop_neighbours(d + 5)
+    np.testing.assert_array_equal(a.outgoing(), m)  # alone: it keeps the whole mass

@@ -263,3 +263,25 @@ def test_overshoot_scale_shrinks_after_a_reversed_slope_and_grows_back_to_one() 
     np.testing.assert_allclose(out, [0.25 * OVERSHOOT_REGROW, 1.0, 0.5, 0.5])
     np.testing.assert_allclose(overshoot_scale(np.ones(4), grad, np.zeros((4, 4)), np.zeros(4), 0.5), 1.0)
     np.testing.assert_allclose(overshoot_scale(scale, grad, s, before, 1.0), [0.5, 1.0, 1.0, 1.0])  # off
+
+
+def test_push_sum_keeps_the_mass_plus_the_shares_in_flight_under_one_sided_loss() -> None:
+    from formation_mpc.consensus import push_sent, push_sum_batch
+
+    rng = np.random.default_rng(3)
+    g = graph_from_edges(6, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (0, 2), (1, 4)])
+    mass = np.c_[rng.normal(size=(6, 4)), np.ones(6)]  # four values and the push-sum weight
+    sent, received = np.zeros((6, 5)), np.zeros((6, g.nbr.shape[1], 5))
+    total = mass.sum(axis=0)
+    for _ in range(60):
+        heard = (g.nbr >= 0) & (rng.random(g.nbr.shape) > 0.4)  # each direction lost on its own
+        sent = push_sent(mass, sent, g.deg)
+        mass, received = push_sum_batch(mass, sent, received, g.nbr, heard, g.deg)
+        # in flight: what each neighbour has sent and this agent has not heard yet
+        flight = sum(sent[g.nbr[i, k]] - received[i, k] for i in range(6) for k in range(g.deg[i]))
+        np.testing.assert_allclose(mass.sum(axis=0) + flight, total, rtol=0, atol=1e-12)
+    for _ in range(300):  # every link heard from here on: the shares in flight arrive, the ratios agree
+        sent = push_sent(mass, sent, g.deg)
+        mass, received = push_sum_batch(mass, sent, received, g.nbr, g.nbr >= 0, g.deg)
+    np.testing.assert_allclose(mass.sum(axis=0), total, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mass[:, :4] / mass[:, 4:], np.tile(total[:4] / 6, (6, 1)), rtol=0, atol=1e-9)

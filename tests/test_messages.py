@@ -262,6 +262,7 @@ LIM = Limits(world_bound=50.0, gamma_min=0.1, gamma_max=5.0, v_max=2.0, omega_ma
         round_msg(leader_pose=(0.0, 51.0, 0.0)),  # beyond the world bound
         round_msg(leader_pose=(0.0, 0.0, -1e6)),  # |ψ_l| huge
         round_msg(x0=(-60.0, 0.0, 0.0)),
+        round_msg(pushed_v=-1.0),  # a running sum of positive weights
         pose_msg(pose=(0.0, 0.0, 200.0)),
         pose_msg(pose=(1e5, 0.0, 0.0)),
         pose_msg(inputs=(2.5, 0.0)),

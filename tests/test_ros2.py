@@ -371,7 +371,7 @@ def test_example_robot_is_a_ros2_robot_on_rmw_zenoh(tmp_path: Path) -> None:
 # does (a 0.1 mm start perturbation moved the simulated path by 0.12-0.14 m). The paper's PI rounds: a tracking
 # round takes a node 1.3 ms against 0.47 ms, and three nodes, three robots and the router on this
 # 2-core machine then missed 5-15 % of their ROUND messages at 100 rounds/s (none with these rounds), and the
-# lost rounds moved the team's path past gate A by 1.5 m (the README's runtime limits).
+# lost rounds moved the team's path past gate A by 1.5 m (README: tracked Newton steps).
 TEAM3 = ["agents.count=3", "formation.count=3", "waypoints.points=[[3.0,0.0],[5.0,0.5]]", "world.duration=15.0",
          "agents.initial_noise=[0.05,0.05]", "optimizer.step_rule=jacobi"]  # fmt: skip
 

@@ -181,7 +181,7 @@ def metropolis_batch(
 
     The weights are symmetric, so over a round in which every link is heard both ways (or lost both ways) the
     sum Σ_i v_i is unchanged (the tracking rule mixes θ with it; its sums go by `push_sum_batch`, which keeps
-    them under any loss). nbr (N, K) padded −1, in ascending id order (a local team sums alike).
+    them whichever messages are lost). nbr (N, K) padded −1, in ascending id order (a local team sums alike).
     """
     out = np.empty_like(values)
     _metropolis_kernel(np.ascontiguousarray(values), nbr, heard, np.asarray(deg, dtype=np.int64), out)
@@ -225,7 +225,8 @@ def push_sum_batch(
     message was lost is in σ of the sender's next message that arrives, so Σ_i m_i plus the shares not yet
     heard stays what it was, whichever messages are lost, in either direction (running sums: the sum is kept
     exactly without acknowledgements; sender-only weights make the matrix column-stochastic, so the ratio of
-    two masses pushed alike estimates the ratio of their team sums).
+    two masses pushed alike estimates the ratio of their team sums). It needs deg_i to count exactly the
+    agents that take i's shares (a symmetric graph).
     """
     out = np.empty_like(mass)
     rec = received.copy()

@@ -591,6 +591,11 @@ class AgentMPC(TeamMPC):
         super().begin_cycle(*args, **kwargs)
         self._received = {}
 
+    def drop_neighbours(self, count: int) -> None:
+        """`count` neighbours of this cycle left (wall clock): later rounds share among the others (this agent's
+        degree, for the push-sum's shares and its Metropolis weight, drops by count; not below 0)."""
+        self.cycle_deg = np.maximum(self.cycle_deg - int(count), 0)
+
     def outgoing(self) -> NDArray[np.float64]:
         """What this agent's next tracking ROUND message carries (21,): the running sum of the shares of y, q
         (row-major) and v it has sent this cycle, this round's included (`consensus.push_sent`)."""

@@ -30,9 +30,9 @@ A ROUND message is 258 bytes, a POSE message 86 bytes, a SWITCH message 118 byte
 
 Two ways to authenticate, told apart by the version byte:
 
-* **team key** (version 4, the layout above): one tag under one key every member holds. Any key holder can
+* **team key** (version 6, the layout above): one tag under one key every member holds. Any key holder can
   sign as any member; used where all members share one process anyway (`launch --transport inproc`, tests).
-* **per-member keys** (version 5): the same header and bodies, then one 16-byte tag *per receiving member*::
+* **per-member keys** (version 7): the same header and bodies, then one 16-byte tag *per receiving member*::
 
       trailer 16 B × (M − 1)     for each member r ≠ sender, in ascending id order:
                                  HMAC-SHA256(k_{sender,r}, header + body), truncated to 16 bytes
@@ -41,13 +41,13 @@ Two ways to authenticate, told apart by the version byte:
   "fmpc-pair:" + u32 min(a, b) + u32 max(a, b)) the key that only members a and b hold (`MemberKeys`;
   the team secret itself stays with the launcher). A receiver checks its own tag under the key it shares with
   the claimed sender: a member cannot sign as another one (it lacks their pair key with the receiver), so the
-  sender id is bound to its keys. With 7 robots and the broadcaster a ROUND message is 234 + 7 × 16 = 346 bytes.
+  sender id is bound to its keys. With 7 robots and the broadcaster a ROUND message is 242 + 7 × 16 = 354 bytes.
   A receiver also accepts GOAL only from the goal broadcaster's id (`Decoder(goal_sender=...)`).
 
 Why a 16-byte tag: HMAC-SHA256 truncated to 128 bits is the standard HMAC-SHA-256-128 (RFC 4868; RFC 2104
 sec. 5 and NIST SP 800-107 allow truncation down to half the hash length). An online forger gets one guess
 per message it sends, so the forgery probability 2⁻¹²⁸ per message is far beyond reach, while the truncation
-saves 16 of 152 bytes on the message every robot sends every round.
+saves 16 of 274 bytes on the message every robot sends every round.
 
 `Decoder.decode` never raises: every input yields either a message or a `Drop` reason, and the decoder's
 state (the per-sender replay window) changes only for a message that is authentic and valid.
@@ -826,6 +826,8 @@ class Decoder:
             if not (math.isfinite(t) and _all_finite(v[0:10]) and _all_finite(v[13:28])):
                 return self._drop(Drop.NON_FINITE)
             if not (_theta_in_range(theta, lim) and _pose_in_range(leader, lim) and _pose_in_range(x0, lim)):
+                return self._drop(Drop.OUT_OF_RANGE)
+            if v[27] < 0.0:  # a running sum of positive push-sum weights
                 return self._drop(Drop.OUT_OF_RANGE)
             msg = _unpacked(RoundMessage, team, sender, seq, t, theta, leader, x0, v[10], v[11], v[12], v[13:17],
                             v[17:27], v[27], v[28])  # fmt: skip

@@ -518,6 +518,13 @@ class Node:
             if self.lockstep and self.rounds_per_step is not None:  # the rounds of step j before its plant step
                 step = self._advance(t, step, min(max(step, r // self.rounds_per_step), self.spc))
             t_r = t + r * st.delta_execute / st.rounds
+            if not self.lockstep and r < st.pi_rounds:
+                # wall clock: a neighbour that left mid-cycle takes no more shares (the tracking rule's push-sum
+                # would lose them) and is not waited for
+                gone = set(nbrs) - self.alive()
+                if gone:
+                    nbrs = [j for j in nbrs if j not in gone]
+                    a.drop_neighbours(len(gone))
             deadline = None if self.lockstep else self.round_deadline(t, r)
             if deadline is not None and r < st.pi_rounds and self.now(t_r) >= deadline:
                 # wall clock, this gradient round's deadline passed before it began (the node was short of CPU):
