@@ -55,24 +55,33 @@ def _agents_like(ctrl: FormationController) -> list[AgentMPC]:
 
 @pytest.mark.parametrize(
     "overrides",
-    [[], ["optimizer.agreement=flood"], ["graph.drop_probability=0.3"], ["mpc.speed_feasible=true"]],
-    ids=["average", "flood", "drops", "rate-limits"],
-)
+    [[], ["optimizer.agreement=flood"], ["graph.drop_probability=0.3"], ["mpc.speed_feasible=true"],
+     ["graph.drop_probability=0.3", "graph.drop_model=asymmetric", "skips"]],
+    ids=["average", "flood", "drops", "rate-limits", "one-sided-drops-and-skipped-rounds"],
+)  # fmt: skip
 def test_each_robots_local_round_is_its_row_of_the_team_round(overrides: list[str]) -> None:
-    ctrl = _mid_run(*overrides)
+    """skips: in each gradient round but the last, a quarter of the robots skip it, as a node short of CPU does
+    (it sends nothing and hears nothing; the team runs it as not live)."""
+    skips = "skips" in overrides
+    ctrl = _mid_run(*[o for o in overrides if o != "skips"])
     team = ctrl.team
     agents = _agents_like(ctrl)
     graph = ctrl._graph
     assert graph is not None
     rng = np.random.default_rng(5)
     spread = 0.0
+    n, pi_rounds = len(agents), ctrl.setup.mpc.pi_rounds
     for r in range(ctrl.setup.mpc.rounds):
-        heard = round_mask(graph, rng)
-        tracking = team.state.sent is not None and r < ctrl.setup.mpc.pi_rounds
+        heard = round_mask(graph, rng, symmetric=team.settings.symmetric_drops)
+        skip = (rng.random(n) < 0.25) if skips and r < pi_rounds - 1 else np.zeros(n, dtype=bool)
+        heard &= ~skip[:, None] & ~skip[np.maximum(graph.nbr, 0)]
+        tracking = team.state.sent is not None and r < pi_rounds
         sent = [(a.theta_i.copy(), a.leader_est_i.copy(), a.owner_i, a.outgoing() if tracking else None,
                  int(a.cycle_deg[0])) for a in agents]  # fmt: skip
-        team.round(r, graph, heard)
+        team.round(r, graph, heard, ~skip if skips else None)
         for i, a in enumerate(agents):
+            if skip[i]:
+                continue
             js = [int(j) for j, h in zip(graph.nbr[i, : graph.deg[i]], heard[i, : graph.deg[i]], strict=True) if h]
             tracked = None
             if tracking:  # the tracking rule: what the robots' messages carry besides θ
