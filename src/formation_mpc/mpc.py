@@ -6,8 +6,8 @@ Every δ_execute, at time t, each agent i (docs/math.md §5):
    (its own closed loop, the plant model) and the leader pose at t_0 (the closed-form arc);
 2. runs communication rounds until t_0: exchange θ^i and the leader-pose estimate with the neighbours it
    hears, one step on θ with the gradient of its own rollout from x_0^i (by default a damped Newton step on the
-   team gradient and curvature it tracks with its neighbours, `consensus.tracking_direction`; or the paper's PI
-   step, `consensus.pi_step_batch`), one consensus step on the leader pose; optionally the last
+   team gradient and curvature it tracks with its neighbours by push-sum, `consensus.tracking_direction`; or
+   the paper's PI step, `consensus.pi_step_batch`), one consensus step on the leader pose; optionally the last
    `agreement_rounds` rounds only agree on θ and the leader pose (no gradient): by local averaging, or by
    adopting the lowest id's values (flooding);
 3. at t_0 switches its executed values Ψ̄, γ̄, v̄_l, ω̄_l, q̄_l, ψ̄_l to the negotiated ones (γ̄ included, which
@@ -245,9 +245,10 @@ def negotiation_round(
     agents with live False keep their values. The one implementation of a round: the team simulator and each
     robot (on its local team) call it.
 
-    Under the tracking rule a gradient round instead mixes θ, y and q with the neighbours heard (Metropolis
-    weights from cycle_deg, `consensus.metropolis_batch`), steps θ by β times the Newton direction of the
-    mixed y and q (`consensus.tracking_direction`) times the agent's step scale (`consensus.overshoot_scale`),
+    Under the tracking rule a gradient round instead mixes θ with the neighbours heard (Metropolis weights from
+    cycle_deg, `consensus.metropolis_batch`), pushes y, q and v by push-sum with running sums
+    (`consensus.push_sent`, `consensus.push_sum_batch`), steps θ by β times the Newton direction of y/v and q/v
+    (`consensus.tracking_direction`) times the agent's step scale (`consensus.overshoot_scale`),
     moves the leader estimate, evaluates each agent's own (J, ∇J, ∇²J) at the new θ and leader with `hessian`,
     and adds the change of its own gradient and Hessian to its y and q (docs/math.md §4). The state must hold
     the cycle's start (`Negotiation.start_tracking`).
