@@ -304,11 +304,12 @@ def _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian) -> 
     theta = metropolis_batch(state.theta, nbr, heard, cycle_deg)
     keep, keep3 = live[:, None], live[:, None, None]
     heard_before = np.zeros((n, k, 21)) if state.received is None else state.received
-    sent = np.where(keep, push_sent(state.mass(), state.sent, cycle_deg), state.sent)
-    mass, received = push_sum_batch(state.mass(), sent, heard_before, nbr, heard, cycle_deg)
-    v = mass[:, 20]
+    before = state.mass()
+    sent = np.where(keep, push_sent(before, state.sent, cycle_deg), state.sent)
+    mass, received = push_sum_batch(before, sent, heard_before, nbr, heard, cycle_deg)
+    y_mass, q_mass, v = mass[:, :4], mass[:, 4:20].reshape(n, 4, 4), mass[:, 20]
     w = np.where(v > 0.0, v, 1.0)  # positive for a team's agents; 0 in a local team's neighbour rows
-    y, q = mass[:, :4] / w[:, None], mass[:, 4:20].reshape(n, 4, 4) / w[:, None, None]  # the team means
+    y, q = y_mass / w[:, None], q_mass / w[:, None, None]  # the team means
     scale = overshoot_scale(state.scale, y, state.last_step, state.last_slope, gains.overshoot_shrink)
     step = (gains.tracking_damping * scale)[:, None] * tracking_direction(q, y, theta, bounds, st.free,
                                                                          gains.curvature_floor,
@@ -320,8 +321,8 @@ def _tracking_round(st, state, nbr, heard, bounds, live, cycle_deg, hessian) -> 
     j, g, h = hessian(theta, leader)
     g = bound_gradient(g, st.gradient_clip)
     h = psd_part(h, st.free)
-    state.y = np.where(keep, mass[:, :4] + g - state.grad, state.y)
-    state.q = np.where(keep3, mass[:, 4:20].reshape(n, 4, 4) + h - state.hess, state.q)
+    state.y = np.where(keep, y_mass + g - state.grad, state.y)
+    state.q = np.where(keep3, q_mass + h - state.hess, state.q)
     state.v = np.where(live, v, state.v)
     state.sent = sent
     state.received = np.where(live[:, None, None], received, heard_before)

@@ -536,7 +536,7 @@ class Node:
             tracked: tuple[tuple[float, ...], tuple[float, ...], float, int] = ((0.0,) * 4, (0.0,) * 10, 0.0, 0)
             if a.state.sent is not None and r < st.pi_rounds:  # the tracking rule's values (zeros otherwise)
                 out = a.outgoing()
-                tracked = (tuple(out[:4]), tuple(upper_triangle(out[4:20].reshape(1, 4, 4))[0]), float(out[20]),
+                tracked = (tuple(out[:4]), tuple(upper_triangle(out[4:20].reshape(4, 4))), float(out[20]),
                            int(a.cycle_deg[0]))  # fmt: skip
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
                                tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i, *tracked)  # fmt: skip
