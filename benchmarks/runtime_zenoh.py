@@ -35,10 +35,10 @@ from formation_mpc.runtime.messages import (
     HEADER_BYTES,
     MAC_BYTES,
     POSE_BYTES,
-    ROUND_BYTES,
     SWITCH_BYTES,
     RoundMessage,
     encode_round,
+    round_bytes,
     team_id,
 )
 from formation_mpc.runtime.zenoh_transport import ZenohTransport, free_loopback_ports, loopback_endpoint
@@ -81,12 +81,14 @@ def payload() -> dict[str, Any]:
     scn = load_scenario("paper-line")
     steps = round(scn.mpc.horizon / scn.mpc.dt)
     rounds = scn.optimizer.rounds
-    msg = RoundMessage(team_id("bench"), 1, 1, 0.0, (0.0, 1.0, 0.5, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, 0)
+    # a robot in the middle of the line of 7 lists its 6 neighbours (4 B each)
+    msg = RoundMessage(team_id("bench"), 1, 1, 0.0, (0.0, 1.0, 0.5, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, 0,
+                       neighbours=(0, 2, 3, 4, 5, 6))  # fmt: skip
     ours = len(encode_round(msg, bytes(32)))
-    assert ours == ROUND_BYTES
+    assert ours == round_bytes(6)
     traj_states = steps * 3 * 8
     traj_full = steps * (3 + 2) * 8
-    per_cycle = rounds * ROUND_BYTES + 4 * POSE_BYTES + SWITCH_BYTES
+    per_cycle = rounds * ours + 4 * POSE_BYTES + SWITCH_BYTES
     return {
         "horizon_steps": steps,
         "rounds_per_cycle": rounds,
@@ -216,8 +218,8 @@ def run() -> dict[str, Any]:
 def print_table(result: dict[str, Any]) -> None:
     p = result["payload"]
     print(f"payload per round per agent (H = {p['horizon_steps']} steps, {p['rounds_per_cycle']} rounds per cycle)")
-    print(f"  ours: ROUND message            {p['round_message_bytes']:6d} B  ({p['round_body_bytes']} B body + "
-          f"{p['header_and_mac_bytes']} B header and HMAC tag)")  # fmt: skip
+    print(f"  ours: ROUND message            {p['round_message_bytes']:6d} B  ({p['round_body_bytes']} B body with 6 "
+          f"neighbours listed + {p['header_and_mac_bytes']} B header and HMAC tag)")  # fmt: skip
     print(f"  trajectory sharing, states     {p['trajectory_states_bytes']:6d} B  ({p['ratio_states']:.1f}x ours; "
           "payload only)")  # fmt: skip
     print(f"  trajectory sharing, + inputs   {p['trajectory_states_inputs_bytes']:6d} B  "

@@ -39,7 +39,7 @@ from numba import njit, prange
 
 from formation_mpc.controller import FormationController
 from formation_mpc.mpc import TeamMPC
-from formation_mpc.runtime.messages import HEADER_BYTES, MAC_BYTES, POSE_BYTES, ROUND_BYTES
+from formation_mpc.runtime.messages import HEADER_BYTES, MAC_BYTES, POSE_BYTES, round_bytes
 from formation_mpc.sim import simulate
 
 BASELINE_N = (5, 10, 20, 50, 100)
@@ -188,11 +188,13 @@ def kernel_rate(n: int, blas_gflops: float) -> dict[str, Any]:
             "kept_obstacles_mean": float(problem.count.mean())}  # fmt: skip
 
 
-def bytes_per_cycle(rounds: int) -> dict[str, Any]:
-    """Bytes each robot sends per 0.4 s cycle: ours, trajectory sharing (H = 20 and 80), centralized."""
+def bytes_per_cycle(rounds: int, listed: int = 6) -> dict[str, Any]:
+    """Bytes each robot sends per 0.4 s cycle: ours (a ROUND lists the robot's `listed` neighbours, 4 B each),
+    trajectory sharing (H = 20 and 80), centralized."""
     framing = HEADER_BYTES + MAC_BYTES
-    out: dict[str, Any] = {"ours": rounds * ROUND_BYTES + POSE_BYTES, "round_message": ROUND_BYTES,
-                           "pose_message": POSE_BYTES, "rounds": rounds, "framing": framing}  # fmt: skip
+    out: dict[str, Any] = {"ours": rounds * round_bytes(listed) + POSE_BYTES, "round_message": round_bytes(listed),
+                           "listed": listed, "pose_message": POSE_BYTES, "rounds": rounds,
+                           "framing": framing}  # fmt: skip
     for h in (20, 80):
         traj = ((h + 1) * 3 + h * 2) * 8 + framing
         out[f"trajectory_H{h}"] = traj
@@ -256,8 +258,8 @@ def print_table(result: dict[str, Any]) -> None:
             print(f"{r['n']:6d} {r['cycle_ms']:9.2f} {'-':>10} {'-':>8}")
     by = result["bytes_per_robot_per_cycle"]
     print("\nbytes each robot sends per 0.4 s cycle (46 B header + MAC per message)")
-    print(f"  ours: {by['rounds']} ROUND x {by['round_message']} B + POSE {by['pose_message']} B = {by['ours']} B, "
-          "independent of N")  # fmt: skip
+    print(f"  ours: {by['rounds']} ROUND x {by['round_message']} B ({by['listed']} neighbours listed) + POSE "
+          f"{by['pose_message']} B = {by['ours']} B, independent of N at a bounded degree")  # fmt: skip
     for h in (20, 80):
         print(f"  trajectory sharing, H={h}: {by[f'trajectory_H{h}']} B once per cycle, "
               f"{by[f'trajectory_H{h}_every_round']} B if exchanged every round")  # fmt: skip

@@ -25,7 +25,7 @@ KEYS = {j: m.MemberKeys.derive(SECRET, j, MEMBERS) for j in MEMBERS}
 
 def _round(sender: int, seq: int = 1, t: float = 1.0) -> m.RoundMessage:
     return m.RoundMessage(m.team_id("team"), sender, seq, t, (0.0, 1.0, 0.5, 0.0), (0.0, 0.0, 0.0),
-                          (0.1, 0.2, 0.0), 3, 4)  # fmt: skip
+                          (0.1, 0.2, 0.0), 3, 4, neighbours=[j for j in ROBOTS if j != sender])  # fmt: skip
 
 
 def _goal(sender: int, seq: int = 1) -> m.GoalMessage:
@@ -49,8 +49,11 @@ def _signed(msg: m.Message, sender: int) -> bytes:
 
 def test_member_messages_carry_one_tag_per_receiver_and_decode_everywhere() -> None:
     data = m.encode(_round(2), KEYS[2])
-    assert len(data) == m.HEADER_BYTES + m._ROUND_BODY.size + 16 * 7 == 354
+    assert len(data) == m.HEADER_BYTES + m._ROUND_BODY.size + 4 * 6 + 16 * 7 == m.round_bytes(6, 8) == 380
     assert data[4] == m.MEMBER_VERSION
+    older = bytearray(data)
+    older[4] = 7  # a peer from before the neighbour lists
+    assert _decoder(3).decode(bytes(older), 1.0) is m.Drop.BAD_VERSION
     for r in MEMBERS:
         if r != 2:
             assert _decoder(r).decode(data, 1.0) == _round(2), r

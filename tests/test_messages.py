@@ -20,11 +20,13 @@ from formation_mpc.runtime.messages import (
     HEADER_BYTES,
     MAC_BYTES,
     MAGIC,
+    MAX_LISTED,
     POSE_BYTES,
     ROUND_BYTES,
     VERSION,
     Decoder,
     Drop,
+    Gate,
     GoalMessage,
     Kind,
     Limits,
@@ -35,6 +37,7 @@ from formation_mpc.runtime.messages import (
     encode,
     encode_pose,
     encode_round,
+    round_bytes,
     team_id,
 )
 
@@ -106,7 +109,7 @@ def test_round_trip_round_and_pose() -> None:
     dec = decoder()
     r, p = round_msg(seq=7), pose_msg(seq=9)
     br, bp = encode_round(r, KEY), encode_pose(p, KEY)
-    assert (len(br), len(bp)) == (ROUND_BYTES, POSE_BYTES) == (258, 86)
+    assert (len(br), len(bp)) == (ROUND_BYTES, POSE_BYTES) == (260, 86)
     assert br[:4] == MAGIC
     assert br[4] == VERSION
     assert br[5] == Kind.ROUND
@@ -117,6 +120,64 @@ def test_round_trip_round_and_pose() -> None:
     assert encode(p, KEY) == bp
     assert dec.accepted == 2
     assert sum(dec.drops.values()) == 0
+
+
+@pytest.mark.parametrize("listed", [(), (0,), (0, 1, 2, 4, 5, 6, 9, 4_000_000_000), tuple(range(4, 4 + MAX_LISTED))])
+def test_round_trip_of_neighbour_lists(listed: tuple[int, ...]) -> None:
+    """A ROUND message carries its sender's neighbour list (a u16 count, then u32 ids): 4 bytes per listed id,
+    decoded bit-exact, at every length up to MAX_LISTED."""
+    dec = decoder()
+    msg = round_msg(neighbours=listed, pushed_v=0.5, degree=len(listed))
+    data = encode_round(msg, KEY)
+    assert len(data) == round_bytes(len(listed)) == 260 + 4 * len(listed)
+    assert struct.unpack_from("<H", data, ROUND_BYTES - MAC_BYTES - 2) == (len(listed),)
+    out = dec.decode(data, T_SEND)
+    assert out == msg
+    assert isinstance(out, RoundMessage)
+    assert out.neighbours == listed
+    assert all(type(j) is int for j in out.neighbours)
+    assert Gate(TEAM, KEY).admit(data)
+
+
+def _listing(ids: list[int], count: int | None = None, sender: int = 3) -> bytes:
+    """A ROUND message of `sender` whose list holds `ids` (any order) under the count `count` (default: their
+    number), with a valid tag: what a key holder could send."""
+    base = encode_round(round_msg(sender=sender), KEY)[: ROUND_BYTES - MAC_BYTES - 2]
+    n = len(ids) if count is None else count
+    return resign(base + struct.pack(f"<H{len(ids)}I", n, *ids) + bytes(MAC_BYTES))
+
+
+@pytest.mark.parametrize(
+    ("ids", "count", "reason"),
+    [
+        ([1, 2], 3, Drop.BAD_LENGTH),  # a count above what the length holds
+        ([1, 2, 5], 2, Drop.BAD_LENGTH),  # ... below it
+        (list(range(MAX_LISTED + 1)), None, Drop.BAD_LENGTH),  # more than a ROUND message may list
+        ([], 0xFFFF, Drop.BAD_LENGTH),
+        ([2, 1], None, Drop.BAD_NEIGHBOURS),  # not ascending
+        ([1, 1], None, Drop.BAD_NEIGHBOURS),  # a repeated id
+        ([1, 3, 4], None, Drop.BAD_NEIGHBOURS),  # the sender (3) in its own list
+        ([3], None, Drop.BAD_NEIGHBOURS),
+    ],
+)
+def test_bad_neighbour_lists_are_dropped_with_their_reason(ids: list[int], count: int | None, reason: Drop) -> None:
+    dec = decoder()
+    data = _listing(ids, count)
+    assert dec.decode(data, T_SEND) is reason
+    only_drop(dec, reason)
+    assert dec.last_sequence(3, Kind.ROUND) is None
+    gate = Gate(TEAM, KEY)  # the gate checks the length (from the count), the decoder the ids
+    assert gate.admit(data) is (reason is not Drop.BAD_LENGTH)
+    assert gate.rejected[Drop.BAD_LENGTH] == (reason is Drop.BAD_LENGTH)
+
+
+def test_neighbour_lists_are_validated_when_built() -> None:
+    assert round_msg(neighbours=[0, 7]).neighbours == (0, 7)
+    for bad, match in [((2, 1), "strictly ascending"), ((1, 3), "other than the sender 3"), ((1, 1), "ascending"),
+                       ((True,), "neighbour id"), ((-1,), "neighbour id"), ((2**32,), "neighbour id"),
+                       (5, "sequence of agent ids"), (range(MAX_LISTED + 1), "at most 1024")]:  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            round_msg(neighbours=bad)
 
 
 def test_every_kind_decodes_to_the_validated_message_with_the_same_field_types() -> None:
@@ -210,6 +271,8 @@ def test_pose_length_under_round_kind_is_bad_length() -> None:
     [
         ({"magic": b"XMPC"}, Drop.BAD_MAGIC),
         ({"version": VERSION + 1}, Drop.BAD_VERSION),
+        ({"version": 6}, Drop.BAD_VERSION),  # a peer from before the neighbour lists
+        ({"version": 7}, Drop.BAD_VERSION),
         ({"kind": 9}, Drop.BAD_KIND),
         ({"team": team_id("beta")}, Drop.WRONG_TEAM),
     ],
@@ -372,7 +435,11 @@ def test_decoder_argument_errors() -> None:
 
 # ---- robustness: arbitrary input never raises and never yields an unauthenticated message -----------------
 
-VALID = (encode_round(round_msg(seq=1), KEY), encode_pose(pose_msg(seq=1), KEY))
+VALID = (
+    encode_round(round_msg(seq=1), KEY),
+    encode_pose(pose_msg(seq=1), KEY),
+    encode_round(round_msg(seq=2, neighbours=(0, 1, 5, 6)), KEY),
+)
 
 
 @settings(max_examples=300, deadline=None)
@@ -430,8 +497,8 @@ def test_seeded_mutation_loop_10k() -> None:
             continue
         assert isinstance(out, Drop)
         counts[out] += 1
-    # Only restored originals may be accepted, each of the two at most once (then they are replays).
-    assert dec.accepted <= min(restored, 2)
+    # Only restored originals may be accepted, each at most once (then they are replays).
+    assert dec.accepted <= min(restored, len(VALID))
     # The mutations reach the MAC check and each structural check.
     for reason in (Drop.BAD_MAC, Drop.BAD_LENGTH, Drop.BAD_MAGIC, Drop.BAD_VERSION, Drop.BAD_KIND, Drop.WRONG_TEAM):
         assert counts[reason] > 0, reason

@@ -5,9 +5,11 @@ Two kinds of message travel between robot processes:
 * ROUND, once per communication round (Algorithm 1, step 2): the sender's negotiated parameters
   θ = (Ψ, γ, v_l, ω_l), its leader-pose estimate (x, y, ψ_l), its predicted state x_0 at the next switch
   time t_0, the cycle index, the round index inside the cycle, the id of the agent whose values it holds
-  (flood agreement; its own id otherwise), and under the tracking step rule the running sums of the shares it
+  (flood agreement; its own id otherwise), under the tracking step rule the running sums of the shares it
   has pushed this cycle of its team gradient y, of the upper triangle of its curvature q and of its push-sum
-  weight v, and its degree this cycle (zeros under the other rules).
+  weight v, and its degree this cycle (zeros under the other rules), and the ids of the neighbours it counted
+  at the cycle's start (the same list in every ROUND of a cycle, under every step rule): a receiver counts the
+  sender only if it is listed (`runtime.node`, docs/math.md §4).
 * POSE, at a low rate: the sender's measured pose (x, y, ψ) and its applied input (v, ω), used for the
   communication-range graph and for recording.
 * SWITCH, once per cycle right after the switch at t_0: the values the sender now executes (θ̄, the leader
@@ -19,20 +21,24 @@ Two kinds of message travel between robot processes:
 Layout (little-endian, ``struct``, no padding)::
 
     header  <4s B B I I Q d>   magic b"FMPC", version, kind, team id, sender id, sequence, time [s]   30 B
-    ROUND   <4d 3d 3d I H I    theta, leader pose, x_0, cycle index, round index, owner id,          212 B
-             4d 10d d H>       pushed sums of y, of q's upper triangle (row-major) and of v, degree
+    ROUND   <4d 3d 3d I H I    theta, leader pose, x_0, cycle index, round index, owner id,    214 B + 4 B n
+             4d 10d d H H      pushed sums of y, of q's upper triangle (row-major) and of v, degree,
+             nI>               the count n of listed neighbours, their ids (strictly ascending, not the sender)
     POSE    <3d 2d>            pose, inputs                                                           40 B
     SWITCH  <4d 3d d I I>      executed theta, leader pose at t_0, cost (may be NaN), cycle, waypoint 72 B
     GOAL    <I I B>            from-cycle index, waypoint index, reached flag (0/1)                    9 B
     trailer 16 B               HMAC-SHA256(team key, header + body), truncated to 16 bytes
 
-A ROUND message is 258 bytes, a POSE message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes.
+A ROUND message listing n neighbours is 260 + 4 n bytes (`round_bytes`; at most `MAX_LISTED` of them), a POSE
+message 86 bytes, a SWITCH message 118 bytes, a GOAL message 55 bytes. A receiver takes the length a ROUND
+message must have from its count, before the tag is checked: a count above `MAX_LISTED` or one that does not
+fit the length is BAD_LENGTH, a list not strictly ascending or holding the sender BAD_NEIGHBOURS.
 
 Two ways to authenticate, told apart by the version byte:
 
-* **team key** (version 6, the layout above): one tag under one key every member holds. Any key holder can
+* **team key** (version 8, the layout above): one tag under one key every member holds. Any key holder can
   sign as any member; used where all members share one process anyway (`launch --transport inproc`, tests).
-* **per-member keys** (version 7): the same header and bodies, then one 16-byte tag *per receiving member*::
+* **per-member keys** (version 9): the same header and bodies, then one 16-byte tag *per receiving member*::
 
       trailer 16 B × (M − 1)     for each member r ≠ sender, in ascending id order:
                                  HMAC-SHA256(k_{sender,r}, header + body), truncated to 16 bytes
@@ -41,13 +47,14 @@ Two ways to authenticate, told apart by the version byte:
   "fmpc-pair:" + u32 min(a, b) + u32 max(a, b)) the key that only members a and b hold (`MemberKeys`;
   the team secret itself stays with the launcher). A receiver checks its own tag under the key it shares with
   the claimed sender: a member cannot sign as another one (it lacks their pair key with the receiver), so the
-  sender id is bound to its keys. With 7 robots and the broadcaster a ROUND message is 242 + 7 × 16 = 354 bytes.
+  sender id is bound to its keys. With 7 robots and the broadcaster a ROUND message listing 6 neighbours is
+  30 + 214 + 6 × 4 + 7 × 16 = 380 bytes.
   A receiver also accepts GOAL only from the goal broadcaster's id (`Decoder(goal_sender=...)`).
 
 Why a 16-byte tag: HMAC-SHA256 truncated to 128 bits is the standard HMAC-SHA-256-128 (RFC 4868; RFC 2104
 sec. 5 and NIST SP 800-107 allow truncation down to half the hash length). An online forger gets one guess
 per message it sends, so the forgery probability 2⁻¹²⁸ per message is far beyond reach, while the truncation
-saves 16 of 274 bytes on the message every robot sends every round.
+saves 16 bytes of the message every robot sends every round (276 + 4 n bytes at full length).
 
 `Decoder.decode` never raises: every input yields either a message or a `Drop` reason, and the decoder's
 state (the per-sender replay window) changes only for a message that is authentic and valid.
@@ -60,6 +67,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import itertools
 import math
 import re
 import struct
@@ -70,28 +78,42 @@ from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 MAGIC = b"FMPC"
-VERSION = 6  # 6: ROUND carries the pushed sums of y, q and v and the degree; team-key authentication
+VERSION = 8  # 8: ROUND lists the sender's neighbours of the cycle (6: the pushed sums); team-key authentication
 #: Version byte of messages under per-member keys (one tag per receiving member, see the module docstring).
-MEMBER_VERSION = 7
+MEMBER_VERSION = 9
 #: Most members (robots plus the goal broadcaster) a team under per-member keys may have: every message carries
-#: a 16-byte tag per member, so 64 members make a ROUND message 1,250 bytes.
+#: a 16-byte tag per member, so 64 members make a ROUND message listing 63 neighbours 1,504 bytes.
 MAX_MEMBERS = 64
+#: Most neighbours a ROUND message lists (4 bytes each): a robot of the per-robot runtime has at most this many.
+MAX_LISTED = 1024
 #: Length of the HMAC-SHA256 tag carried in the trailer (truncated, see the module docstring).
 MAC_BYTES = 16
 #: Shortest accepted team key: 128 bits, the tag's security level.
 MIN_KEY_BYTES = 16
 
 _HEADER = struct.Struct("<4sBBIIQd")
-_ROUND_BODY = struct.Struct("<4d3d3dIHI4d10ddH")
+_ROUND_BODY = struct.Struct("<4d3d3dIHI4d10ddHH")  # then the count's u32 ids
+_LISTED = struct.Struct("<I")
 _POSE_BODY = struct.Struct("<3d2d")
 _SWITCH_BODY = struct.Struct("<4d3ddII")
 _GOAL_BODY = struct.Struct("<IIB")
 
 HEADER_BYTES = _HEADER.size
+#: A ROUND message that lists no neighbour, under a team key (each listed neighbour adds `_LISTED.size` bytes).
 ROUND_BYTES = _HEADER.size + _ROUND_BODY.size + MAC_BYTES
 POSE_BYTES = _HEADER.size + _POSE_BODY.size + MAC_BYTES
 SWITCH_BYTES = _HEADER.size + _SWITCH_BODY.size + MAC_BYTES
 GOAL_BYTES = _HEADER.size + _GOAL_BODY.size + MAC_BYTES
+#: The longest valid message: a ROUND listing MAX_LISTED neighbours under per-member keys of MAX_MEMBERS members.
+MAX_MESSAGE_BYTES = _HEADER.size + _ROUND_BODY.size + _LISTED.size * MAX_LISTED + MAC_BYTES * (MAX_MEMBERS - 1)
+
+
+def round_bytes(listed: int, members: int | None = None) -> int:
+    """Length [bytes] of a ROUND message listing `listed` neighbours: under a team key (members None), or under
+    per-member keys of a team of `members` members (one tag per receiver)."""
+    tags = MAC_BYTES if members is None else MAC_BYTES * (members - 1)
+    return _HEADER.size + _ROUND_BODY.size + _LISTED.size * listed + tags
+
 
 _U16 = 0xFFFF
 _U32 = 0xFFFF_FFFF
@@ -123,6 +145,7 @@ class Drop(enum.StrEnum):
     STALE = "stale"  # older than max_age_s, or further than max_future_s ahead of the receiver's clock
     REPLAY = "replay"  # sequence not above the last accepted one from that sender (per kind)
     UNKNOWN_SENDER = "unknown_sender"  # per-member keys: the sender is not a member (or is the receiver itself)
+    BAD_NEIGHBOURS = "bad_neighbours"  # a ROUND's neighbour list not strictly ascending, or holding the sender
     NOT_BROADCASTER = "not_broadcaster"  # a GOAL message from anyone but the goal broadcaster
     WRONG_CHANNEL = "wrong_channel"  # the sender id differs from the one of the key expression it came on
     RATE_LIMITED = "rate_limited"  # dropped unchecked: its key expression sent more than the transport's limit
@@ -199,7 +222,8 @@ class RoundMessage:
     pushed_y, pushed_q, pushed_v: the running sums of the shares the sender has pushed this cycle of its team
     gradient y (4,), of the upper triangle of its curvature q (10,, row-major: q00 q01 q02 q03 q11 ... q33) and
     of its push-sum weight v (`mpc.AgentMPC.outgoing`); degree: its number of neighbours this cycle, u16 (the
-    tracking step rule; zeros otherwise).
+    tracking step rule; zeros otherwise); neighbours: the ids of the neighbours it counted at the cycle's start,
+    u32 each, strictly ascending, without the sender, at most MAX_LISTED (the same in every round of a cycle).
 
     Sequences of numbers are stored as tuples of Python floats (so messages compare and hash by value).
     Non-finite floats are representable on purpose: a sender never crashes on encoding them, receivers drop them.
@@ -219,6 +243,7 @@ class RoundMessage:
     pushed_q: tuple[float, ...] = (0.0,) * 10
     pushed_v: float = 0.0
     degree: int = 0
+    neighbours: tuple[int, ...] = ()
     kind: ClassVar[Kind] = Kind.ROUND
 
     def __post_init__(self) -> None:
@@ -234,6 +259,27 @@ class RoundMessage:
         _set(self, "round_index", _uint("round_index", self.round_index, _U16))
         _set(self, "owner", self.sender if self.owner == -1 else _uint("owner", self.owner, _U32))
         _set(self, "degree", _uint("degree", self.degree, _U16))
+        _set(self, "neighbours", _listed(self.neighbours, self.sender))
+
+
+def _listed(ids: Any, sender: int) -> tuple[int, ...]:
+    """A ROUND message's neighbour list as a tuple of u32 ids: strictly ascending, without the sender, at most
+    MAX_LISTED; else ValueError."""
+    try:
+        out = tuple(ids)
+    except TypeError:
+        raise ValueError(f"neighbours must be a sequence of agent ids, got {ids!r}") from None
+    if len(out) > MAX_LISTED:
+        raise ValueError(f"neighbours lists {len(out)} ids, at most {MAX_LISTED} fit a ROUND message")
+    out = tuple(_uint("neighbour id", j, _U32) for j in out)
+    if not _ascending_without(out, sender):
+        raise ValueError(f"neighbours must be strictly ascending ids other than the sender {sender}, got {list(out)}")
+    return out
+
+
+def _ascending_without(ids: tuple[int, ...], sender: int) -> bool:
+    """True if `ids` is strictly ascending and does not hold `sender`."""
+    return sender not in ids and all(a < b for a, b in itertools.pairwise(ids))
 
 
 @dataclass(frozen=True, slots=True)
@@ -428,12 +474,13 @@ def pair_key(secret: bytes, a: int, b: int) -> bytes:
 
 
 def encode_round(msg: RoundMessage, key: bytes | MemberKeys) -> bytes:
-    """Returns the wire form of `msg` (ROUND_BYTES long under a team key), authenticated under `key`."""
+    """Returns the wire form of `msg` (`round_bytes` long), authenticated under `key`."""
     if not isinstance(msg, RoundMessage):
         raise ValueError(f"encode_round needs a RoundMessage, got {type(msg).__name__}")
+    ids = msg.neighbours
     body = (*msg.theta, *msg.leader_pose, *msg.x0, msg.cycle, msg.round_index, msg.owner, *msg.pushed_y,
-            *msg.pushed_q, msg.pushed_v, msg.degree)  # fmt: skip
-    signed = _header(Kind.ROUND, msg, key) + _ROUND_BODY.pack(*body)
+            *msg.pushed_q, msg.pushed_v, msg.degree, len(ids))  # fmt: skip
+    signed = _header(Kind.ROUND, msg, key) + _ROUND_BODY.pack(*body) + struct.pack(f"<{len(ids)}I", *ids)
     return _seal(msg, signed, key)
 
 
@@ -536,7 +583,7 @@ def _pose_in_range(pose: tuple[float, ...], lim: Limits) -> bool:
     return abs(pose[0]) <= lim.world_bound and abs(pose[1]) <= lim.world_bound and abs(pose[2]) <= lim.angle_bound
 
 
-#: Length of header + body per kind (the tags follow).
+#: Length of header + body per kind (the tags follow); a ROUND's neighbour list adds 4 bytes per listed id.
 _SIGNED = {
     Kind.ROUND: HEADER_BYTES + _ROUND_BODY.size,
     Kind.POSE: HEADER_BYTES + _POSE_BODY.size,
@@ -562,7 +609,6 @@ class _Authenticator:
             self._version = VERSION
             trailer = MAC_BYTES
         self._trailer = trailer
-        self._lengths = {k: n + trailer for k, n in _SIGNED.items()}
         self.goal_sender = None if goal_sender is None else _uint("goal_sender", goal_sender, _U32)
         #: A gate's: the messages it admitted that its member's `Decoder` has not read yet (None: no decoder
         #: trusts this gate). Guarded by `_verified_lock` (the gate runs on a transport's receiving thread).
@@ -592,7 +638,15 @@ class _Authenticator:
         kind = _KIND_OF.get(kind_byte)
         if kind is None:
             return Drop.BAD_KIND
-        if len(buf) != self._lengths[kind]:
+        n = _SIGNED[kind]
+        if kind is Kind.ROUND:  # the count of listed neighbours, the fixed body's last field, sets the length
+            if len(buf) < n + self._trailer:
+                return Drop.BAD_LENGTH
+            listed = _COUNT.unpack_from(buf, n - _COUNT.size)[0]
+            if listed > MAX_LISTED:
+                return Drop.BAD_LENGTH
+            n += _LISTED.size * listed
+        if len(buf) != n + self._trailer:
             return Drop.BAD_LENGTH
         if team != self.team_id:
             return Drop.WRONG_TEAM
@@ -600,7 +654,6 @@ class _Authenticator:
             return Drop.WRONG_CHANNEL
         if kind is Kind.GOAL and self.goal_sender is not None and sender != self.goal_sender:
             return Drop.NOT_BROADCASTER
-        n = _SIGNED[kind]
         member = self._member
         if member is None:
             ok = hmac.compare_digest(_mac(self._key, buf[:n]), buf[n:])
@@ -614,6 +667,7 @@ class _Authenticator:
 
 
 _PREFIX = struct.Struct("<4sBBII")
+_COUNT = struct.Struct("<H")
 
 #: Most admitted messages a gate remembers for its decoder (the inbox keeps at most DEFAULT_MAX_QUEUE per
 #: sender; what overflowed there is never read). Past it the oldest is forgotten and the decoder checks that
@@ -829,8 +883,11 @@ class Decoder:
                 return self._drop(Drop.OUT_OF_RANGE)
             if v[27] < 0.0:  # a running sum of positive push-sum weights
                 return self._drop(Drop.OUT_OF_RANGE)
+            ids = struct.unpack_from(f"<{v[29]}I", buf, HEADER_BYTES + _ROUND_BODY.size)  # the length fits (check)
+            if not _ascending_without(ids, sender):
+                return self._drop(Drop.BAD_NEIGHBOURS)
             msg = _unpacked(RoundMessage, team, sender, seq, t, theta, leader, x0, v[10], v[11], v[12], v[13:17],
-                            v[17:27], v[27], v[28])  # fmt: skip
+                            v[17:27], v[27], v[28], ids)  # fmt: skip
         elif kind is Kind.POSE:
             v = _POSE_BODY.unpack_from(buf, HEADER_BYTES)
             if not (math.isfinite(t) and _all_finite(v)):

@@ -46,11 +46,12 @@ import zenoh
 
 from formation_mpc.errors import UsageError
 from formation_mpc.runtime.keys import LinkCredentials, member_user
-from formation_mpc.runtime.messages import Drop, Gate, check_team_name
+from formation_mpc.runtime.messages import MAX_MESSAGE_BYTES, Drop, Gate, check_team_name
 from formation_mpc.runtime.transport import DEFAULT_MAX_QUEUE, TransportError, _Inbox, check_agent_id
 
-#: Payloads longer than this are discarded in the Zenoh callback, before they are copied (messages are 136 B at most).
-MAX_PAYLOAD_BYTES = 1024
+#: Payloads longer than this are discarded in the Zenoh callback, before they are copied: the longest valid
+#: message (a ROUND listing `messages.MAX_LISTED` neighbours under the tags of `messages.MAX_MEMBERS` members).
+MAX_PAYLOAD_BYTES = MAX_MESSAGE_BYTES
 #: Link lease of a node's session [ms]. A killed process is seen gone at once (its sockets close); a hung one,
 #: or one cut off the network, only when its lease expires: Zenoh's 10 s default is too slow for a formation.
 DEFAULT_LEASE_MS = 1000
