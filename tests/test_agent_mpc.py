@@ -159,3 +159,75 @@ def test_a_robot_whose_neighbour_leaves_shares_among_the_others() -> None:
     np.testing.assert_array_equal(a.outgoing(), m / d)
     a.drop_neighbours(d + 5)
     np.testing.assert_array_equal(a.outgoing(), m)  # alone: it keeps the whole mass
+
+
+def _one_sided_rounds(rule: bool, loss: float = 0.2) -> tuple[list[float], list[float], dict[int, list[int]], list]:
+    """The gradient rounds of a cycle of 4 robots whose views of the graph differ at its start (robot 3 does not
+    count robot 0, robot 1 not robot 2; the others count all three), each message lost one way with probability
+    `loss`, every robot acting as a wall-clock node does (`runtime.node`): it hears the robots it counts whose
+    message arrived, and with `rule` drops one whose ROUND does not list it after the round, taking back its
+    shares (`AgentMPC.drop_neighbours(..., reclaim=True)`).
+
+    Returns per round: the largest residual of the push-sum invariant (the team's masses plus, for each robot j
+    and each robot i it counts, σ_j − ρ_ij, against the sums of the robots' own gradients, positive Hessians
+    and weights) relative to the sums' scale; the residual of the weights counting in flight only the shares a
+    robot can still take (links both robots count); the robots' final neighbours; the agents."""
+    ctrl = _mid_run("agents.count=4", "formation.count=4")
+    g = ctrl._graph
+    assert g is not None
+    agents = _agents_like(ctrl)
+    n = len(agents)
+    views = {i: [int(j) for j in g.nbr[i, : g.deg[i]]] for i in range(n)}
+    assert all(len(v) == 3 for v in views.values())  # a complete graph in the simulator's view
+    views[3].remove(0)
+    views[1].remove(2)
+    listed = {i: tuple(v) for i, v in views.items()}  # what each robot's ROUND messages list
+    nbrs = {i: list(v) for i, v in views.items()}
+    for i, a in enumerate(agents):
+        a.cycle_deg[0] = len(views[i])  # its degree as its node counted it
+    rng = np.random.default_rng(4)
+    full, weights = [], []
+    for r in range(ctrl.setup.mpc.pi_rounds):
+        sent = [(a.theta_i.copy(), a.leader_est_i.copy(), a.owner_i, a.outgoing(), int(a.cycle_deg[0])) for a in agents]
+        for i, a in enumerate(agents):
+            heard = [j for j in nbrs[i] if rng.random() >= loss]
+            unlisted = [j for j in heard if i not in listed[j]] if rule else []
+            nbrs[i] = [j for j in nbrs[i] if j not in unlisted]
+            heard = [j for j in heard if j not in unlisted]
+            a.hear(
+                r,
+                np.array([sent[j][0] for j in heard]).reshape(-1, 4),
+                np.array([sent[j][1] for j in heard]).reshape(-1, 3),
+                [sent[j][2] for j in heard],
+                (np.array([sent[j][3] for j in heard]).reshape(-1, 21), [sent[j][4] for j in heard], heard),
+            )
+            if unlisted:
+                a.drop_neighbours(len(unlisted), reclaim=True)
+        assert all(int(a.cycle_deg[0]) == len(nbrs[i]) for i, a in enumerate(agents))
+
+        def flight(j: int, i: int) -> np.ndarray:  # robot j's shares robot i has not taken (nothing heard: all)
+            return agents[j].state.sent[0] - agents[i]._received.get(j, np.zeros(21))
+
+        mass = sum(a.state.mass()[0] for a in agents)
+        own = np.concatenate([sum(a.state.grad[0] for a in agents), sum(a.state.hess[0] for a in agents).ravel(), [n]])
+        pending = sum(flight(j, i) for j in range(n) for i in nbrs[j])
+        takeable = sum(flight(j, i) for j in range(n) for i in nbrs[j] if j in nbrs[i])
+        full.append(float(np.abs(mass + pending - own).max() / np.abs(own).max()))
+        weights.append(float(mass[20] + takeable[20] - n))
+    return full, weights, nbrs, agents
+
+
+def test_a_robot_not_counted_by_its_neighbour_takes_its_shares_back_and_the_team_keeps_its_sums() -> None:
+    """Views that differ at a cycle's start (wall clock, near the range boundary): with the node's rule (a
+    neighbour counts only if its ROUND lists this robot; the shares allotted to one that does not are taken
+    back) the push-sum invariant holds to rounding every round, under one-sided loss, and the links left are
+    the ones both robots count. Without it, a robot takes shares its neighbour never allotted to it and leaves
+    the ones it allots uncollected: the team's weight, 4, drifts (measured: by up to 0.41)."""
+    full, weights, nbrs, agents = _one_sided_rounds(rule=True)
+    assert max(full) < 1e-13  # measured 1.3e-15 (2.3e-13 of sums up to 178)
+    assert max(abs(w) for w in weights) < 1e-13  # measured 8.0e-15: nothing is left to take back
+    assert nbrs == {0: [1, 2], 1: [0, 3], 2: [0, 3], 3: [1, 2]}
+    assert min(float(a.state.v[0]) for a in agents) > 0.0
+    _, weights, nbrs, _ = _one_sided_rounds(rule=False)
+    assert nbrs == {0: [1, 2, 3], 1: [0, 3], 2: [0, 1, 3], 3: [1, 2]}
+    assert max(abs(w) for w in weights) > 0.2  # measured 0.41

@@ -382,3 +382,90 @@ def test_zenoh_lockstep_seven_processes_reproduce_simulate_bitwise_over_the_whol
     np.testing.assert_array_equal(got.waypoint_index, ref.waypoint_index)
     assert got.reached == ref.reached
     assert sum(res.recorder_drops.values()) == 0
+
+
+def _one_sided_team(cycles: int, ignore_lists: bool = False) -> tuple[list, list[list[dict]]]:
+    """4 lock-step nodes (threads, in-process bus) of paper-line in which robot 3 does not count robot 0 (robot 0,
+    the others and the simulator's graph count everyone: views that differ at each cycle's start, as near the
+    range boundary in wall-clock time); the nodes after `cycles` cycles (their state that of the last cycle's
+    rounds) and the events each logged. ignore_lists: every ROUND is taken to list its receiver (the nodes never
+    drop a neighbour)."""
+    import dataclasses
+    import threading
+
+    from formation_mpc.runtime.messages import GoalMessage, encode, team_id
+    from formation_mpc.runtime.node import BROADCASTER_ID, Node
+    from formation_mpc.runtime.transport import InProcBus
+
+    class OneSided(Node):
+        def neighbours(self, t, me=None):
+            return [j for j in super().neighbours(t, me) if (self.i, j) != (3, 0)]
+
+        def pump(self, t_sim):
+            super().pump(t_sim)
+            for box in self.rounds.values() if ignore_lists else ():
+                for j, m in box.items():
+                    box[j] = dataclasses.replace(m, neighbours=tuple(k for k in range(4) if k != j))
+
+    setup = TeamSetup.from_scenario(load_scenario("paper-line", ["agents.count=4", "formation.count=4"]))
+    key, bus = b"k" * 16, InProcBus()
+    transports = [bus.connect(i) for i in range(4)]
+    goals = bus.connect(BROADCASTER_ID)
+    for c in range(1, cycles + 1):  # the broadcaster's decisions (waypoint 0), in before they are waited for
+        goals.publish_round(encode(GoalMessage(team_id("team"), BROADCASTER_ID, c, 0.0, c, 0, False), key))
+    events: list[list[dict]] = [[] for _ in range(4)]
+    nodes = [OneSided(setup, i, transports[i], key, lockstep=True, wait_s=60.0, log=events[i].append)
+             for i in range(4)]  # fmt: skip
+    errors: list[BaseException] = []
+
+    def run(node: Node) -> None:
+        try:
+            for _ in range(cycles):
+                node.run_cycle()
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(nd,)) for nd in nodes]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=120)
+    assert not errors, errors
+    assert not any(th.is_alive() for th in threads)
+    return nodes, events
+
+
+def test_nodes_whose_views_differ_drop_the_one_sided_link_and_keep_the_push_sum_sums_exactly() -> None:
+    """Robot 3 does not count robot 0 but robot 0 counts robot 3: robot 0 reads robot 3's list in the first
+    round, drops it and takes back the shares it allotted to it. Every message is heard in lock-step, so nothing
+    is in flight after the rounds: the weights sum to the team's 4 and the tracked curvatures to the robots' own
+    (to rounding), and the push-sum has converged to v_i = 4 (1 + d_i) / Σ_j (1 + d_j) on the links both robots
+    count (every v bounded away from 0). Nodes that ignore the lists (as before them) break the sums: robot 0
+    takes shares robot 3 never allotted to it and leaves its own to robot 3 uncollected (measured: the weights
+    sum to 4.09, the curvatures are 2.3 % off)."""
+    nodes, events = _one_sided_team(cycles=2)
+    agents = [nd.agent for nd in nodes]
+    assert [nd.stats.unlisted for nd in nodes] == [2, 0, 0, 0]  # once per cycle
+    drops = [(e["cycle"], e["round"], e["peers"]) for e in events[0] if e["event"] == "unlisted"]
+    assert drops == [(0, 0, [3]), (1, 0, [3])]
+    deg = np.array([int(a.cycle_deg[0]) for a in agents])
+    np.testing.assert_array_equal(deg, [2, 3, 3, 2])  # 0: {1, 2}, 1: {0, 2, 3}, 2: {0, 1, 3}, 3: {1, 2}
+    v = np.array([float(a.state.v[0]) for a in agents])
+    assert abs(v.sum() - 4.0) < 1e-13  # measured 7e-15
+    np.testing.assert_allclose(v, 4.0 * (1 + deg) / (1 + deg).sum(), rtol=0, atol=1e-13)
+    hess = sum(a.state.hess[0] for a in agents)
+    q = sum(a.state.q[0] for a in agents)
+    assert np.abs(hess).max() > 100.0  # curvature the team tracks (its gradient is 0 to 1e-18 here)
+    assert np.abs(q - hess).max() < 1e-13 * np.abs(hess).max()  # measured 9.8e-16 of it
+    blind = [nd.agent for nd in _one_sided_team(cycles=2, ignore_lists=True)[0]]
+    assert abs(sum(float(a.state.v[0]) for a in blind) - 4.0) > 0.05  # measured 0.091
+
+
+def test_nodes_refuse_a_team_larger_than_a_round_message_can_list() -> None:
+    from types import SimpleNamespace
+
+    from formation_mpc.runtime.messages import MAX_LISTED
+    from formation_mpc.runtime.node import runtime_support
+
+    with pytest.raises(UsageError, match=f"agents.count {MAX_LISTED + 2}: a node's ROUND messages list at most"):
+        runtime_support(SimpleNamespace(n_agents=MAX_LISTED + 2))  # type: ignore[arg-type]

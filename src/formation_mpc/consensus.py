@@ -208,6 +208,15 @@ def push_sent(mass: NDArray[np.float64], sent: NDArray[np.float64], deg: NDArray
     return sent + mass / (1.0 + np.asarray(deg, dtype=float))[:, None]
 
 
+def push_reclaim(mass: NDArray[np.float64], sent: NDArray[np.float64], count: ArrayLike) -> NDArray[np.float64]:
+    """Each agent's mass (N, d) after taking back the shares it allotted to `count` (N,) neighbours that never
+    took any: m_i + count_i σ_i, with σ_i (N, d) its running sum of `push_sent` so far. Every neighbour is
+    allotted the whole running sum over a cycle (it takes σ_i − ρ whenever it hears i), so one that did not
+    count i took none of σ_i, and taking it back keeps the team's mass exactly; i's degree then drops by
+    count_i, so that its later shares go to the others (docs/math.md §4)."""
+    return mass + np.asarray(count, dtype=float).reshape(-1, 1) * sent
+
+
 def push_sum_batch(
     mass: NDArray[np.float64],
     sent: NDArray[np.float64],

@@ -40,6 +40,7 @@ from formation_mpc.consensus import (
     overshoot_scale,
     pi_step_batch,
     psd_part,
+    push_reclaim,
     push_sent,
     push_sum_batch,
     secant_curvature,
@@ -593,10 +594,23 @@ class AgentMPC(TeamMPC):
         super().begin_cycle(*args, **kwargs)
         self._received = {}
 
-    def drop_neighbours(self, count: int) -> None:
-        """`count` neighbours of this cycle left (wall clock): later rounds share among the others (this agent's
-        degree, for the push-sum's shares and its Metropolis weight, drops by count; not below 0)."""
-        self.cycle_deg = np.maximum(self.cycle_deg - int(count), 0)
+    def drop_neighbours(self, count: int, reclaim: bool = False) -> None:
+        """`count` neighbours of this cycle take no more of this agent's shares (wall clock): later rounds share
+        among the others (this agent's degree, for the push-sum's shares and its Metropolis weight, drops by
+        count; not below 0).
+
+        reclaim False: they left mid-cycle, keeping the shares they took. reclaim True (the tracking rule's
+        gradient rounds, after the round's `hear`): they never counted this agent this cycle (their ROUND does
+        not list it), so they took none of its shares, and its mass y, q, v takes back the running sum allotted
+        to each of them so far, this round's share included (`consensus.push_reclaim`): the team's mass is
+        kept exactly."""
+        count = min(int(count), int(self.cycle_deg[0]))
+        if reclaim and count > 0:
+            s = self.state
+            assert s.sent is not None, "reclaim is for the tracking rule's gradient rounds"
+            m = push_reclaim(s.mass(), s.sent, [count])
+            s.y, s.q, s.v = m[:, :4], m[:, 4:20].reshape(-1, 4, 4), m[:, 20]
+        self.cycle_deg = np.maximum(self.cycle_deg - count, 0)
 
     def outgoing(self) -> NDArray[np.float64]:
         """What this agent's next tracking ROUND message carries (21,): the running sum of the shares of y, q

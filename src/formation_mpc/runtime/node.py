@@ -8,9 +8,13 @@ controller's code for one row): the node moves messages, the controller does the
 2. takes as neighbours the alive peers (liveliness) whose latest authenticated pose passes the team's graph
    test (`RobotController.neighbours`: kind "range" or "complete") — in lock-step mode exactly the simulator's
    graph of the poses at t;
-3. runs the rounds: publish ROUND (θ^i, leader estimate, x_0, c, r), collect the neighbours' ROUND messages of
-   (c, r) — waiting boundedly; missing ones count as dropped — and hands them to the controller in ascending
-   id order (`RobotController.hear`: the round on its local team);
+3. runs the rounds: publish ROUND (θ^i, leader estimate, x_0, c, r, the neighbours of step 2), collect the
+   neighbours' ROUND messages of (c, r) — waiting boundedly; missing ones count as dropped — and hands them to
+   the controller in ascending id order (`RobotController.hear`: the round on its local team). A neighbour
+   whose ROUND does not list this robot is left out of that round and dropped for the rest of the cycle, and
+   under the tracking rule the robot takes back the shares it allotted to it (`AgentMPC.drop_neighbours`):
+   two robots whose views of the graph differ at the cycle's start then keep the push-sum's sums exactly
+   (docs/math.md §4);
 4. at every plant step applies the controller's command for the measured pose (`robot.apply(v, ω)`) until t_0,
    switches, publishes SWITCH, and takes the goal of the next cycle from the goal broadcaster's GOAL message.
    With the safety filter on, the command is filtered against the others' poses: in wall-clock mode those of
@@ -50,6 +54,7 @@ from formation_mpc.errors import RunError, UsageError
 from formation_mpc.follower import EPS, OMEGA_MAX, V_MAX
 from formation_mpc.plant import Plant, default_plant
 from formation_mpc.runtime.messages import (
+    MAX_LISTED,
     Decoder,
     Drop,
     Gate,
@@ -92,6 +97,10 @@ def runtime_support(setup: TeamSetup, *, lockstep: bool = False) -> None:
     if lockstep and setup.graph.drop_probability > 0:
         raise UsageError(f"graph.drop_probability {setup.graph.drop_probability:g}: lock-step nodes wait for every "
                          "message; set graph.drop_probability=0 or run in wall-clock time (no --lockstep)")  # fmt: skip
+    if setup.n_agents - 1 > MAX_LISTED:
+        raise UsageError(f"agents.count {setup.n_agents}: a node's ROUND messages list at most {MAX_LISTED} "
+                         f"neighbours; run at most {MAX_LISTED + 1} robots (or simulate more with "
+                         "`formation-mpc run`)")  # fmt: skip
     if setup.graph.kind not in ("range", "complete"):
         raise UsageError(f"graph.kind {setup.graph.kind!r} cannot be decided by each robot; nodes support 'range' "
                          "or 'complete' (or simulate it with `formation-mpc run`)")  # fmt: skip
@@ -164,6 +173,7 @@ class NodeStats:
     rounds: int = 0
     skipped: int = 0  #: wall clock: gradient rounds skipped because their deadline passed before they began
     goals_missed: int = 0  #: wall clock: switches whose GOAL did not come in time (the node decided it, `_own_goal`)
+    unlisted: int = 0  #: neighbours dropped in a cycle because their ROUND did not list this robot
     events: list[dict] = field(default_factory=list)
 
 
@@ -514,6 +524,7 @@ class Node:
                 return self._joining_cycle(c, t, step)
             self.joining = False
         self.controller.start_rounds(self.goal.waypoint, len(nbrs))
+        listed = tuple(int(j) for j in nbrs)  # every ROUND of the cycle lists the neighbours counted at its start
         for r in range(st.rounds):
             if self.lockstep and self.rounds_per_step is not None:  # the rounds of step j before its plant step
                 step = self._advance(t, step, min(max(step, r // self.rounds_per_step), self.spc))
@@ -534,18 +545,25 @@ class Node:
                 step = self._advance_to_now(t, step)
                 continue
             tracked: tuple[tuple[float, ...], tuple[float, ...], float, int] = ((0.0,) * 4, (0.0,) * 10, 0.0, 0)
-            if a.state.sent is not None and r < st.pi_rounds:  # the tracking rule's values (zeros otherwise)
+            pushing = a.state.sent is not None and r < st.pi_rounds
+            if pushing:  # the tracking rule's values (zeros otherwise)
                 out = a.outgoing()
                 tracked = (tuple(out[:4]), tuple(upper_triangle(out[4:20].reshape(4, 4))), float(out[20]),
                            int(a.cycle_deg[0]))  # fmt: skip
             msg = RoundMessage(self.team, self.i, self.seq.next(), self.now(t_r), tuple(a.theta_i),
-                               tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i, *tracked)  # fmt: skip
+                               tuple(a.leader_est_i), tuple(x0), c, r, a.owner_i, *tracked, listed)  # fmt: skip
             self.transport.publish_round(encode(msg, self.key))
             self._last_round = msg
             box = self.rounds.setdefault((c, r), {})
             self._wait(functools.partial(self._heard_all, box, nbrs), t_r, deadline, f"ROUND {c}/{r}",
                        functools.partial(self._missing, box, nbrs))  # fmt: skip
             heard = [j for j in nbrs if j in box]
+            # a neighbour counts only if it counts this robot: one whose ROUND does not list it never took this
+            # robot's shares and never will this cycle (it is left out of this round, and dropped after it)
+            unlisted = [j for j in heard if self.i not in box[j].neighbours]
+            if unlisted:
+                nbrs = [j for j in nbrs if j not in unlisted]
+                heard = [j for j in heard if j not in unlisted]
             self.stats.rounds += 1
             self.stats.missing += len(nbrs) - len(heard)
             th = np.array([box[j].theta for j in heard]).reshape(-1, 4)
@@ -555,6 +573,10 @@ class Node:
                                      np.array([box[j].pushed_v for j in heard]).reshape(-1, 1)], axis=1)  # fmt: skip
             tr = (pushed, np.array([box[j].degree for j in heard], dtype=np.int64), np.array(heard, dtype=np.int64))
             self.controller.hear(r, th, ld, [box[j].owner for j in heard], tr)
+            if unlisted:  # after the round: its arithmetic is what its message said (this round's share sent)
+                a.drop_neighbours(len(unlisted), reclaim=pushing)
+                self.stats.unlisted += len(unlisted)
+                self.log({"event": "unlisted", "cycle": c, "round": r, "peers": unlisted, "wall": self.clock()})
             del self.rounds[(c, r)]
             if not self.lockstep:
                 step = self._advance_to_now(t, step)
@@ -773,7 +795,8 @@ class Node:
             self.log({"event": "gate", **gate.report(), "wall": self.clock()})
         self.log({"event": "done", "cycle": self.cycle, "drops": {str(k): v for k, v in self.decoder.drops.items()},
                   "missing": self.stats.missing, "rounds": self.stats.rounds, "skipped": self.stats.skipped,
-                  "goals_missed": self.stats.goals_missed, "wall": self.clock()})  # fmt: skip
+                  "goals_missed": self.stats.goals_missed, "unlisted": self.stats.unlisted,
+                  "wall": self.clock()})  # fmt: skip
 
 
 class GoalBroadcaster:
