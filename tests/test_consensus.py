@@ -251,7 +251,7 @@ def test_secant_curvature_is_the_curvature_met_along_the_step_and_ignores_short_
 
 
 def test_overshoot_scale_shrinks_after_a_reversed_slope_and_grows_back_to_one() -> None:
-    from formation_mpc.consensus import OVERSHOOT_REGROW, OVERSHOOT_REVERSAL, overshoot_scale
+    from formation_mpc.consensus import OVERSHOOT_FLOOR, OVERSHOOT_REGROW, OVERSHOOT_REVERSAL, overshoot_scale
 
     s = np.array([[0.0, 0.1, 0.0, 0.0]] * 4)  # each agent's last step
     before = np.full(4, -1.0)  # slope along it before the step
@@ -263,6 +263,34 @@ def test_overshoot_scale_shrinks_after_a_reversed_slope_and_grows_back_to_one() 
     np.testing.assert_allclose(out, [0.25 * OVERSHOOT_REGROW, 1.0, 0.5, 0.5])
     np.testing.assert_allclose(overshoot_scale(np.ones(4), grad, np.zeros((4, 4)), np.zeros(4), 0.5), 1.0)
     np.testing.assert_allclose(overshoot_scale(scale, grad, s, before, 1.0), [0.5, 1.0, 1.0, 1.0])  # off
+    # from near the floor: grown as before, shrunk only to the floor
+    low = overshoot_scale(np.full(4, 1.5 * OVERSHOOT_FLOOR), grad, s, before, 0.5)
+    np.testing.assert_allclose(low, np.array([3.0, 3.0, 1.0, 1.0]) * OVERSHOOT_FLOOR)
+
+
+def test_tracking_direction_is_the_newton_step_scaled_into_the_box_and_stays_downhill() -> None:
+    from formation_mpc.consensus import tracking_direction
+
+    step_max = np.array([0.2, 0.2, 0.2, 0.1])
+    q = 1000.0 * np.eye(4)
+    q[0, 3] = q[3, 0] = 980.0  # strongly coupled Ψ and ω_l; eigenvalues 20, 1000, 1000, 1980 (above the floor)
+    newton = np.array([0.2, 0.0, 0.0, -1.0])
+    y = -q @ newton
+    wide = np.array([[-9.0, 9.0]] * 4)
+    d = tracking_direction(q[None], y[None], np.zeros((1, 4)), wide, np.ones(4, bool), 10.0, step_max)[0]
+    np.testing.assert_allclose(d, newton / 10.0, rtol=1e-12, atol=1e-15)  # ω_l at its bound, the rest scaled alike
+    assert y @ newton < 0.0
+    assert y @ d == pytest.approx((y @ newton) / 10.0, rel=1e-12)
+    assert y @ np.clip(newton, -step_max, step_max) > 0.0  # clipped apart, the same step would go uphill
+    # within the box: the Newton step itself; a component held at a bound does not move and frees no other
+    small = newton / 20.0
+    np.testing.assert_allclose(
+        tracking_direction(q[None], (-q @ small)[None], np.zeros((1, 4)), wide, np.ones(4, bool), 10.0, step_max)[0],
+        small, rtol=1e-12, atol=1e-15)  # fmt: skip
+    held = tracking_direction(q[None], y[None], np.array([[0.0, 0.0, 0.0, -9.0]]), wide, np.ones(4, bool), 10.0,
+                              step_max)[0]  # fmt: skip
+    assert -y[0] / q[0, 0] < -step_max[0]  # alone, Ψ's Newton step is longer than its bound
+    np.testing.assert_allclose(held, [-step_max[0], 0.0, 0.0, 0.0], rtol=1e-12)
 
 
 def test_push_sum_keeps_the_mass_plus_the_shares_in_flight_under_one_sided_loss() -> None:

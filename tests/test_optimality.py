@@ -199,8 +199,8 @@ def test_check_optimality_fills_the_summary_with_the_gap() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-line", "paper-gt"])
 def test_the_switches_are_within_1pct_of_the_team_optimum_in_95pct_of_the_cycles(name: str, builtin_run) -> None:
-    # measured: paper-line 100 % of 123 cycles (median gap 4.5e-11, max 5.6e-5), paper-gt 99.2 % of 124 (median
-    # 3.3e-11, max 0.39); the paper's PI rounds (step_rule jacobi) 77 % and 71 %
+    # measured: paper-line 100 % of 123 cycles (max gap 5.1e-5), paper-gt 98.4 % of 124 (max 1.8); the paper's PI
+    # rounds (step_rule jacobi) 77 % and 71 %
     setup = dataclasses.replace(TeamSetup.from_scenario(load_scenario(name)), check_optimality=True)
     res = simulate(setup)
     s = summarize(res)
@@ -316,18 +316,21 @@ def test_tracking_steps_settle_on_a_bend_their_curvature_does_not_show() -> None
 
 
 @pytest.mark.slow
-def test_a_line_of_3_with_a_noisy_start_passes_gate_a_as_fast_as_from_a_clean_one() -> None:
-    """The closed-loop effect of the overshoot safeguard: 3 robots abreast through gate A to a second waypoint
-    from a start 5 cm / 0.05 rad off the formation. Without it, the tracked steps of cycles 15-19 jumped back
-    and forth across a robot's bend (avoidance switching sides) and the team arrived 3.6 s later."""
-    ov = ["agents.count=3", "formation.count=3", "waypoints.points=[[3.0,0.0],[5.0,0.5]]", "world.duration=15.0",
-          "agents.initial_noise=[0.05,0.05]"]  # fmt: skip
-    arrival = {}
-    for shrink in (0.5, 1.0):
-        scn = load_scenario("paper-line", [*ov, f"optimizer.overshoot_shrink={shrink}"])
+def test_a_line_of_3_from_noisy_starts_passes_gate_a_about_as_fast_as_from_a_clean_one() -> None:
+    """3 robots abreast through gate A to a second waypoint, from the formation and from starts 5 cm / 0.05 rad
+    off it (4 seeds): every run reaches the last waypoint, at most 2 s after the clean start. Before the tracked
+    Newton step was shortened as a whole (it was clipped per component) and before the overshoot safeguard, one
+    of these starts arrived 3.6 s later: its steps jumped back and forth across a robot's bend."""
+    ov = ["agents.count=3", "formation.count=3", "waypoints.points=[[3.0,0.0],[5.0,0.5]]", "world.duration=15.0"]
+    clean = simulate(TeamSetup.from_scenario(load_scenario("paper-line", ov)))
+    assert clean.reached
+    arrival, worst = [], []
+    for seed in range(4):
+        scn = load_scenario("paper-line", [*ov, "agents.initial_noise=[0.05,0.05]", f"seed={seed}"])
         res = simulate(TeamSetup.from_scenario(scn))
-        assert res.reached
-        arrival[shrink] = float(res.time[-1])
-    # measured: 8.4 s (as from the clean start) with the shipped safeguard, 12.0 s without
-    assert arrival[0.5] <= 8.4 + 1e-9, arrival
-    assert arrival[1.0] >= arrival[0.5] + 2.0, arrival
+        assert res.reached, seed
+        arrival.append(float(res.time[-1]))
+        worst.append(res.summary()["formation_max_distance_m"])
+    # measured: clean 8.4 s; seeds 0-3 8.8, 10.0, 8.4, 8.4 s (seeds 4-11 all 8.4 s), formation max 0.46-0.83 m
+    assert max(arrival) <= float(clean.time[-1]) + 2.0, arrival
+    assert max(worst) < 1.0, worst

@@ -299,6 +299,8 @@ _TRIU = np.triu_indices(4)
 OVERSHOOT_REVERSAL = 0.5
 #: the step scale's growth back toward 1 in a round without an overshoot
 OVERSHOOT_REGROW = 2.0
+#: the step scale's floor: from it, ten rounds without an overshoot grow it back to 1
+OVERSHOOT_FLOOR = OVERSHOOT_REGROW**-10
 
 
 def overshoot_scale(
@@ -315,14 +317,14 @@ def overshoot_scale(
     times s (negative: s descends). A damped Newton step stops short of the minimum along its direction, so the
     slope after it is still negative. Where it is positive by at least `OVERSHOOT_REVERSAL` of the slope before,
     the step crossed a bend its curvature did not show, and the scale is multiplied by shrink (in (0, 1]; 1: no
-    safeguard); else it grows by `OVERSHOOT_REGROW`, at most to 1. A robot's J_i can bend sharply between two
-    evaluations where its Hessian at either end is small (the avoidance field switching sides as its predicted
-    path crosses an obstacle's axis: measured ∇J_i jumping from −153 to +347 in ω_l over 0.006 rad/s), and
-    without the scale the tracked Newton step jumped back and forth across the bend for the whole cycle, the
-    team's cost unchanged. Needs nothing but the agent's own values.
+    safeguard), not below `OVERSHOOT_FLOOR`; else it grows by `OVERSHOOT_REGROW`, at most to 1. A robot's J_i can
+    bend sharply between two evaluations where its Hessian at either end is small (the avoidance field switching
+    sides as its predicted path crosses an obstacle's axis: measured ∇J_i jumping from −153 to +347 in ω_l over
+    0.006 rad/s), and without the scale the tracked Newton step jumped back and forth across the bend for the
+    whole cycle, the team's cost unchanged. Needs nothing but the agent's own values.
     """
     over = (grad * last_step).sum(axis=1) > OVERSHOOT_REVERSAL * np.abs(last_slope)
-    return np.where(over, scale * shrink, np.minimum(scale * OVERSHOOT_REGROW, 1.0))
+    return np.where(over, np.maximum(scale * shrink, OVERSHOOT_FLOOR), np.minimum(scale * OVERSHOOT_REGROW, 1.0))
 
 
 def tracking_direction(
@@ -338,8 +340,10 @@ def tracking_direction(
 
     d_i = −Q_i⁺ y_i over the free components that are not held by the box (θ at a bound with y pushing out),
     Q_i⁺ the inverse with every eigenvalue λ replaced by max(|λ|, floor) (a tracked Q can be indefinite before
-    the average has spread, and a small eigenvalue would make a huge step); each component clipped to
-    ±step_max (4,). theta (N, 4) the point the step starts from, bounds (4, 2) or (N, 4, 2).
+    the average has spread, and a small eigenvalue would make a huge step); the whole vector scaled down until
+    each component is within ±step_max (4,) (clipping each component apart turns the direction, and with a
+    strongly coupled Q it can then point uphill; scaled, y_iᵀ d_i < 0 wherever y_i ≠ 0 over the moving
+    components). theta (N, 4) the point the step starts from, bounds (4, 2) or (N, 4, 2).
     """
     n = theta.shape[0]
     b = np.broadcast_to(np.asarray(bounds, dtype=float), (n, 4, 2))
@@ -351,8 +355,9 @@ def tracking_direction(
     w, v = np.linalg.eigh(q)
     w = np.maximum(np.abs(w), floor)
     y = np.where(move, grad, 0.0)
-    d = -np.einsum("nij,nj->ni", v, np.einsum("nji,nj->ni", v, y) / w)
-    return np.clip(np.where(move, d, 0.0), -step_max, step_max)
+    d = np.where(move, -np.einsum("nij,nj->ni", v, np.einsum("nji,nj->ni", v, y) / w), 0.0)
+    over = (np.abs(d) / np.asarray(step_max, dtype=float)).max(axis=1)
+    return d / np.maximum(over, 1.0)[:, None]
 
 
 def leader_consensus_batch(

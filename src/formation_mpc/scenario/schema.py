@@ -245,7 +245,8 @@ class Optimizer:
     #: the smallest curvature a tracking step assumes per robot [cost per unit of θ_c squared]: it bounds the
     #: step where the tracked curvature is small or not yet averaged
     curvature_floor: float = 10.0
-    #: the largest change of each θ component in one tracking round
+    #: the largest change of each θ component in one tracking round (a longer Newton step is shortened as a
+    #: whole, keeping its direction)
     step_max: StepMax = field(default_factory=lambda: StepMax())
     #: in (0, 1]: a robot's tracking steps are scaled by this after one overshoots (the tracked team gradient
     #: turns against the step), and grow back by 2× per round without one; 1 turns the safeguard off
