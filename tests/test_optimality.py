@@ -331,6 +331,6 @@ def test_a_line_of_3_from_noisy_starts_passes_gate_a_about_as_fast_as_from_a_cle
         assert res.reached, seed
         arrival.append(float(res.time[-1]))
         worst.append(res.summary()["formation_max_distance_m"])
-    # measured: clean 8.4 s; seeds 0-3 8.8, 10.0, 8.4, 8.4 s (seeds 4-11 all 8.4 s), formation max 0.46-0.83 m
+    # measured: clean 8.4 s; seeds 0-3 8.4, 10.0, 8.4, 8.4 s (seeds 4-11 all 8.4 s), formation max 0.46-0.65 m
     assert max(arrival) <= float(clean.time[-1]) + 2.0, arrival
     assert max(worst) < 1.0, worst

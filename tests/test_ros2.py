@@ -366,14 +366,15 @@ def test_example_robot_is_a_ros2_robot_on_rmw_zenoh(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------- the team
 
 # 3 robots abreast through gate A to a second waypoint: the simulator arrives after 8.4 s (21 cycles). The start
-# is off the formation (5 cm, 0.05 rad, seed 0): from mirror-symmetric poses the per-cycle problem has a saddle
+# is off the formation (5 cm, 0.05 rad, seed 2): from mirror-symmetric poses the per-cycle problem has a saddle
 # (the line turning left or right to pass the gate) that the simulator does not leave and real robots' timing
-# does (a 0.1 mm start perturbation moved the simulated path by 0.12-0.14 m). The paper's PI rounds: a tracking
+# does (a 0.1 mm start perturbation moved the simulated path by 0.12-0.14 m); from seed 0's start 5 mm
+# perturbations still moved it by up to 0.13 m, from seed 2's by at most 0.012 m (4 perturbations each). The paper's PI rounds: a tracking
 # round takes a node 1.3 ms against 0.47 ms, and three nodes, three robots and the router on this
 # 2-core machine then missed 5-15 % of their ROUND messages at 100 rounds/s (none with these rounds), and the
 # lost rounds moved the team's path past gate A by 1.5 m (README: tracked Newton steps).
 TEAM3 = ["agents.count=3", "formation.count=3", "waypoints.points=[[3.0,0.0],[5.0,0.5]]", "world.duration=15.0",
-         "agents.initial_noise=[0.05,0.05]", "optimizer.step_rule=jacobi"]  # fmt: skip
+         "agents.initial_noise=[0.05,0.05]", "seed=2", "optimizer.step_rule=jacobi"]  # fmt: skip
 
 
 def _router(port: int) -> zenoh.Session:
