@@ -107,7 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--namespace", default="/robot_0", help="ROS 2 namespace (default /robot_0)")
     ap.add_argument("--domain", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")), help="ROS_DOMAIN_ID")
-    ap.add_argument("--pose", default="0,0,0", help="start pose x,y,psi [m, m, rad] in the odometry frame")
+    ap.add_argument("--pose", default="0,0,0",
+                    help="start pose x,y,psi [m, m, rad] in the odometry frame (one starting with a minus sign: "
+                    "--pose=-1,0,0)")  # fmt: skip
     ap.add_argument("--rate", type=float, default=100.0, help="odometry rate [Hz] (default 100)")
     ap.add_argument("--cmd-timeout", type=float, default=0.5, help="stop after this long without cmd_vel [s]")
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to dial (repeatable)")

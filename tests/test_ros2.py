@@ -304,7 +304,7 @@ ROBOT = Path(__file__).resolve().parents[1] / "examples" / "ros2_robot.py"
 
 def spawn_robot(out: Path, ns: str, pose: str, *args: str) -> subprocess.Popen:
     """Start examples/ros2_robot.py (trajectory to `out`, stderr beside it); returns once it printed READY."""
-    cmd = [sys.executable, str(ROBOT), "--namespace", ns, "--pose", pose, "--out", str(out), *args]
+    cmd = [sys.executable, str(ROBOT), "--namespace", ns, f"--pose={pose}", "--out", str(out), *args]
     with open(out.with_suffix(".err"), "w") as err:
         p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err, text=True)
     assert p.stdout is not None
@@ -369,10 +369,10 @@ def test_example_robot_is_a_ros2_robot_on_rmw_zenoh(tmp_path: Path) -> None:
 # is off the formation (5 cm, 0.05 rad, seed 2): from mirror-symmetric poses the per-cycle problem has a saddle
 # (the line turning left or right to pass the gate) that the simulator does not leave and real robots' timing
 # does (a 0.1 mm start perturbation moved the simulated path by 0.12-0.14 m); from seed 0's start 5 mm
-# perturbations still moved it by up to 0.13 m, from seed 2's by at most 0.012 m (4 perturbations each). The paper's PI rounds: a tracking
-# round takes a node 1.3 ms against 0.47 ms, and three nodes, three robots and the router on this
-# 2-core machine then missed 5-15 % of their ROUND messages at 100 rounds/s (none with these rounds), and the
-# lost rounds moved the team's path past gate A by 1.5 m (README: tracked Newton steps).
+# perturbations still moved it by up to 0.13 m, from seed 2's by at most 0.012 m (4 perturbations each). The
+# paper's PI rounds: a tracking round takes a node 1.3 ms against 0.47 ms, and three nodes, three robots and the
+# router on this 2-core machine then missed 5-15 % of their ROUND messages at 100 rounds/s (none with these
+# rounds), and the lost rounds moved the team's path past gate A by 1.5 m (README: tracked Newton steps).
 TEAM3 = ["agents.count=3", "formation.count=3", "waypoints.points=[[3.0,0.0],[5.0,0.5]]", "world.duration=15.0",
          "agents.initial_noise=[0.05,0.05]", "seed=2", "optimizer.step_rule=jacobi"]  # fmt: skip
 

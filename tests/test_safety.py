@@ -257,10 +257,10 @@ CASES = {"paper-line": ("paper-line", []), "paper-gt": ("paper-gt", []), "wedge"
 @pytest.mark.parametrize("case", list(CASES))
 def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str, builtin_run) -> None:
     """Closest pair off → on [m] (D), formation error mean off → on [m], measured: paper-line 0.356 → 0.356 (0.1),
-    0.0013 → 0.0013; paper-gt 0.090 → 0.102 (0.1), 0.0053 → 0.0054; wedge 0.154 → 0.218 (0.16), 0.0061 → 0.0056;
-    pair 0.247 → 0.341 (0.3); the pair's fitted formation error is 0 by construction, so its distance to the
-    commanded points is compared: 0.147 → 0.154 m. With safety.steer: paper-gt 0.120, 0.0058; wedge 0.218,
-    0.0058; pair 0.349, 0.149 m."""
+    0.0013 → 0.0013; paper-gt 0.090 → 0.102 (0.1), 0.0057 → 0.0057; wedge 0.154 → 0.218 (0.16), 0.0061 → 0.0056;
+    pair 0.231 → 0.340 (0.3); the pair's fitted formation error is 0 by construction, so its distance to the
+    commanded points is compared: 0.141 → 0.150 m. With safety.steer: paper-gt 0.118, 0.0067; wedge 0.218,
+    0.0058; pair 0.346, 0.143 m."""
     name, overrides = CASES[case]
     scn = load_scenario(name, overrides)
     on = simulate(scn)
