@@ -263,7 +263,7 @@ def test_safety_keeps_the_distance_at_little_cost_in_formation_error(case: str, 
     0.0058; pair 0.346, 0.143 m."""
     name, overrides = CASES[case]
     scn = load_scenario(name, overrides)
-    on = simulate(scn)
+    on = builtin_run(name) if not overrides else simulate(scn)  # a built-in as shipped: its run of the session
     off = simulate(load_scenario(name, [*overrides, "safety.enabled=false"]))
     d = scn.safety.distance
     assert on.reached
