@@ -44,11 +44,12 @@ lint: $(TEST_STAMP)
 	$(BIN)/mypy
 
 # The suite in two parts, both always run: the tests that need no network in two processes (pytest-xdist, one
-# per core of a 2-core machine: 9-11 min there), then the `network` tests one at a time, since they time real
+# per core of a 2-core machine: 9-11 min there; work stealing, so that a process that has run out of tests takes
+# some of the other's instead of waiting for it), then the `network` tests one at a time, since they time real
 # processes in wall time and would share the cores with the first part.
 test: lint
 	@status=0; \
-	$(BIN)/python -m pytest -q -n 2 -m "not network" || status=1; \
+	$(BIN)/python -m pytest -q -n 2 --dist worksteal -m "not network" || status=1; \
 	$(BIN)/python -m pytest -q -m network || status=1; \
 	exit $$status
 
