@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import pickle
 from collections.abc import Callable
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
@@ -36,6 +35,7 @@ def builtin_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Run
     what another one sees. Under pytest-xdist the workers share one folder of the session: the first to finish
     a run leaves it there (pickled, written whole or not at all) and a worker that needs it later loads it; two
     workers that need it at the same time both run it."""
+    from formation_mpc.io import write_atomic
     from formation_mpc.scenario import load_scenario
     from formation_mpc.setup import TeamSetup
     from formation_mpc.sim import simulate
@@ -52,17 +52,10 @@ def builtin_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Run
                 result = pickle.loads(path.read_bytes())
             except FileNotFoundError:
                 result = simulate(TeamSetup.from_scenario(load_scenario(name, [])))
-                _write_whole(path, pickle.dumps(result))
+                write_atomic(path, lambda f: pickle.dump(result, f), binary=True)
             for value in result.arrays().values():
                 value.flags.writeable = False
             runs[name] = result
         return runs[name]
 
     return run
-
-
-def _write_whole(path: Path, data: bytes) -> None:
-    """data into path by a rename: a reader sees all of it or no file."""
-    part = path.with_name(f".{path.name}.{os.getpid()}")
-    part.write_bytes(data)
-    part.replace(path)
